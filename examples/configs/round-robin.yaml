@@ -1,0 +1,6 @@
+# One tile per key-frame, a key-frame every 4th frame (the thesis's key-frame ratio).
+policy: round-robin:4
+grid: 2x3
+tracker: flow
+classes: [car, truck, bus]
+conf: 0.25

@@ -1,0 +1,266 @@
+"""The `scope` command line."""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+import tempfile
+from pathlib import Path
+
+import click
+from tqdm import tqdm
+
+from scopecli import __version__, config, pipeline
+from scopecli.decoders import FAMILIES
+from scopecli.detector import OnnxDetector
+from scopecli.errors import ScopeError
+from scopecli.motion import TRACKERS, make_motion
+from scopecli.policies import POLICY_NAMES, make_policy
+from scopecli.source import expand_inputs, open_source
+from scopecli.tiles import parse_grid
+from scopecli.tracker import Tracker
+from scopecli.writers import CocoWriter, MotWriter, VideoWriter, VisDroneWriter, write_atomic
+
+log = logging.getLogger("scope")
+
+EXIT_OK, EXIT_INPUT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+OUTPUTS = {"mot": ".mot.txt", "visdrone": ".visdrone.txt", "coco": ".coco.json", "video": ".mp4", "summary": ".summary.json"}
+
+
+def _setup_logging(quiet: bool) -> None:
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("scope: %(message)s"))
+    log.handlers[:] = [handler]
+    log.setLevel(logging.WARNING if quiet else logging.INFO)
+    log.propagate = False
+
+
+def _load_config(ctx: click.Context, param: click.Parameter, value: str | None) -> str | None:
+    if value:
+        try:
+            ctx.default_map = {**(ctx.default_map or {}), **config.load(Path(value), ctx.command)}
+        except ScopeError as exc:
+            click.echo(f"scope: {exc}", err=True)
+            ctx.exit(EXIT_USAGE)
+    return value
+
+
+def _csv(value: str | None) -> list[str] | None:
+    items = [v.strip() for v in (value or "").split(",") if v.strip()]
+    return items or None
+
+
+def _size(value: str, what: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in value.lower().split("x"))
+    except ValueError:
+        raise ScopeError(f"{what} {value!r} is not WIDTHxHEIGHT, e.g. 640x360") from None
+    return w, h
+
+
+def _class_map(value: str | None) -> dict[str, str]:
+    pairs = {}
+    for item in _csv(value) or []:
+        src, sep, dst = item.partition("=")
+        if not sep or not src or not dst:
+            raise ScopeError(f"--class-map entry {item!r} is not SOURCE=TARGET, e.g. truck=vehicle")
+        pairs[src.strip()] = dst.strip()
+    return pairs
+
+
+def _prepare_output(out: Path) -> None:
+    if out.exists() and not out.is_dir():
+        raise ScopeError(f"{out}: output path exists and is not a folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=out, prefix=".scope-write-test"):
+            pass
+    except OSError as exc:
+        raise ScopeError(f"{out}: output folder is not writable ({exc.strerror or exc})") from None
+
+
+EXAMPLES = """
+\b
+Examples:
+  scope detect flight.mp4 -o out/ --detector yolox_nano.onnx --classes car,truck,bus
+  scope detect sequences/uav0000086_00000_v/ -o out/ --policy tiles --detector model.onnx
+  find footage -name '*.mp4' | scope detect - -o out/ --skip-existing --config detect.yaml
+"""
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="scope")
+def main() -> None:
+    """scope: a learned policy picks where the detector looks in high-resolution aerial video."""
+
+
+@main.command(epilog=EXAMPLES)
+@click.argument("inputs", nargs=-1)
+@click.option("-o", "--output", type=click.Path(path_type=Path), required=True, help="Folder for the outputs.")
+@click.option("--config", type=click.Path(dir_okay=False), callback=_load_config, is_eager=True, expose_value=False,
+              help="YAML file of options (keys as the long option names); flags override it.")
+@click.option("--detector", type=click.Path(path_type=Path), required=True, help="ONNX detector model.")
+@click.option("--detector-format", type=click.Choice(["auto", *FAMILIES]), default="auto", show_default=True,
+              help="Output layout of the detector; auto reads it off the model.")
+@click.option("--labels", type=click.Path(dir_okay=False), help="Class names, one per line (else from the model).")
+@click.option("--conf", type=click.FloatRange(0, 1), default=0.25, show_default=True, help="Confidence threshold.")
+@click.option("--nms-iou", type=click.FloatRange(0, 1), default=0.45, show_default=True, help="IoU of class-aware NMS.")
+@click.option("--classes", help="Keep only these classes, by name: car,truck,bus.")
+@click.option("--class-map", help="Rename classes, merging them: truck=vehicle,car=vehicle.")
+@click.option("--providers", help="onnxruntime execution providers, in order: CUDAExecutionProvider,CPUExecutionProvider.")
+@click.option("--threads", type=click.IntRange(0), default=0, help="Detector threads (0: onnxruntime's choice).")
+@click.option("--policy", default="round-robin:4", show_default=True, help=f"Where to look: {', '.join(POLICY_NAMES)}.")
+@click.option("--policy-model", type=click.Path(path_type=Path), help="ScopeNet ONNX model for --policy scopenet.")
+@click.option("--grid", default="2x3", show_default=True, help="Zoom grid, ROWSxCOLS.")
+@click.option("--overlap", type=click.FloatRange(0, 0.9), default=0.0, show_default=True, help="Tile overlap fraction.")
+@click.option("--obs-size", default="640x360", show_default=True, help="Policy observation size, WIDTHxHEIGHT.")
+@click.option("--tracker", type=click.Choice(TRACKERS), default="flow", show_default=True,
+              help="flow: fast multi-object optical flow; csrt, kcf: OpenCV per-object trackers.")
+@click.option("--match-iou", type=click.FloatRange(0, 1), default=0.3, show_default=True,
+              help="Least IoU for a detection to continue a track.")
+@click.option("--max-misses", type=click.IntRange(1), default=2, show_default=True,
+              help="Looks in a row that miss a track before it ends.")
+@click.option("--max-lost", type=click.IntRange(0), default=30, show_default=True,
+              help="Frames in a row the tracker may lose an object before its track ends.")
+@click.option("--fps", type=click.FloatRange(min=0, min_open=True), help="Frame rate of image folders (default 30).")
+@click.option("--mot/--no-mot", default=True, help="Write <name>.mot.txt.")
+@click.option("--visdrone/--no-visdrone", default=True, help="Write <name>.visdrone.txt.")
+@click.option("--coco/--no-coco", default=True, help="Write <name>.coco.json.")
+@click.option("--video/--no-video", default=True, help="Write the annotated <name>.mp4.")
+@click.option("--summary/--no-summary", default=True, help="Write <name>.summary.json.")
+@click.option("--skip-existing", is_flag=True, help="Skip inputs whose outputs are complete in the output folder.")
+@click.option("-q", "--quiet", is_flag=True, help="No progress bar or log lines; errors still go to stderr.")
+@click.pass_context
+def detect(ctx: click.Context, inputs: tuple[str, ...], output: Path, quiet: bool, **opts: object) -> None:
+    """Track objects in aerial videos or image-sequence folders.
+
+    INPUTS are video files, image folders, globs, or - to read paths from stdin. Per input,
+    OUTPUT gets MOT, VisDrone and COCO box files, an annotated video and a summary; stdout
+    gets one JSON line per input. Exit code 0: all inputs done; 1: some failed; 2: bad usage.
+    """
+    _setup_logging(quiet)
+    try:
+        paths = expand_inputs(list(inputs))
+        if not paths:
+            raise ScopeError("no inputs given (pass files, folders, globs, or - for stdin)")
+        _prepare_output(output)
+        job = Job(ctx, output, quiet, opts)
+    except ScopeError as exc:
+        click.echo(f"scope: {exc}", err=True)
+        ctx.exit(EXIT_USAGE)
+    failed = 0
+    try:
+        for path in paths:
+            record = job.process(path)
+            click.echo(json.dumps(record))
+            failed += record["status"] == "failed"
+    except KeyboardInterrupt:
+        click.echo("scope: interrupted; unfinished outputs removed", err=True)
+        ctx.exit(EXIT_INTERRUPTED)
+    ctx.exit(EXIT_INPUT_FAILED if failed else EXIT_OK)
+
+
+class Job:
+    """One `detect` invocation: the stages built once, then applied input by input."""
+
+    def __init__(self, ctx: click.Context, output: Path, quiet: bool, o: dict) -> None:
+        self.output, self.quiet, self.o = output, quiet, o
+        self.enabled = [k for k in OUTPUTS if o[k]]
+        self.detector = OnnxDetector(
+            o["detector"], fmt=o["detector_format"], conf=o["conf"], nms_iou=o["nms_iou"],
+            classes=_csv(o["classes"]), class_map=_class_map(o["class_map"]), labels=o["labels"],
+            providers=_csv(o["providers"]), threads=o["threads"],
+        )
+        rows, cols = _grid(o["grid"])
+        self.grid = pipeline.GridSpec(rows, cols, o["overlap"])
+        self.obs_size = _size(o["obs_size"], "--obs-size")
+        policy = make_policy(o["policy"], o["policy_model"], _csv(o["providers"]))  # fails early if bad
+        if hasattr(policy, "obs_size"):
+            default = ctx.get_parameter_source
+            if default("grid").name == "DEFAULT":
+                self.grid = pipeline.GridSpec(policy.rows, policy.cols, policy.overlap)
+            if default("obs_size").name == "DEFAULT":
+                self.obs_size = policy.obs_size
+
+    def targets(self, name: str) -> dict[str, Path]:
+        return {k: self.output / f"{name}{OUTPUTS[k]}" for k in self.enabled}
+
+    def _complete(self, targets: dict[str, Path]) -> bool:
+        if "summary" in targets:
+            try:
+                return json.loads(targets["summary"].read_text()).get("status") == "ok"
+            except (OSError, ValueError):
+                return False
+        return all(p.exists() for p in targets.values())
+
+    def process(self, path: str) -> dict[str, object]:
+        record: dict[str, object] = {"input": path, "status": "ok"}
+        try:
+            source = open_source(path, self.o["fps"])
+        except ScopeError as exc:
+            log.error(str(exc))
+            return {**record, "status": "failed", "error": str(exc)}
+        targets = self.targets(source.name)
+        record["outputs"] = {k: str(p) for k, p in targets.items()}
+        if self.o["skip_existing"] and self._complete(targets):
+            log.info(f"{path}: outputs complete, skipped")
+            return {**record, "status": "skipped"}
+        record.update(policy=self.o["policy"], detector=str(self.o["detector"]), tracker=self.o["tracker"])
+        names = self.detector.names
+        writers: list = []
+        stats = pipeline.RunStats()
+        bar = tqdm(total=source.count, desc=source.name, unit="frame", file=sys.stderr, disable=self.quiet, leave=False)
+        try:
+            if "mot" in targets:
+                writers.append(MotWriter(targets["mot"]))
+            if "visdrone" in targets:
+                writers.append(VisDroneWriter(targets["visdrone"], names))
+            if "coco" in targets:
+                writers.append(CocoWriter(targets["coco"], names, source.width, source.height, source.name))
+            if "video" in targets:
+                writers.append(VideoWriter(targets["video"], names, source.width, source.height, source.fps))
+            tracker = Tracker(make_motion(self.o["tracker"]), self.o["match_iou"], self.o["max_misses"], self.o["max_lost"])
+            policy = make_policy(self.o["policy"], self.o["policy_model"], _csv(self.o["providers"]))
+
+            def progress(s: pipeline.RunStats) -> None:
+                bar.update(1)
+                if s.frames % 10 == 0:
+                    bar.set_postfix(fps=f"{s.frames / max(s.wall, 1e-9):.1f}", key=f"{s.keyframes / s.frames:.2f}")
+
+            try:
+                pipeline.run(source, source.name, policy, self.detector, tracker, writers, self.grid,
+                             self.obs_size, progress, stats)
+            except ScopeError as exc:
+                if stats.frames == 0:
+                    raise
+                record.update(status="failed", error=str(exc))  # decode broke midway: keep the frames done
+                log.error(f"{exc}; kept the {stats.frames} frames done")
+            for writer in writers:
+                writer.commit()
+        except BaseException as exc:
+            for writer in writers:
+                writer.abort()
+            if isinstance(exc, KeyboardInterrupt):
+                raise
+            message = str(exc) if isinstance(exc, ScopeError) else f"{path}: {type(exc).__name__}: {exc}"
+            log.error(message)
+            return {**record, "status": "failed", "error": message, **stats.summary(), "outputs": {}}
+        finally:
+            bar.close()
+        record.update(stats.summary())
+        if "summary" in targets:
+            write_atomic(targets["summary"], json.dumps(record, indent=2) + "\n")
+        log.info(f"{path}: {stats.frames} frames, {stats.summary()['fps']} fps, key-frames {stats.summary()['keyframe_ratio']:.0%}")
+        return record
+
+
+def _grid(value: str) -> tuple[int, int]:
+    try:
+        return parse_grid(value)
+    except ValueError as exc:
+        raise ScopeError(f"--grid: {exc}") from None
+
+
+if __name__ == "__main__":
+    main()

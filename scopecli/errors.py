@@ -1,0 +1,5 @@
+"""User-facing failures: each carries one line that names the input and the cause."""
+
+
+class ScopeError(Exception):
+    """An error the CLI prints as one line (no traceback) before exiting non-zero."""

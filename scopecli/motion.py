@@ -1,0 +1,162 @@
+"""Motion models: move every tracked box from the previous frame to the current one.
+
+The tracker (`tracker.py`) owns track identity and lifecycle; a motion model only answers
+"where is each box now, and can you still see it?". One interface, three models:
+
+- `FlowMotion` (default): pyramidal Lucas-Kanade on a 3x3 grid of points inside each box,
+  with a forward-backward check, plus global camera motion from a sparse grid over the whole
+  frame. All points of all boxes go through one LK call forwards and one backwards, so cost is
+  two pyramid builds plus a few microseconds per object.
+- `OpenCVMotion("csrt" | "kcf")`: one OpenCV single-object tracker per box, as in the thesis.
+  CSRT is accurate but costs tens of milliseconds per object per 1080p frame.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import cv2
+import numpy as np
+
+
+class MotionModel(Protocol):
+    def advance(self, frame: np.ndarray, ids: np.ndarray, xyxy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Boxes (as of the previous frame) moved to `frame`, and a mask of boxes still seen."""
+
+    def anchor(self, frame: np.ndarray, ids: np.ndarray, xyxy: np.ndarray) -> None:
+        """These boxes were just (re)set from detections on `frame`."""
+
+    def forget(self, ids: np.ndarray) -> None:
+        """These tracks ended."""
+
+
+class FlowMotion:
+    """Sparse optical flow, vectorised over all objects."""
+
+    def __init__(
+        self,
+        work_width: int = 960,
+        points_per_side: int = 3,
+        fb_threshold: float = 1.0,
+        min_good: int = 3,
+        window: int = 11,
+        levels: int = 3,
+    ) -> None:
+        self.work_width, self.k, self.fb, self.min_good = work_width, points_per_side, fb_threshold, min_good
+        self.lk = dict(winSize=(window, window), maxLevel=levels,
+                       criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.03))
+        self.prev: np.ndarray | None = None
+        self.scale = 1.0
+        self.camera = np.eye(2, 3, dtype=np.float32)  # last frame-to-frame motion, work pixels
+
+    def _gray(self, frame: np.ndarray) -> np.ndarray:
+        gray = cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY) if frame.ndim == 3 else frame
+        self.scale = min(1.0, self.work_width / gray.shape[1])
+        if self.scale == 1.0:
+            return gray
+        size = (round(gray.shape[1] * self.scale), round(gray.shape[0] * self.scale))
+        return cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
+
+    def _box_points(self, xyxy: np.ndarray) -> np.ndarray:
+        """(T*k*k, 2) points on a k x k grid over the inner 60% of each box."""
+        t = (np.arange(self.k) + 0.5) / self.k * 0.6 + 0.2
+        fx, fy = np.meshgrid(t, t)
+        wh = xyxy[:, 2:] - xyxy[:, :2]
+        pts = xyxy[:, None, :2] + np.stack([fx.ravel(), fy.ravel()], 1)[None] * wh[:, None]
+        return pts.reshape(-1, 2)
+
+    @staticmethod
+    def _background_points(shape: tuple[int, int]) -> np.ndarray:
+        h, w = shape
+        ys, xs = np.mgrid[0:9, 0:16]
+        return np.stack([(xs.ravel() + 0.5) * w / 16, (ys.ravel() + 0.5) * h / 9], 1)
+
+    def advance(self, frame: np.ndarray, ids: np.ndarray, xyxy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        gray = self._gray(frame)
+        prev, self.prev = self.prev, gray
+        ok = np.ones(len(xyxy), dtype=bool)
+        if prev is None or prev.shape != gray.shape:
+            return xyxy, ok
+        work = xyxy * self.scale
+        bg = self._background_points(gray.shape)
+        start = np.concatenate([bg, self._box_points(work)]).astype(np.float32)[:, None]
+        fwd, st_f, _ = cv2.calcOpticalFlowPyrLK(prev, gray, start, None, **self.lk)
+        back, st_b, _ = cv2.calcOpticalFlowPyrLK(gray, prev, fwd, start.copy(), flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **self.lk)
+        good = (st_f[:, 0] == 1) & (st_b[:, 0] == 1) & (np.linalg.norm((back - start)[:, 0], axis=1) < self.fb)
+        start, fwd = start[:, 0], fwd[:, 0]
+        self.camera = self._camera_motion(start[: len(bg)], fwd[: len(bg)], good[: len(bg)])
+        if not len(xyxy):
+            return xyxy, ok
+        n = self.k * self.k
+        disp = np.where(good[len(bg):, None], fwd[len(bg):] - start[len(bg):], np.nan).reshape(-1, n, 2)
+        n_good = good[len(bg):].reshape(-1, n).sum(1)
+        ok = n_good >= self.min_good
+        centres = (work[:, :2] + work[:, 2:]) / 2
+        camera_shift = centres @ self.camera[:, :2].T + self.camera[:, 2] - centres
+        disp[n_good == 0] = 0.0  # all-NaN rows: replaced by camera motion below anyway
+        own = np.nanmedian(disp, axis=1)
+        shift = np.where(ok[:, None], own, camera_shift)
+        zoom = float(np.sqrt(abs(np.linalg.det(self.camera[:, :2]))))
+        half = (work[:, 2:] - work[:, :2]) / 2 * zoom
+        moved = np.concatenate([centres + shift - half, centres + shift + half], 1) / self.scale
+        return moved.astype(np.float32), ok
+
+    @staticmethod
+    def _camera_motion(src: np.ndarray, dst: np.ndarray, good: np.ndarray) -> np.ndarray:
+        """Similarity transform of the background (RANSAC keeps moving vehicles out of it)."""
+        if good.sum() >= 6:
+            m, _ = cv2.estimateAffinePartial2D(src[good], dst[good], method=cv2.RANSAC, ransacReprojThreshold=1.0)
+            if m is not None:
+                return m.astype(np.float32)
+        return np.eye(2, 3, dtype=np.float32)
+
+    def anchor(self, frame: np.ndarray, ids: np.ndarray, xyxy: np.ndarray) -> None:
+        """Flow needs no per-object state: points are re-sampled from each box every frame."""
+
+    def forget(self, ids: np.ndarray) -> None:
+        """Nothing per object to free."""
+
+
+_OPENCV_TRACKERS = {
+    "csrt": lambda: cv2.TrackerCSRT_create(),
+    "kcf": lambda: cv2.TrackerKCF_create(),
+}
+
+
+class OpenCVMotion:
+    """One OpenCV single-object tracker per box, re-initialised on every detection."""
+
+    def __init__(self, kind: str) -> None:
+        self.create = _OPENCV_TRACKERS[kind]
+        self.trackers: dict[int, cv2.Tracker] = {}
+
+    def advance(self, frame: np.ndarray, ids: np.ndarray, xyxy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        out = xyxy.copy()
+        ok = np.ones(len(ids), dtype=bool)
+        for i, tid in enumerate(ids):
+            found, (x, y, w, h) = self.trackers[int(tid)].update(frame)
+            ok[i] = found
+            if found:
+                out[i] = (x, y, x + w, y + h)
+        return out, ok
+
+    def anchor(self, frame: np.ndarray, ids: np.ndarray, xyxy: np.ndarray) -> None:
+        for tid, (x0, y0, x1, y1) in zip(ids, xyxy):
+            tracker = self.create()
+            tracker.init(frame, (int(x0), int(y0), max(1, int(round(x1 - x0))), max(1, int(round(y1 - y0)))))
+            self.trackers[int(tid)] = tracker
+
+    def forget(self, ids: np.ndarray) -> None:
+        for tid in ids:
+            self.trackers.pop(int(tid), None)
+
+
+TRACKERS = ("flow", "csrt", "kcf")
+
+
+def make_motion(name: str) -> MotionModel:
+    if name == "flow":
+        return FlowMotion()
+    if name in _OPENCV_TRACKERS:
+        return OpenCVMotion(name)
+    raise ValueError(f"unknown tracker {name!r}; choose one of {', '.join(TRACKERS)}")

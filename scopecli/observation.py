@@ -1,0 +1,69 @@
+"""What the policy sees: the frame downsampled whole, with a mark on every tracked object.
+
+`scope detect` and the training environment both call `render`, so a policy sees in
+deployment exactly what it saw in training.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+MARK_COLOR = (255, 0, 255)  # BGR magenta: rare in aerial scenes, so marks read as marks
+MARK_SIZE_AT_640 = 4  # the thesis's 4x4 px mark at 640x360
+
+
+@dataclass(frozen=True)
+class Letterbox:
+    """Maps frame pixels to observation pixels: scale, then offset (centred padding)."""
+
+    scale: float
+    pad_x: int
+    pad_y: int
+    size: tuple[int, int]  # observation width, height
+
+    @classmethod
+    def fit(cls, frame_w: int, frame_h: int, size: tuple[int, int]) -> Letterbox:
+        ow, oh = size
+        scale = min(ow / frame_w, oh / frame_h)
+        nw, nh = round(frame_w * scale), round(frame_h * scale)
+        return cls(scale, (ow - nw) // 2, (oh - nh) // 2, size)
+
+    def points(self, xy: np.ndarray) -> np.ndarray:
+        return xy * self.scale + np.array([self.pad_x, self.pad_y], dtype=np.float32)
+
+
+def mark_size(obs_width: int) -> int:
+    return max(1, round(MARK_SIZE_AT_640 * obs_width / 640))
+
+
+def render(frame: np.ndarray, tracked_xyxy: np.ndarray, size: tuple[int, int] = (640, 360)) -> np.ndarray:
+    """Downsample `frame` into a `size` (width, height) letterbox and mark tracked box centres.
+
+    Returns a uint8 BGR image of shape (height, width, 3). Bilinear resampling: at 640x360 it
+    costs a fifth of area averaging and the policy only needs the coarse layout.
+    """
+    h, w = frame.shape[:2]
+    box = Letterbox.fit(w, h, size)
+    nw, nh = round(w * box.scale), round(h * box.scale)
+    small = cv2.resize(frame, (nw, nh), interpolation=cv2.INTER_LINEAR)
+    if (nw, nh) == size:
+        obs = small
+    else:
+        obs = np.zeros((size[1], size[0], 3), dtype=np.uint8)
+        obs[box.pad_y : box.pad_y + nh, box.pad_x : box.pad_x + nw] = small
+    if len(tracked_xyxy):
+        centres = np.stack(
+            [(tracked_xyxy[:, 0] + tracked_xyxy[:, 2]) / 2, (tracked_xyxy[:, 1] + tracked_xyxy[:, 3]) / 2], 1
+        )
+        m = mark_size(size[0])
+        top_left = np.floor(box.points(centres) - m / 2).astype(np.int64)
+        top_left[:, 0] = np.clip(top_left[:, 0], 0, size[0] - m)
+        top_left[:, 1] = np.clip(top_left[:, 1], 0, size[1] - m)
+        offsets = np.arange(m)
+        ys = (top_left[:, 1, None, None] + offsets[None, :, None]).repeat(m, axis=2)
+        xs = (top_left[:, 0, None, None] + offsets[None, None, :]).repeat(m, axis=1)
+        obs[ys, xs] = MARK_COLOR
+    return obs

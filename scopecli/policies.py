@@ -1,0 +1,109 @@
+"""Scheduling policies: on each frame, where (if anywhere) the detector looks.
+
+A policy is any object with `needs_observation`, `reset(grid)` and
+`__call__(frame_index, observation) -> plan`, where a plan is a tuple of tile indices
+(`FULL_FRAME` for the whole frame downsampled); the empty tuple skips detection. A new
+schedule is a few lines: subclass `Policy` and write `plan`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from scopecli.errors import ScopeError
+from scopecli.tiles import FULL_FRAME, TileGrid
+
+Plan = tuple[int, ...]
+SKIP: Plan = ()
+
+
+class Policy:
+    """Base: fixed schedules need no observation and no state."""
+
+    name = "policy"
+    needs_observation = False
+    uses_tiles = True
+
+    def reset(self, grid: TileGrid) -> None:
+        self.grid = grid
+
+    def __call__(self, frame_index: int, observation: np.ndarray | None) -> Plan:
+        return self.plan(frame_index, observation)
+
+    def plan(self, frame_index: int, observation: np.ndarray | None) -> Plan:
+        raise NotImplementedError
+
+
+class FullFrame(Policy):
+    """The whole frame, downsampled to the detector input, every frame ("no scope")."""
+
+    name = "full-frame"
+    uses_tiles = False
+
+    def plan(self, frame_index: int, observation: np.ndarray | None) -> Plan:
+        return (FULL_FRAME,)
+
+
+class Tiles(Policy):
+    """Every tile of every `every`-th frame (SAHI; with every > 1, "SAHI + tracker")."""
+
+    def __init__(self, every: int = 1, with_full_frame: bool = False) -> None:
+        self.every, self.with_full_frame = every, with_full_frame
+        self.name = "tiles" if every == 1 else f"interval:{every}"
+
+    def plan(self, frame_index: int, observation: np.ndarray | None) -> Plan:
+        if frame_index % self.every:
+            return SKIP
+        tiles = tuple(range(len(self.grid)))
+        return tiles + (FULL_FRAME,) if self.with_full_frame else tiles
+
+
+class RoundRobin(Policy):
+    """One tile per key-frame in turn; a key-frame every `every`-th frame."""
+
+    def __init__(self, every: int = 1) -> None:
+        self.every = every
+        self.name = "round-robin" if every == 1 else f"round-robin:{every}"
+
+    def plan(self, frame_index: int, observation: np.ndarray | None) -> Plan:
+        if frame_index % self.every:
+            return SKIP
+        return ((frame_index // self.every) % len(self.grid),)
+
+
+def _every(spec: str, text: str | None, default: int | None) -> int:
+    if text is None:
+        if default is None:
+            raise ScopeError(f"policy {spec!r} needs a frame interval, e.g. {spec}:5")
+        return default
+    if not text.isdigit() or int(text) < 1:
+        raise ScopeError(f"policy {spec!r}: the interval must be a positive integer")
+    return int(text)
+
+
+POLICY_NAMES = ("scopenet", "full-frame", "tiles", "tiles+full", "interval:N", "round-robin[:N]")
+
+
+def make_policy(spec: str, model: str | Path | None = None, providers: list[str] | None = None) -> Policy:
+    """Build a policy from its command-line name (see POLICY_NAMES)."""
+    name, _, arg = spec.partition(":")
+    arg = arg or None
+    if name == "scopenet":
+        from scopecli.scopenet import ScopeNetPolicy
+
+        if model is None:
+            raise ScopeError("policy 'scopenet' needs a model: pass --policy-model policy.onnx")
+        return ScopeNetPolicy(model, providers)
+    if name == "full-frame" and arg is None:
+        return FullFrame()
+    if name == "tiles" and arg is None:
+        return Tiles()
+    if name == "tiles+full" and arg is None:
+        return Tiles(with_full_frame=True)
+    if name == "interval":
+        return Tiles(every=_every(spec, arg, None))
+    if name == "round-robin":
+        return RoundRobin(every=_every(spec, arg, 1))
+    raise ScopeError(f"unknown policy {spec!r}; choose one of {', '.join(POLICY_NAMES)}")

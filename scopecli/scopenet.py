@@ -1,0 +1,66 @@
+"""ScopeNet as a policy: an ONNX actor-critic with LSTM state (interface: docs/scopenet-onnx.md)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+
+from scopecli.errors import ScopeError
+from scopecli.policies import SKIP, Plan, Policy
+from scopecli.tiles import TileGrid, parse_grid
+
+INTERFACE = "scopenet/1"
+
+
+def _size(text: str) -> tuple[int, int]:
+    w, h = (int(v) for v in text.lower().split("x"))
+    return w, h
+
+
+class ScopeNetPolicy(Policy):
+    """Greedy (argmax) actions of a trained ScopeNet; LSTM state carried across frames."""
+
+    name = "scopenet"
+    needs_observation = True
+
+    def __init__(self, path: str | Path, providers: list[str] | None = None) -> None:
+        path = Path(path)
+        if not path.is_file():
+            raise ScopeError(f"{path}: policy model not found")
+        try:
+            self.session = ort.InferenceSession(str(path), providers=providers or ["CPUExecutionProvider"])
+        except Exception as exc:
+            raise ScopeError(f"{path}: not a loadable ONNX model ({str(exc).splitlines()[0][:200]})") from None
+        meta = self.session.get_modelmeta().custom_metadata_map
+        names = {i.name: i for i in self.session.get_inputs()}
+        outputs = [o.name for o in self.session.get_outputs()]
+        missing = [n for n in ("observation", "h0", "c0") if n not in names]
+        missing += [n for n in ("logits", "value", "h1", "c1") if n not in outputs]
+        if meta.get("scope.interface") != INTERFACE or missing:
+            raise ScopeError(
+                f"{path}: not a ScopeNet policy (needs metadata scope.interface={INTERFACE} "
+                f"and tensors observation, h0, c0 -> logits, value, h1, c1; missing {', '.join(missing) or 'metadata'})"
+            )
+        try:
+            self.rows, self.cols = parse_grid(meta.get("scope.grid", "2x3"))
+            self.overlap = float(meta.get("scope.overlap", "0"))
+            self.obs_size = _size(meta.get("scope.observation", "640x360"))
+        except ValueError as exc:
+            raise ScopeError(f"{path}: bad ScopeNet metadata ({exc})") from None
+        self.state_shape = [1, 1, int(names["h0"].shape[2])]
+        self.path = path
+
+    def reset(self, grid: TileGrid) -> None:
+        if (grid.rows, grid.cols) != (self.rows, self.cols):
+            raise ScopeError(f"{self.path}: trained for a {self.rows}x{self.cols} grid, run with {grid.rows}x{grid.cols}")
+        super().reset(grid)
+        self.h = np.zeros(self.state_shape, dtype=np.float32)
+        self.c = np.zeros(self.state_shape, dtype=np.float32)
+
+    def plan(self, frame_index: int, observation: np.ndarray | None) -> Plan:
+        x = observation.transpose(2, 0, 1)[None].astype(np.float32) / 255.0
+        logits, self.h, self.c = self.session.run(["logits", "h1", "c1"], {"observation": x, "h0": self.h, "c0": self.c})
+        action = int(np.argmax(logits[0]))
+        return SKIP if action == 0 else (action - 1,)

@@ -1,0 +1,255 @@
+"""Writers: each turns the stream of per-frame tracks into one output file.
+
+Every writer appends as frames arrive (memory stays flat however long the video) into a
+hidden temporary file beside its target, and renames it into place only on `commit()`: an
+interrupted or failed run leaves no truncated file that looks finished. `abort()` removes the
+temporary file.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import threading
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Protocol
+
+import cv2
+import numpy as np
+
+from scopecli.detections import Detections
+from scopecli.tiles import Rect
+
+# VisDrone-VID object categories, for writing results under the toolkit's ids.
+VISDRONE_CATEGORIES = {
+    "pedestrian": 1, "person": 1, "people": 2, "bicycle": 3, "car": 4, "van": 5, "minibus": 5,
+    "truck": 6, "tricycle": 7, "awning-tricycle": 8, "bus": 9, "motor": 10, "motorbike": 10,
+    "motorcycle": 10,
+}
+VISDRONE_OTHERS = 11
+
+
+@dataclass
+class FrameResult:
+    """What the pipeline knows after one frame: the tracks and where the detector looked."""
+
+    index: int  # 0-based source frame
+    image: np.ndarray
+    tracks: Detections
+    regions: list[Rect] = field(default_factory=list)
+
+    @property
+    def keyframe(self) -> bool:
+        return bool(self.regions)
+
+
+class Writer(Protocol):
+    def write(self, result: FrameResult) -> None: ...
+
+    def commit(self) -> None: ...
+
+    def abort(self) -> None: ...
+
+
+class AtomicFile:
+    """A file written under a temporary name in the target's folder, renamed on commit."""
+
+    def __init__(self, target: Path, mode: str = "w") -> None:
+        self.target = target
+        self.temp = target.with_name(f".{target.stem}.partial-{os.getpid()}{target.suffix}")
+        self.handle: IO = open(self.temp, mode)
+
+    def commit(self) -> None:
+        self.handle.close()
+        os.replace(self.temp, self.target)
+
+    def abort(self) -> None:
+        self.handle.close()
+        self.temp.unlink(missing_ok=True)
+
+
+def write_atomic(target: Path, text: str) -> None:
+    f = AtomicFile(target)
+    try:
+        f.handle.write(text)
+    except BaseException:
+        f.abort()
+        raise
+    f.commit()
+
+
+class _LineWriter:
+    """Shared base of the text formats: one line per track per frame."""
+
+    def __init__(self, target: Path) -> None:
+        self.file = AtomicFile(target)
+
+    def commit(self) -> None:
+        self.file.commit()
+
+    def abort(self) -> None:
+        self.file.abort()
+
+
+def _xywh(xyxy: np.ndarray) -> np.ndarray:
+    return np.concatenate([xyxy[:, :2], xyxy[:, 2:] - xyxy[:, :2]], 1)
+
+
+class MotWriter(_LineWriter):
+    """MOTChallenge: frame,id,left,top,width,height,conf,-1,-1,-1 (frames 1-based)."""
+
+    def write(self, result: FrameResult) -> None:
+        t = result.tracks
+        for tid, (x, y, w, h), conf in zip(t.tracker_id, _xywh(t.xyxy), t.confidence):
+            self.file.handle.write(f"{result.index + 1},{tid},{x:.2f},{y:.2f},{w:.2f},{h:.2f},{conf:.4f},-1,-1,-1\n")
+
+
+class VisDroneWriter(_LineWriter):
+    """VisDrone-VID results: frame,id,left,top,width,height,score,category,-1,-1; each
+    frame's rows sorted by score, as the toolkit's evaluation expects."""
+
+    def __init__(self, target: Path, names: list[str]) -> None:
+        super().__init__(target)
+        self.category = np.array([VISDRONE_CATEGORIES.get(n.lower(), VISDRONE_OTHERS) for n in names] or [0])
+
+    def write(self, result: FrameResult) -> None:
+        t = result.tracks
+        order = np.argsort(-t.confidence, kind="stable")
+        xywh = _xywh(t.xyxy)
+        for i in order:
+            x, y, w, h = xywh[i]
+            self.file.handle.write(
+                f"{result.index + 1},{t.tracker_id[i]},{x:.2f},{y:.2f},{w:.2f},{h:.2f},"
+                f"{t.confidence[i]:.4f},{self.category[t.class_id[i]]},-1,-1\n"
+            )
+
+
+class CocoWriter:
+    """A COCO dataset: one image per frame, the tracks as annotations in results form
+    (`score`, `track_id`), so `COCO(path)` loads it and `loadRes(d["annotations"])` scores it.
+
+    Images and annotations stream into two temporary parts, joined on commit.
+    """
+
+    def __init__(self, target: Path, names: list[str], width: int, height: int, video: str) -> None:
+        self.target, self.names, self.size, self.video = target, names, (width, height), video
+        self.images = AtomicFile(target.with_name(target.name + ".images"))
+        self.annotations = AtomicFile(target.with_name(target.name + ".annotations"))
+        self.next_id = 1
+
+    def write(self, result: FrameResult) -> None:
+        image_id = result.index + 1
+        sep = "," if image_id > 1 else ""
+        self.images.handle.write(sep + json.dumps({
+            "id": image_id, "file_name": f"{self.video}/{image_id:07d}.jpg",
+            "width": self.size[0], "height": self.size[1], "frame_index": result.index,
+        }))
+        t = result.tracks
+        for tid, (x, y, w, h), conf, cls in zip(t.tracker_id, _xywh(t.xyxy), t.confidence, t.class_id):
+            self.annotations.handle.write(("," if self.next_id > 1 else "") + json.dumps({
+                "id": self.next_id, "image_id": image_id, "category_id": int(cls) + 1,
+                "bbox": [round(float(v), 2) for v in (x, y, w, h)], "area": round(float(w * h), 2),
+                "iscrowd": 0, "score": round(float(conf), 4), "track_id": int(tid),
+            }))
+            self.next_id += 1
+
+    def commit(self) -> None:
+        for part in (self.images, self.annotations):
+            part.handle.close()
+        out = AtomicFile(self.target)
+        try:
+            categories = [{"id": i + 1, "name": n} for i, n in enumerate(self.names)]
+            out.handle.write('{"info": {"description": "scope detect results", "video": %s}, "images": ['
+                             % json.dumps(self.video))
+            _append(out.handle, self.images.temp)
+            out.handle.write('], "annotations": [')
+            _append(out.handle, self.annotations.temp)
+            out.handle.write('], "categories": %s}\n' % json.dumps(categories))
+        except BaseException:
+            out.abort()
+            raise
+        finally:
+            self.images.abort()
+            self.annotations.abort()
+        out.commit()
+
+    def abort(self) -> None:
+        self.images.abort()
+        self.annotations.abort()
+
+
+def _append(dst: IO, src: Path) -> None:
+    with open(src) as f:
+        while chunk := f.read(1 << 20):
+            dst.write(chunk)
+
+
+def _colour(track_id: int) -> tuple[int, int, int]:
+    rng = np.random.default_rng(track_id)
+    return tuple(int(v) for v in rng.integers(64, 256, 3))
+
+
+def annotate(result: FrameResult, names: list[str]) -> np.ndarray:
+    """Draw tracks (box, id, class), the regions the detector saw, and a key-frame badge."""
+    image = result.image
+    scale = max(1, round(image.shape[1] / 1280))
+    for x0, y0, x1, y1 in result.regions:
+        cv2.rectangle(image, (x0, y0), (x1 - 1, y1 - 1), (0, 215, 255), 2 * scale)
+    t = result.tracks
+    for tid, (x0, y0, x1, y1), cls in zip(t.tracker_id, t.xyxy.astype(int), t.class_id):
+        colour = _colour(int(tid))
+        cv2.rectangle(image, (x0, y0), (x1, y1), colour, scale)
+        label = f"{tid} {names[cls]}" if 0 <= cls < len(names) else str(tid)
+        cv2.putText(image, label, (x0, max(10, y0 - 3)), cv2.FONT_HERSHEY_SIMPLEX, 0.35 * scale, colour, scale)
+    badge, colour = ("DETECT", (0, 0, 255)) if result.keyframe else ("track", (160, 160, 160))
+    cv2.rectangle(image, (0, 0), (150 * scale, 26 * scale), (0, 0, 0), -1)
+    cv2.putText(image, f"{badge} {result.index + 1}", (5 * scale, 19 * scale), cv2.FONT_HERSHEY_SIMPLEX,
+                0.6 * scale, colour, scale + 1)
+    return image
+
+
+class VideoWriter:
+    """Annotated mp4. Drawing and encoding run on a thread (OpenCV releases the GIL), with a
+    short queue so a slow encoder holds back the pipeline rather than filling memory."""
+
+    def __init__(self, target: Path, names: list[str], width: int, height: int, fps: float) -> None:
+        self.target, self.names = target, names
+        self.temp = target.with_name(f".{target.stem}.partial-{os.getpid()}{target.suffix}")
+        self.writer = cv2.VideoWriter(str(self.temp), cv2.VideoWriter_fourcc(*"mp4v"), fps, (width, height))
+        if not self.writer.isOpened():
+            raise OSError(f"{target}: cannot open a video encoder")
+        self.queue: queue.Queue[FrameResult | None] = queue.Queue(maxsize=4)
+        self.error: BaseException | None = None
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        while (item := self.queue.get()) is not None:
+            if self.error is None:
+                try:
+                    self.writer.write(annotate(item, self.names))
+                except BaseException as exc:  # surfaced on the next write or on commit
+                    self.error = exc
+
+    def write(self, result: FrameResult) -> None:
+        if self.error is not None:
+            raise self.error
+        self.queue.put(result)
+
+    def _finish(self) -> None:
+        self.queue.put(None)
+        self.thread.join()
+        self.writer.release()
+
+    def commit(self) -> None:
+        self._finish()
+        if self.error is not None:
+            self.temp.unlink(missing_ok=True)
+            raise self.error
+        os.replace(self.temp, self.target)
+
+    def abort(self) -> None:
+        self._finish()
+        self.temp.unlink(missing_ok=True)

@@ -1,0 +1,90 @@
+"""Shared fixtures: paths into ../shared (skipped when absent) and small ONNX model builders."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+YOLOX = SHARED / "models" / "yolox_nano" / "yolox_nano.onnx"
+FASTESTDET = SHARED / "models" / "fastestdet" / "FastestDet.onnx"
+KIT_MOS = SHARED / "data" / "aerial-cars" / "kit-ais" / "MOS"
+
+
+def need(path: Path) -> Path:
+    if not path.exists():
+        pytest.skip(f"{path} not found: ../shared (real models and aerial data) is absent")
+    return path
+
+
+def constant_model(path: Path, outputs: dict[str, np.ndarray], input_shape=(1, 3, 64, 64),
+                   metadata: dict[str, str] | None = None, gains: dict[str, np.ndarray] | None = None,
+                   input_name: str = "images") -> Path:
+    """A real ONNX model whose float outputs are `value + gain * mean(image)`.
+
+    With no gain the outputs are fixed tensors built to known boxes; a gain makes them depend
+    on each image's brightness, so a batched call must keep images apart.
+    """
+    onnx = pytest.importorskip("onnx")
+    from onnx import TensorProto, helper, numpy_helper
+
+    nodes = [helper.make_node("ReduceMean", [input_name, "axes"], ["mean"], keepdims=1)]
+    inits = [numpy_helper.from_array(np.array([1, 2, 3], np.int64), "axes")]
+    outs = []
+    for name, value in outputs.items():
+        inits.append(numpy_helper.from_array(value, f"{name}_value"))
+        if np.issubdtype(value.dtype, np.floating):
+            gain = (gains or {}).get(name, np.zeros_like(value))
+            inits += [numpy_helper.from_array(gain.astype(np.float32), f"{name}_gain"),
+                      numpy_helper.from_array(np.array([-1] + [1] * (value.ndim - 1), np.int64), f"{name}_shape")]
+            nodes += [helper.make_node("Reshape", ["mean", f"{name}_shape"], [f"{name}_m"]),
+                      helper.make_node("Mul", [f"{name}_m", f"{name}_gain"], [f"{name}_g"]),
+                      helper.make_node("Add", [f"{name}_value", f"{name}_g"], [name])]
+            shape = ["batch" if isinstance(input_shape[0], str) else 1, *value.shape[1:]]
+        else:
+            nodes.append(helper.make_node("Identity", [f"{name}_value"], [name]))
+            shape = list(value.shape)
+        outs.append(helper.make_tensor_value_info(name, helper.np_dtype_to_tensor_dtype(value.dtype), shape))
+    graph = helper.make_graph(nodes, "constant", [helper.make_tensor_value_info(input_name, TensorProto.FLOAT, list(input_shape))],
+                              outs, inits)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
+    model.ir_version = 8
+    for k, v in (metadata or {}).items():
+        entry = model.metadata_props.add()
+        entry.key, entry.value = k, v
+    onnx.save(model, str(path))
+    return path
+
+
+def scopenet_model(path: Path, bias: np.ndarray, channel_gain: np.ndarray, obs=(64, 36), grid="2x3",
+                   hidden: int = 8) -> Path:
+    """A real ONNX policy with the ScopeNet interface: logits = bias + channel_gain @ channel means
+    of the observation; h1 = h0 + 1 (so carried state is visible), c1 = c0."""
+    onnx = pytest.importorskip("onnx")
+    from onnx import TensorProto, helper, numpy_helper
+
+    f = TensorProto.FLOAT
+    inputs = [helper.make_tensor_value_info("observation", f, [1, 3, obs[1], obs[0]]),
+              helper.make_tensor_value_info("h0", f, [1, 1, hidden]), helper.make_tensor_value_info("c0", f, [1, 1, hidden])]
+    n = len(bias)
+    outputs = [helper.make_tensor_value_info("logits", f, [1, n]), helper.make_tensor_value_info("value", f, [1, 1]),
+               helper.make_tensor_value_info("h1", f, [1, 1, hidden]), helper.make_tensor_value_info("c1", f, [1, 1, hidden])]
+    inits = [numpy_helper.from_array(np.array([2, 3], np.int64), "axes"),
+             numpy_helper.from_array(channel_gain.astype(np.float32).T, "gain"),  # (3, n)
+             numpy_helper.from_array(bias.astype(np.float32)[None], "bias"),
+             numpy_helper.from_array(np.ones((1, 1, hidden), np.float32), "one"),
+             numpy_helper.from_array(np.zeros((1, 1), np.float32), "v")]
+    nodes = [helper.make_node("ReduceMean", ["observation", "axes"], ["means"], keepdims=0),  # (1, 3)
+             helper.make_node("MatMul", ["means", "gain"], ["mg"]), helper.make_node("Add", ["mg", "bias"], ["logits"]),
+             helper.make_node("Identity", ["v"], ["value"]), helper.make_node("Add", ["h0", "one"], ["h1"]),
+             helper.make_node("Identity", ["c0"], ["c1"])]
+    model = helper.make_model(helper.make_graph(nodes, "scopenet", inputs, outputs, inits),
+                              opset_imports=[helper.make_opsetid("", 18)])
+    model.ir_version = 8
+    for k, v in {"scope.interface": "scopenet/1", "scope.grid": grid, "scope.observation": f"{obs[0]}x{obs[1]}"}.items():
+        entry = model.metadata_props.add()
+        entry.key, entry.value = k, v
+    onnx.save(model, str(path))
+    return path

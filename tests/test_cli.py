@@ -1,0 +1,199 @@
+"""`scope detect` end to end on files the tests write: shell habits, exit codes, bad inputs."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from scopecli.cli import main
+
+from conftest import constant_model
+
+NAMES = "{0: 'car', 1: 'truck'}"
+
+
+@pytest.fixture(scope="module")
+def detector(tmp_path_factory):
+    """An ultralytics-layout model that finds one car near the centre of every image."""
+    out = np.zeros((1, 6, 84), np.float32)
+    out[0, :, 40] = [32, 32, 12, 8, 0.9, 0.1]
+    return constant_model(tmp_path_factory.mktemp("det") / "det.onnx", {"output0": out}, metadata={"names": NAMES})
+
+
+def write_video(path: Path, frames: int = 12, size=(320, 240), fourcc="mp4v", grey=False) -> Path:
+    rng = np.random.default_rng(0)
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), 10, size, not grey)
+    for _ in range(frames):
+        shape = (size[1], size[0]) if grey else (size[1], size[0], 3)
+        writer.write(cv2.GaussianBlur(rng.integers(0, 255, shape, dtype=np.uint8), (0, 0), 2))
+    writer.release()
+    return path
+
+
+def run(args, detector, input=None):
+    result = CliRunner().invoke(main, ["detect", *map(str, args), "--detector", str(detector), "-q"], input=input)
+    assert "Traceback" not in result.output
+    return result
+
+
+def records(result):
+    return [json.loads(line) for line in result.stdout.splitlines() if line.startswith("{")]
+
+
+def error_lines(result):
+    return [line for line in result.stderr.splitlines() if line.startswith("scope:")]
+
+
+def test_stdin_list_writes_every_output_and_one_json_line_each(tmp_path, detector):
+    a, b = write_video(tmp_path / "a.mp4"), write_video(tmp_path / "b.avi", fourcc="MJPG")
+    out = tmp_path / "out"
+    result = run(["-", "-o", out], detector, input=f"{a}\n\n{b}\n")
+    assert result.exit_code == 0, result.stderr
+    lines = records(result)
+    assert [r["status"] for r in lines] == ["ok", "ok"] and lines[0]["frames"] == 12
+    assert lines[0]["keyframe_ratio"] == pytest.approx(3 / 12)  # round-robin:4 by default
+    names = sorted(p.name for p in out.iterdir())
+    assert names == sorted(f"{n}{s}" for n in "ab" for s in (".mot.txt", ".visdrone.txt", ".coco.json", ".mp4", ".summary.json"))
+    assert json.loads((out / "a.summary.json").read_text())["status"] == "ok"
+    assert (out / "a.mot.txt").read_text().startswith("1,")
+
+
+def test_real_executable_reads_stdin_and_keeps_logs_off_stdout(tmp_path, detector):
+    clip = write_video(tmp_path / "c.mp4", frames=4)
+    proc = subprocess.run([sys.executable, "-m", "scopecli.cli", "detect", "-", "-o", str(tmp_path / "o"),
+                           "--detector", str(detector), "--no-video"], input=f"{clip}\n", capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    assert [json.loads(l)["status"] for l in proc.stdout.splitlines()] == ["ok"]
+    assert "frames" in proc.stderr  # the log line went to stderr
+
+
+def test_skip_existing_resumes_a_batch(tmp_path, detector):
+    clip = write_video(tmp_path / "a.mp4")
+    out = tmp_path / "out"
+    assert run([clip, "-o", out], detector).exit_code == 0
+    before = (out / "a.mot.txt").stat().st_mtime_ns
+    second = run([clip, "-o", out, "--skip-existing"], detector)
+    assert [r["status"] for r in records(second)] == ["skipped"]
+    assert (out / "a.mot.txt").stat().st_mtime_ns == before
+
+
+def test_a_failed_input_gives_exit_1_and_the_rest_still_run(tmp_path, detector):
+    good = write_video(tmp_path / "good.mp4")
+    not_video = tmp_path / "notes.mp4"
+    not_video.write_text("this is not a video")
+    result = run([tmp_path / "missing.mp4", not_video, good, "-o", tmp_path / "out"], detector)
+    assert result.exit_code == 1
+    assert [r["status"] for r in records(result)] == ["failed", "failed", "ok"]
+    errors = error_lines(result)
+    assert "missing.mp4: no such file or folder" in errors[0]
+    assert "notes.mp4: not a readable video" in errors[1]
+    assert not list((tmp_path / "out").glob("notes*")) and not list((tmp_path / "out").glob(".*"))
+
+
+def test_truncated_video_keeps_the_frames_done_and_is_marked_failed(tmp_path, detector):
+    whole = write_video(tmp_path / "whole.avi", frames=30, fourcc="MJPG")
+    cut = tmp_path / "cut.avi"
+    cut.write_bytes(whole.read_bytes()[: whole.stat().st_size // 2])
+    result = run([cut, "-o", tmp_path / "out"], detector)
+    assert result.exit_code == 1
+    (record,) = records(result)
+    assert record["status"] == "failed" and "decoding stopped at frame" in record["error"]
+    assert 5 < record["frames"] < 30
+    summary = json.loads((tmp_path / "out" / "cut.summary.json").read_text())
+    assert summary["status"] == "failed" and summary["frames"] == record["frames"]
+    mot_frames = {int(l.split(",")[0]) for l in (tmp_path / "out" / "cut.mot.txt").read_text().splitlines()}
+    assert max(mot_frames) == record["frames"]
+
+
+def test_zero_frames_and_empty_folder(tmp_path, detector):
+    empty_video = write_video(tmp_path / "empty.avi", frames=0, fourcc="MJPG")
+    (tmp_path / "seq").mkdir()
+    result = run([empty_video, tmp_path / "seq", "-o", tmp_path / "out"], detector)
+    assert result.exit_code == 1
+    errors = error_lines(result)
+    assert len(errors) == 2 and "empty.avi" in errors[0] and "seq: folder holds no images" in errors[1]
+    assert list((tmp_path / "out").iterdir()) == []
+
+
+def test_frames_smaller_than_one_tile(tmp_path, detector):
+    tiny = write_video(tmp_path / "tiny.mp4", size=(48, 32))
+    result = run([tiny, "-o", tmp_path / "out"], detector)
+    assert result.exit_code == 1 and "smaller than 32 px" in error_lines(result)[0]
+    assert run([tiny, "-o", tmp_path / "out", "--policy", "full-frame"], detector).exit_code == 0
+
+
+def test_grayscale_inputs_are_read_as_colour(tmp_path, detector):
+    seq = tmp_path / "grey"
+    seq.mkdir()
+    for i in range(3):
+        cv2.imwrite(str(seq / f"{i + 1:07d}.png"), np.full((240, 320), 100 + i, np.uint8))
+    grey_video = write_video(tmp_path / "grey.avi", fourcc="MJPG", grey=True)
+    result = run([seq, grey_video, "-o", tmp_path / "out", "--policy", "tiles"], detector)
+    assert result.exit_code == 0, result.stderr
+    assert [r["frames"] for r in records(result)] == [3, 12]
+
+
+def test_image_folder_with_mixed_sizes_names_the_odd_file(tmp_path, detector):
+    seq = tmp_path / "seq"
+    seq.mkdir()
+    for i, size in enumerate([(240, 320), (240, 320), (200, 320)]):
+        cv2.imwrite(str(seq / f"{i + 1:07d}.jpg"), np.full((*size, 3), 90, np.uint8))
+    result = run([seq, "-o", tmp_path / "out"], detector)
+    assert result.exit_code == 1
+    assert "0000003.jpg: frame is 320x200 but the sequence started at 320x240" in error_lines(result)[0]
+    assert records(result)[0]["frames"] == 2
+
+
+def test_model_and_option_errors_exit_2_with_one_line(tmp_path, detector):
+    clip = write_video(tmp_path / "a.mp4", frames=2)
+    classifier = constant_model(tmp_path / "cls.onnx", {"prob": np.zeros((1, 1000), np.float32)})
+    cases = [
+        (["--detector", classifier], "match no known detector layout"),
+        (["--classes", "car,bicycle"], "unknown class name 'bicycle'"),
+        (["--policy", "zoom"], "unknown policy 'zoom'"),
+        (["--grid", "2by3"], "--grid"),
+    ]
+    for extra, message in cases:
+        result = CliRunner().invoke(main, ["detect", str(clip), "-o", str(tmp_path / "o"), "--detector", str(detector), *map(str, extra)])
+        assert result.exit_code == 2, (extra, result.output)
+        assert len(error_lines(result)) == 1 and message in result.stderr
+        assert "Traceback" not in result.output
+
+
+def test_unwritable_output_folder(tmp_path, detector):
+    clip = write_video(tmp_path / "a.mp4", frames=2)
+    a_file = tmp_path / "taken"
+    a_file.write_text("")
+    for out, message in [(a_file, "exists and is not a folder"), (Path("/proc/scope-out"), "not writable")]:
+        result = run([clip, "-o", out], detector)
+        assert result.exit_code == 2 and message in result.stderr
+
+
+def test_yaml_config_sets_options_flags_override_and_bad_keys_are_named(tmp_path, detector):
+    clip = write_video(tmp_path / "a.mp4", frames=6)
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("policy: tiles\nclasses: [car]\nvideo: false\n")
+    result = run([clip, "-o", tmp_path / "o", "--config", cfg], detector)
+    assert result.exit_code == 0 and records(result)[0]["policy"] == "tiles"
+    assert not (tmp_path / "o" / "a.mp4").exists()
+    result = run([clip, "-o", tmp_path / "o2", "--config", cfg, "--policy", "interval:3"], detector)
+    assert records(result)[0]["policy"] == "interval:3"
+
+    cfg.write_text("trackr: csrt\n")
+    result = run([clip, "-o", tmp_path / "o3", "--config", cfg], detector)
+    assert result.exit_code == 2 and "unknown key 'trackr'; did you mean 'tracker'?" in result.stderr
+    cfg.write_text("policy: [tiles\n")
+    result = run([clip, "-o", tmp_path / "o3", "--config", cfg], detector)
+    assert result.exit_code == 2 and "not valid YAML at line 2" in result.stderr
+    assert result.stderr.count("\n") == 1  # one line, no usage block
+
+
+def test_help_has_examples():
+    result = CliRunner().invoke(main, ["detect", "--help"])
+    assert result.exit_code == 0 and "scope detect - -o out/ --skip-existing" in result.output

@@ -1,0 +1,134 @@
+"""Each decoder on real ONNX graphs whose outputs encode known boxes, and the real models."""
+
+import numpy as np
+import pytest
+
+from scopecli.decoders import grid_points
+from scopecli.detector import OnnxDetector
+from scopecli.errors import ScopeError
+
+from conftest import FASTESTDET, YOLOX, constant_model, need
+
+NAMES = "{0: 'car', 1: 'truck', 2: 'bus'}"
+
+
+def logit(p):
+    return np.log(p / (1 - p))
+
+
+def test_yolox_raw_head_is_decoded_with_grids_and_top_left_letterbox(tmp_path):
+    cells, stride = grid_points(64, 64)
+    out = np.zeros((1, len(cells), 85), np.float32)
+    k = np.flatnonzero((cells[:, 0] == 3) & (cells[:, 1] == 2) & (stride[:, 0] == 8))[0]
+    out[0, k, :4] = [0.5, 0.5, np.log(2), np.log(1)]  # centre (28, 20), 16 x 8 at stride 8: y 16..24
+    out[0, k, 4], out[0, k, 5 + 2] = 0.9, 0.8
+    det = OnnxDetector(constant_model(tmp_path / "m.onnx", {"output": out}), conf=0.5)
+    assert det.format == "yolox"
+    (found,) = det([np.zeros((128, 128, 3), np.uint8)])  # r = 0.5: boxes double
+    np.testing.assert_allclose(found.xyxy, [[40, 32, 72, 48]], atol=1e-4)
+    assert found.confidence[0] == pytest.approx(0.72) and found.class_id[0] == 2
+
+
+def test_yolov5_decoded_head_with_centred_letterbox(tmp_path):
+    out = np.zeros((1, 3 * 84, 8), np.float32)
+    out[0, 7] = [32, 32, 20, 10, 0.9, 0.1, 0.95, 0.2]
+    det = OnnxDetector(constant_model(tmp_path / "m.onnx", {"output0": out}), conf=0.5, labels=None)
+    assert det.format == "yolov5"
+    (found,) = det([np.zeros((64, 128, 3), np.uint8)])  # r = 0.5, 16 px padding above
+    np.testing.assert_allclose(found.xyxy, [[44, 22, 84, 42]], atol=1e-4)
+    assert found.class_id.tolist() == [1]
+
+
+def test_ultralytics_channels_first_names_from_metadata_and_class_filter(tmp_path):
+    out = np.zeros((1, 7, 84), np.float32)
+    out[0, :, 3] = [10, 10, 8, 8, 0.9, 0.0, 0.0]
+    out[0, :, 9] = [40, 40, 8, 8, 0.0, 0.0, 0.7]
+    path = constant_model(tmp_path / "m.onnx", {"output0": out}, metadata={"names": NAMES})
+    det = OnnxDetector(path, conf=0.5)
+    assert det.format == "ultralytics" and det.names == ["car", "truck", "bus"]
+    assert len(det([np.zeros((64, 64, 3), np.uint8)])[0]) == 2
+    only_bus = OnnxDetector(path, conf=0.5, classes=["bus"])
+    (found,) = only_bus([np.zeros((64, 64, 3), np.uint8)])
+    assert only_bus.names == ["bus"] and found.class_id.tolist() == [0]
+    np.testing.assert_allclose(found.xyxy, [[36, 36, 44, 44]], atol=1e-4)
+
+
+def test_class_map_merges_classes_into_one_name(tmp_path):
+    out = np.zeros((1, 7, 84), np.float32)
+    out[0, :, 3] = [10, 10, 8, 8, 0.9, 0.0, 0.0]
+    out[0, :, 9] = [40, 40, 8, 8, 0.0, 0.8, 0.0]
+    path = constant_model(tmp_path / "m.onnx", {"output0": out}, metadata={"names": NAMES})
+    det = OnnxDetector(path, conf=0.5, classes=["car", "truck"], class_map={"car": "vehicle", "truck": "vehicle"})
+    (found,) = det([np.zeros((64, 64, 3), np.uint8)])
+    assert det.names == ["vehicle"] and found.class_id.tolist() == [0, 0]
+
+
+def test_fastestdet_single_scale_plain_resize(tmp_path):
+    out = np.zeros((1, 85, 4, 4), np.float32)
+    out[0, 0, 2, 1] = 0.9  # objectness at gx=1, gy=2; zero offsets; sigmoid(0) = half the image
+    out[0, 5 + 5, 2, 1] = 1.0
+    det = OnnxDetector(constant_model(tmp_path / "m.onnx", {"out": out}), conf=0.5)
+    assert det.format == "fastestdet"
+    (found,) = det([np.zeros((64, 128, 3), np.uint8)])  # stretched: x doubles
+    np.testing.assert_allclose(found.xyxy, [[0, 16, 64, 48]], atol=1e-4)  # centre (16, 32), 32 x 32 in the net
+    assert found.class_id.tolist() == [5]
+    assert found.confidence[0] == pytest.approx(0.9**0.6)
+
+
+def test_end2end_single_tensor_and_separate_outputs(tmp_path):
+    one = np.zeros((1, 300, 6), np.float32)
+    one[0, 0] = [8, 8, 24, 16, 0.9, 2]
+    det = OnnxDetector(constant_model(tmp_path / "a.onnx", {"output0": one}), conf=0.5)
+    assert det.format == "end2end"
+    np.testing.assert_allclose(det([np.zeros((64, 64, 3), np.uint8)])[0].xyxy, [[8, 8, 24, 16]])
+
+    outs = {"num_dets": np.array([[1]], np.int64), "det_boxes": np.zeros((1, 10, 4), np.float32),
+            "det_scores": np.zeros((1, 10), np.float32), "det_classes": np.zeros((1, 10), np.int64)}
+    outs["det_boxes"][0, :2] = [[4, 4, 12, 12], [30, 30, 40, 40]]
+    outs["det_scores"][0, :2] = [0.8, 0.9]  # the second lies beyond num_dets
+    outs["det_classes"][0, 0] = 1
+    det = OnnxDetector(constant_model(tmp_path / "b.onnx", outs), conf=0.5)
+    (found,) = det([np.zeros((64, 64, 3), np.uint8)])
+    np.testing.assert_allclose(found.xyxy, [[4, 4, 12, 12]])
+    assert found.class_id.tolist() == [1]
+
+
+def test_dynamic_batch_sends_tiles_in_one_call_and_keeps_them_apart(tmp_path):
+    out = np.zeros((1, 7, 84), np.float32)
+    out[0, :4, 3] = [10, 10, 8, 8]
+    gain = np.zeros_like(out)
+    gain[0, 4, 3] = 1.0  # car score = mean brightness of the input (scaled to 0..1)
+    path = constant_model(tmp_path / "m.onnx", {"output0": out}, input_shape=("batch", 3, 64, 64),
+                          metadata={"names": NAMES}, gains={"output0": gain})
+    det = OnnxDetector(path, conf=0.5)
+    assert det.batched
+    bright, dark = np.full((64, 64, 3), 230, np.uint8), np.zeros((64, 64, 3), np.uint8)
+    assert [len(d) for d in det([bright, dark, bright])] == [1, 0, 1]
+
+
+def test_unknown_layout_lists_what_it_saw(tmp_path):
+    path = constant_model(tmp_path / "classifier.onnx", {"prob": np.zeros((1, 1000), np.float32)})
+    with pytest.raises(ScopeError, match=r"match no known detector layout.*prob\[1, 1000\]"):
+        OnnxDetector(path)
+
+
+def test_not_an_onnx_file(tmp_path):
+    bad = tmp_path / "model.onnx"
+    bad.write_text("not a model")
+    with pytest.raises(ScopeError, match="not a loadable ONNX model"):
+        OnnxDetector(bad)
+
+
+def test_unknown_class_name_suggests_the_nearest(tmp_path):
+    out = np.zeros((1, 7, 84), np.float32)
+    path = constant_model(tmp_path / "m.onnx", {"output0": out}, metadata={"names": NAMES})
+    with pytest.raises(ScopeError, match="unknown class name 'buss'; did you mean bus"):
+        OnnxDetector(path, classes=["buss"])
+
+
+def test_real_models_are_recognised_with_names_from_their_labels_file():
+    yolox = OnnxDetector(need(YOLOX))
+    fastest = OnnxDetector(need(FASTESTDET))
+    assert (yolox.format, yolox.size) == ("yolox", (416, 416))
+    assert (fastest.format, fastest.size) == ("fastestdet", (352, 352))
+    assert yolox.names[2] == "car" and fastest.names[7] == "truck"

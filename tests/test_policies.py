@@ -1,0 +1,73 @@
+import numpy as np
+import pytest
+
+from scopecli import observation
+from scopecli.errors import ScopeError
+from scopecli.policies import SKIP, make_policy
+from scopecli.scopenet import ScopeNetPolicy
+from scopecli.tiles import FULL_FRAME, TileGrid
+
+from conftest import scopenet_model
+
+
+def test_observation_is_downsampled_with_a_mark_at_each_tracked_centre():
+    frame = np.zeros((1080, 1920, 3), np.uint8)
+    obs = observation.render(frame, np.array([[940, 520, 980, 560]], np.float32), (640, 360))
+    assert obs.shape == (360, 640, 3)
+    ys, xs = np.nonzero((obs == observation.MARK_COLOR).all(2))
+    assert (ys.min(), ys.max(), xs.min(), xs.max()) == (178, 181, 318, 321)  # 4x4 around (320, 180)
+
+
+def test_other_aspects_are_letterboxed_and_marks_scale_with_the_observation():
+    frame = np.full((480, 640, 3), 200, np.uint8)  # 4:3 into 16:9
+    obs = observation.render(frame, np.array([[0, 0, 640, 480]], np.float32), (320, 180))
+    assert obs[:, :30].max() == 0 and obs[:, -30:].max() == 0  # pillarbox bars
+    assert obs[90, 160].tolist() == list(observation.MARK_COLOR)
+    assert ((obs == observation.MARK_COLOR).all(2)).sum() == 4  # 2x2 at 320 wide
+
+
+def test_fixed_schedules():
+    grid = TileGrid(1920, 1080)
+    rr = make_policy("round-robin:2")
+    rr.reset(grid)
+    assert [rr(i, None) for i in range(6)] == [(0,), SKIP, (1,), SKIP, (2,), SKIP]
+    every = make_policy("interval:3")
+    every.reset(grid)
+    assert [len(every(i, None)) for i in range(4)] == [6, 0, 0, 6]
+    both = make_policy("tiles+full")
+    both.reset(grid)
+    assert both(0, None)[-1] == FULL_FRAME
+    assert make_policy("full-frame")(5, None) == (FULL_FRAME,)
+
+
+@pytest.mark.parametrize("spec", ["tile", "interval", "interval:0", "round-robin:x", "scopenet"])
+def test_bad_policy_specs_are_one_line_errors(spec):
+    with pytest.raises(ScopeError):
+        make_policy(spec)
+
+
+def test_scopenet_zooms_until_a_mark_appears_and_carries_its_state(tmp_path):
+    bias = np.array([0, 0, 0, 3, 0, 0, 0], np.float32)  # tile 2 by default
+    gain = np.zeros((7, 3), np.float32)
+    gain[0, 0] = 2e5  # blue channel mean: a single magenta mark makes skip win
+    policy = ScopeNetPolicy(scopenet_model(tmp_path / "p.onnx", bias, gain))
+    policy.reset(TileGrid(1920, 1080))
+    frame = np.zeros((1080, 1920, 3), np.uint8)
+    empty = observation.render(frame, np.zeros((0, 4), np.float32), policy.obs_size)
+    marked = observation.render(frame, np.array([[100, 100, 140, 140]], np.float32), policy.obs_size)
+    assert policy(0, empty) == (2,)
+    assert policy(1, marked) == SKIP
+    assert policy.h[0, 0, 0] == 2.0  # h1 = h0 + 1, fed back twice
+    policy.reset(TileGrid(1920, 1080))
+    assert policy.h[0, 0, 0] == 0.0
+
+
+def test_scopenet_refuses_another_grid_and_non_policy_models(tmp_path):
+    policy = ScopeNetPolicy(scopenet_model(tmp_path / "p.onnx", np.zeros(7), np.zeros((7, 3))))
+    with pytest.raises(ScopeError, match="trained for a 2x3 grid"):
+        policy.reset(TileGrid(1920, 1080, 3, 3))
+    from conftest import constant_model
+
+    other = constant_model(tmp_path / "d.onnx", {"output": np.zeros((1, 84, 6), np.float32)})
+    with pytest.raises(ScopeError, match="not a ScopeNet policy"):
+        ScopeNetPolicy(other)

@@ -1,0 +1,56 @@
+import numpy as np
+import pytest
+
+from scopecli.detections import Detections
+from scopecli.pipeline import GridSpec
+from scopecli.errors import ScopeError
+from scopecli.tiles import FULL_FRAME, TileGrid, parse_grid, region
+
+
+def test_1080p_grid_is_square_and_covers_the_frame():
+    g = TileGrid(1920, 1080, 2, 3)
+    assert g.tile_size == (640, 640)  # 640x540 grown to square, as far as 1080 rows allow
+    assert g.tiles[0] == (0, 0, 640, 640)
+    assert g.tiles[5] == (1280, 440, 1920, 1080)
+    cover = np.zeros((1080, 1920), bool)
+    for x0, y0, x1, y1 in g.tiles:
+        cover[y0:y1, x0:x1] = True
+    assert cover.all()
+
+
+def test_tiles_are_row_major_and_clamped_to_a_wide_frame():
+    g = TileGrid(1284, 377, 2, 3)
+    tw, th = g.tile_size
+    assert th == 377 and tw == 428  # cannot grow taller than the frame
+    xs = [t[0] for t in g.tiles]
+    assert xs == [0, 428, 856, 0, 428, 856]
+
+
+def test_overlap_shares_the_requested_fraction():
+    g = TileGrid(3000, 1000, 1, 3, overlap=0.2)
+    (a, _, a1, _), (b, _, _, _) = g.tiles[0], g.tiles[1]
+    assert (a1 - b) / (a1 - a) == pytest.approx(0.2, abs=0.01)
+
+
+def test_crop_and_shift_map_tile_boxes_back_to_frame_coordinates():
+    g = TileGrid(1920, 1080, 2, 3)
+    frame = np.zeros((1080, 1920), np.uint8)
+    frame[600:620, 1500:1540] = 255
+    crop = g.crop(frame, 5)
+    ys, xs = np.nonzero(crop)
+    in_tile = Detections([[xs.min(), ys.min(), xs.max() + 1, ys.max() + 1]], [1], [0])
+    x0, y0 = g.tiles[5][:2]
+    np.testing.assert_allclose(in_tile.shifted(x0, y0).xyxy, [[1500, 600, 1540, 620]])
+
+
+def test_full_frame_region_and_grid_parsing():
+    g = TileGrid(100, 50, 1, 2)
+    assert region(g, FULL_FRAME) == (0, 0, 100, 50)
+    assert parse_grid("3X4") == (3, 4)
+    with pytest.raises(ValueError):
+        parse_grid("3by4")
+
+
+def test_frames_smaller_than_a_tile_are_refused():
+    with pytest.raises(ScopeError, match="smaller than 32 px"):
+        GridSpec(2, 3).build(60, 40, "tiny.mp4")

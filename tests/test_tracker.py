@@ -1,0 +1,118 @@
+"""Tracking on a video the test writes: textured vehicles over textured ground, camera panning.
+True boxes are fed as detections on key-frames only; between them the tracker is on its own."""
+
+import numpy as np
+import pytest
+
+from scopecli import boxes
+from scopecli.detections import Detections
+from scopecli.motion import FlowMotion, OpenCVMotion
+from scopecli.source import VideoSource
+from scopecli.synth import ProceduralScene, write_video
+from scopecli.tracker import Tracker
+
+FRAMES, KEY_EVERY = 40, 8
+
+
+@pytest.fixture(scope="module")
+def clip(tmp_path_factory):
+    path = tmp_path_factory.mktemp("clip") / "pan.mp4"
+    scene = ProceduralScene(960, 540, n_objects=25, seed=7, size_range=(30, 50), speed=2.5, pan=(3.0, 1.5))
+    truth = write_video(str(path), scene, FRAMES)
+    return path, truth
+
+
+def truth_detections(frame):
+    return Detections(frame.xyxy, np.ones(len(frame.xyxy)), np.zeros(len(frame.xyxy)))
+
+
+def follow(clip, motion, frames=FRAMES):
+    path, truth = clip
+    tracker = Tracker(motion)
+    owner: dict[int, int] = {}  # track id -> vehicle id it was started on
+    switches, overlaps = 0, []
+    for i, image in zip(range(frames), VideoSource(path)):
+        tracker.advance(image)
+        key = i % KEY_EVERY == 0
+        out = tracker.update(truth_detections(truth[i]) if key else None, [(0, 0, 960, 540)] if key else [])
+        iou = boxes.iou(truth[i].xyxy, out.xyxy)
+        best = iou.argmax(1)
+        for vehicle, k, value in zip(truth[i].ids, best, iou.max(1)):
+            tid = int(out.tracker_id[k])
+            if value >= 0.3 and owner.setdefault(tid, int(vehicle)) != vehicle:
+                switches += 1
+            if not key:
+                overlaps.append(value)
+    return np.array(overlaps), switches
+
+
+def test_flow_keeps_boxes_on_objects_and_ids_stable(clip):
+    overlaps, switches = follow(clip, FlowMotion())
+    assert np.median(overlaps) > 0.85, "boxes drift off the vehicles between key-frames"
+    assert np.mean(overlaps > 0.5) > 0.9
+    assert switches <= 2  # vehicles that pass over each other may swap once
+
+
+def test_csrt_follows_the_same_clip(clip):
+    overlaps, _ = follow(clip, OpenCVMotion("csrt"), frames=2 * KEY_EVERY)  # ~20 ms per object per frame
+    assert np.median(overlaps) > 0.6
+
+
+def test_camera_motion_is_recovered_on_textured_ground():
+    scene = ProceduralScene(640, 360, n_objects=0, seed=1, pan=(4.0, -2.0))
+    flow = FlowMotion()
+    a, b = scene.step().image, scene.step().image
+    flow.advance(a, np.zeros(0), np.zeros((0, 4), np.float32))
+    flow.advance(b, np.zeros(0), np.zeros((0, 4), np.float32))
+    np.testing.assert_allclose(flow.camera[:, 2], [-4.0, 2.0], atol=0.3)
+
+
+def lifecycle_tracker():
+    return Tracker(FlowMotion(), max_misses=2, max_lost=3)
+
+
+TEXTURED = np.random.default_rng(0).integers(0, 255, (200, 300, 3), dtype=np.uint8)
+
+
+def test_unmatched_detection_starts_a_track_and_a_match_keeps_its_id():
+    t = lifecycle_tracker()
+    t.advance(TEXTURED)
+    first = t.update(Detections([[10, 10, 30, 30]], [0.9], [0]), [(0, 0, 300, 200)])
+    t.advance(TEXTURED)
+    again = t.update(Detections([[11, 10, 31, 30], [100, 100, 120, 120]], [0.8, 0.7], [0, 1]), [(0, 0, 300, 200)])
+    assert first.tracker_id.tolist() == [1]
+    assert sorted(again.tracker_id.tolist()) == [1, 2]
+    np.testing.assert_allclose(again[again.tracker_id == 1].xyxy, [[11, 10, 31, 30]])
+
+
+def test_a_track_the_detector_should_have_seen_ages_out_but_one_outside_the_look_stays():
+    t = lifecycle_tracker()
+    t.advance(TEXTURED)
+    t.update(Detections([[10, 10, 30, 30], [200, 100, 220, 120]], [0.9, 0.9], [0, 0]), [(0, 0, 300, 200)])
+    t.advance(TEXTURED)
+    assert t.update(Detections.empty(), [(0, 0, 150, 200)]).tracker_id.tolist() == [1, 2]  # one miss
+    t.advance(TEXTURED)
+    assert t.update(Detections.empty(), [(0, 0, 150, 200)]).tracker_id.tolist() == [2]  # second miss
+    for _ in range(5):
+        t.advance(TEXTURED)
+        assert t.update(None).tracker_id.tolist() == [2]  # skipped frames age nothing
+
+
+def test_a_track_ends_after_max_lost_frames_the_tracker_cannot_see():
+    t = lifecycle_tracker()
+    flat = np.full((200, 300, 3), 90, np.uint8)  # no texture: optical flow finds nothing
+    t.advance(flat)
+    t.update(Detections([[50, 50, 80, 80]], [0.9], [0]), [])
+    alive = []
+    for _ in range(5):
+        t.advance(flat)
+        alive.append(len(t.update(None)))
+    assert alive == [1, 1, 1, 0, 0]  # lost 1, 2, 3 frames: kept; the 4th ends it
+
+
+def test_a_track_whose_centre_leaves_the_frame_ends():
+    t = lifecycle_tracker()
+    t.advance(TEXTURED)
+    t.update(Detections([[280, 10, 330, 30], [50, 50, 80, 80]], [0.9, 0.9], [0, 0]), [])
+    t.advance(TEXTURED)
+    assert t.update(None).tracker_id.tolist() == [2]
