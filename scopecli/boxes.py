@@ -52,8 +52,13 @@ def _class_offset(dets: Detections) -> np.ndarray:
 
 def nms(dets: Detections, iou_threshold: float = 0.45) -> Detections:
     """Class-aware greedy non-maximum suppression; keeps the highest-scoring box of each cluster."""
+    return dets[nms_indices(dets, iou_threshold)]
+
+
+def nms_indices(dets: Detections, iou_threshold: float = 0.45) -> np.ndarray:
+    """The rows `nms` keeps, in their original order."""
     if len(dets) < 2:
-        return dets
+        return np.arange(len(dets))
     boxes = _class_offset(dets)
     order = np.argsort(-dets.confidence, kind="stable")
     overlaps = iou(boxes[order], boxes[order])
@@ -64,7 +69,7 @@ def nms(dets: Detections, iou_threshold: float = 0.45) -> Detections:
             continue
         keep.append(order[i])
         suppressed |= overlaps[i] > iou_threshold
-    return dets[np.sort(np.asarray(keep))]
+    return np.sort(np.asarray(keep))
 
 
 def greedy_merge(dets: Detections, ios_threshold: float = 0.5, cut: np.ndarray | None = None) -> Detections:

@@ -20,12 +20,11 @@ from scopecli.policies import POLICY_NAMES, make_policy
 from scopecli.source import expand_inputs, open_source
 from scopecli.tiles import parse_grid
 from scopecli.tracker import Tracker
-from scopecli.writers import CocoWriter, MotWriter, VideoWriter, VisDroneWriter, write_atomic
+from scopecli.writers import OUTPUT_SUFFIXES, open_writers, write_atomic
 
 log = logging.getLogger("scope")
 
 EXIT_OK, EXIT_INPUT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
-OUTPUTS = {"mot": ".mot.txt", "visdrone": ".visdrone.txt", "coco": ".coco.json", "video": ".mp4", "summary": ".summary.json"}
 
 
 def _setup_logging(quiet: bool) -> None:
@@ -166,7 +165,7 @@ class Job:
 
     def __init__(self, ctx: click.Context, output: Path, quiet: bool, o: dict) -> None:
         self.output, self.quiet, self.o = output, quiet, o
-        self.enabled = [k for k in OUTPUTS if o[k]]
+        self.enabled = [k for k in OUTPUT_SUFFIXES if o[k]]
         self.detector = OnnxDetector(
             o["detector"], fmt=o["detector_format"], conf=o["conf"], nms_iou=o["nms_iou"],
             classes=_csv(o["classes"]), class_map=_class_map(o["class_map"]), labels=o["labels"],
@@ -184,7 +183,7 @@ class Job:
                 self.obs_size = policy.obs_size
 
     def targets(self, name: str) -> dict[str, Path]:
-        return {k: self.output / f"{name}{OUTPUTS[k]}" for k in self.enabled}
+        return {k: self.output / f"{name}{OUTPUT_SUFFIXES[k]}" for k in self.enabled}
 
     def _complete(self, targets: dict[str, Path]) -> bool:
         if "summary" in targets:
@@ -207,19 +206,11 @@ class Job:
             log.info(f"{path}: outputs complete, skipped")
             return {**record, "status": "skipped"}
         record.update(policy=self.o["policy"], detector=str(self.o["detector"]), tracker=self.o["tracker"])
-        names = self.detector.names
-        writers: list = []
+        writers = None
         stats = pipeline.RunStats()
         bar = tqdm(total=source.count, desc=source.name, unit="frame", file=sys.stderr, disable=self.quiet, leave=False)
         try:
-            if "mot" in targets:
-                writers.append(MotWriter(targets["mot"]))
-            if "visdrone" in targets:
-                writers.append(VisDroneWriter(targets["visdrone"], names))
-            if "coco" in targets:
-                writers.append(CocoWriter(targets["coco"], names, source.width, source.height, source.name))
-            if "video" in targets:
-                writers.append(VideoWriter(targets["video"], names, source.width, source.height, source.fps))
+            writers = open_writers(targets, self.detector.names, source.name, source.width, source.height, source.fps)
             tracker = Tracker(make_motion(self.o["tracker"]), self.o["match_iou"], self.o["max_misses"], self.o["max_lost"])
             policy = make_policy(self.o["policy"], self.o["policy_model"], _csv(self.o["providers"]))
 
@@ -236,11 +227,10 @@ class Job:
                     raise
                 record.update(status="failed", error=str(exc))  # decode broke midway: keep the frames done
                 log.error(f"{exc}; kept the {stats.frames} frames done")
-            for writer in writers:
-                writer.commit()
+            writers.commit()
         except BaseException as exc:
-            for writer in writers:
-                writer.abort()
+            if writers is not None:
+                writers.abort()
             if isinstance(exc, KeyboardInterrupt):
                 raise
             message = str(exc) if isinstance(exc, ScopeError) else f"{path}: {type(exc).__name__}: {exc}"

@@ -181,6 +181,9 @@ def _open_session(path: Path, providers: list[str] | None, threads: int) -> ort.
     if threads:
         options.intra_op_num_threads = threads
     options.log_severity_level = 3
+    # Idle pool threads spinning after each call would steal the cores that decoding,
+    # tracking and encoding run on between the (sparse) detector calls.
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
     available = ort.get_available_providers()
     unknown = [p for p in providers or [] if p not in available]
     if unknown:

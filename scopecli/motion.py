@@ -39,7 +39,7 @@ class FlowMotion:
         points_per_side: int = 3,
         fb_threshold: float = 1.0,
         min_good: int = 3,
-        window: int = 11,
+        window: int = 9,
         levels: int = 3,
     ) -> None:
         self.work_width, self.k, self.fb, self.min_good = work_width, points_per_side, fb_threshold, min_good

@@ -6,8 +6,11 @@ returns what happened (frames, detector calls, time per stage).
 
 from __future__ import annotations
 
+import contextlib
+import queue
+import threading
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -31,10 +34,11 @@ class GridSpec:
     overlap: float = 0.0
     min_tile: int = 32  # tiles smaller than this (px) are refused: nothing to zoom into
 
-    def build(self, width: int, height: int, name: str) -> TileGrid:
+    def build(self, width: int, height: int, name: str, check: bool = True) -> TileGrid:
+        """The grid for this frame size; with `check`, refuse tiles too small to zoom into."""
         grid = TileGrid(width, height, self.rows, self.cols, self.overlap)
         tw, th = grid.tile_size
-        if min(tw, th) < self.min_tile:
+        if check and min(tw, th) < self.min_tile:
             raise ScopeError(
                 f"{name}: frames of {width}x{height} give {tw}x{th} tiles on a {self.rows}x{self.cols} grid, "
                 f"smaller than {self.min_tile} px; use a coarser --grid or --policy full-frame"
@@ -64,11 +68,13 @@ class RunStats:
         }
 
 
-def detect_regions(frame: np.ndarray, rects: Sequence[Rect], detector: Detector, merge_ios: float = 0.5) -> Detections:
+def detect_regions(frame: np.ndarray, rects: Sequence[Rect], detector: Detector, merge_ios: float = 0.5,
+                   nms_iou: float = 0.5) -> Detections:
     """Run the detector on full-resolution crops and return boxes in frame pixels.
 
-    With several crops, duplicates from overlapping tiles are merged and objects cut by tile
-    borders rejoined (SAHI-style greedy merging on intersection over the smaller box).
+    With several crops, an object seen whole by two overlapping tiles is kept once (NMS),
+    and objects cut by tile borders are rejoined (SAHI-style greedy merging on intersection
+    over the smaller box).
     """
     crops = [frame[y0:y1, x0:x1] for x0, y0, x1, y1 in rects]
     found = [d.shifted(r[0], r[1]) for d, r in zip(detector(crops), rects)]
@@ -76,7 +82,9 @@ def detect_regions(frame: np.ndarray, rects: Sequence[Rect], detector: Detector,
         return found[0]
     h, w = frame.shape[:2]
     cut = np.concatenate([boxes.touches_border(d.xyxy, r, (w, h)) for d, r in zip(found, rects)])
-    return boxes.greedy_merge(Detections.merge(found), merge_ios, cut)
+    merged = Detections.merge(found)
+    kept = boxes.nms_indices(merged, nms_iou)
+    return boxes.greedy_merge(merged[kept], merge_ios, cut[kept])
 
 
 class _Clock:
@@ -89,51 +97,88 @@ class _Clock:
         self.t = now
 
 
+def prefetch(frames: Iterable[np.ndarray], depth: int = 3) -> Iterator[np.ndarray]:
+    """Decode on a thread, a few frames ahead (video decoders release the GIL).
+
+    An error raised by the source is re-raised here after the frames before it, so a decode
+    failure midway still ends the run where it happened.
+    """
+    q: queue.Queue = queue.Queue(maxsize=depth)
+    stop = threading.Event()
+    done = object()
+
+    def read() -> None:
+        try:
+            for frame in frames:
+                while not stop.is_set():
+                    try:
+                        q.put(frame, timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+                if stop.is_set():
+                    return
+            q.put(done)
+        except BaseException as exc:  # handed to the consumer
+            q.put(exc)
+
+    thread = threading.Thread(target=read, daemon=True, name="scope-decode")
+    thread.start()
+    try:
+        while (item := q.get()) is not done:
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+    finally:
+        stop.set()
+
+
 def run(
     frames: Iterable[np.ndarray],
     name: str,
     policy: Policy,
     detector: Detector,
     tracker: Tracker,
-    writers: Sequence[Writer],
+    writers: Writer,
     grid_spec: GridSpec,
     obs_size: tuple[int, int] = (640, 360),
     on_frame: Callable[[RunStats], None] | None = None,
     stats: RunStats | None = None,
 ) -> RunStats:
     """Process every frame; `stats` (pass your own to keep it when a decode error ends the
-    run midway) counts what was done."""
+    run midway) counts what was done. `writers` gets every frame's result; the caller commits
+    or aborts it. Times per stage are the main thread's: decoding and writing run on their
+    own threads, so "decode" and "write" count only the waits for them."""
     stats = stats or RunStats()
     start = time.perf_counter()
     grid: TileGrid | None = None
     clock = _Clock(stats)
-    for index, frame in enumerate(frames):
-        clock.lap("decode")
-        if grid is None:
-            grid = grid_spec.build(frame.shape[1], frame.shape[0], name) if policy.uses_tiles else TileGrid(
-                frame.shape[1], frame.shape[0], grid_spec.rows, grid_spec.cols, grid_spec.overlap)
-            policy.reset(grid)
-        tracks = tracker.advance(frame)
-        clock.lap("track")
-        obs = observation.render(frame, tracks.xyxy, obs_size) if policy.needs_observation else None
-        clock.lap("observe")
-        plan = policy(index, obs)
-        clock.lap("policy")
-        rects = [region(grid, k) for k in plan]
-        dets = detect_regions(frame, rects, detector) if rects else None
-        clock.lap("detect")
-        tracks = tracker.update(dets, rects)
-        clock.lap("track")
-        result = FrameResult(index, frame, tracks, rects)
-        for writer in writers:
-            writer.write(result)
-        clock.lap("write")
-        stats.frames += 1
-        stats.keyframes += bool(rects)
-        stats.detector_calls += len(rects)
-        stats.detector_pixels += sum((x1 - x0) * (y1 - y0) for x0, y0, x1, y1 in rects)
-        stats.wall = time.perf_counter() - start
-        if on_frame:
-            on_frame(stats)
+    with contextlib.closing(prefetch(frames)) as stream:
+        for index, frame in enumerate(stream):
+            clock.lap("decode")
+            if grid is None:
+                grid = grid_spec.build(frame.shape[1], frame.shape[0], name, check=policy.uses_tiles)
+                policy.reset(grid)
+            tracks = tracker.advance(frame)
+            clock.lap("track")
+            obs = observation.render(frame, tracks.xyxy, obs_size) if policy.needs_observation else None
+            clock.lap("observe")
+            plan = policy(index, obs)
+            clock.lap("policy")
+            rects = [region(grid, k) for k in plan]
+            dets = detect_regions(frame, rects, detector) if rects else None
+            clock.lap("detect")
+            tracks = tracker.update(dets, rects)
+            clock.lap("track")
+            result = FrameResult(index, frame, tracks, rects)
+            writers.write(result)
+            clock.lap("write")
+            stats.frames += 1
+            stats.keyframes += bool(rects)
+            stats.detector_calls += len(rects)
+            stats.detector_pixels += sum((x1 - x0) * (y1 - y0) for x0, y0, x1, y1 in rects)
+            stats.wall = time.perf_counter() - start
+            if on_frame:
+                on_frame(stats)
     stats.wall = time.perf_counter() - start
     return stats

@@ -211,8 +211,7 @@ def annotate(result: FrameResult, names: list[str]) -> np.ndarray:
 
 
 class VideoWriter:
-    """Annotated mp4. Drawing and encoding run on a thread (OpenCV releases the GIL), with a
-    short queue so a slow encoder holds back the pipeline rather than filling memory."""
+    """Annotated mp4 (MPEG-4 part 2, which every OpenCV build can encode)."""
 
     def __init__(self, target: Path, names: list[str], width: int, height: int, fps: float) -> None:
         self.target, self.names = target, names
@@ -220,17 +219,39 @@ class VideoWriter:
         self.writer = cv2.VideoWriter(str(self.temp), cv2.VideoWriter_fourcc(*"mp4v"), fps, (width, height))
         if not self.writer.isOpened():
             raise OSError(f"{target}: cannot open a video encoder")
-        self.queue: queue.Queue[FrameResult | None] = queue.Queue(maxsize=4)
+
+    def write(self, result: FrameResult) -> None:
+        self.writer.write(annotate(result, self.names))
+
+    def commit(self) -> None:
+        self.writer.release()
+        os.replace(self.temp, self.target)
+
+    def abort(self) -> None:
+        self.writer.release()
+        self.temp.unlink(missing_ok=True)
+
+
+class BackgroundWriters:
+    """Runs writers on one thread, so encoding and formatting overlap with detection and
+    tracking (OpenCV and numpy release the GIL). The queue is short: a slow writer holds the
+    pipeline back rather than filling memory. A writer's error surfaces on the next `write`
+    or on `commit`."""
+
+    def __init__(self, writers: list[Writer], depth: int = 4) -> None:
+        self.writers = writers
+        self.queue: queue.Queue[FrameResult | None] = queue.Queue(maxsize=depth)
         self.error: BaseException | None = None
-        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread = threading.Thread(target=self._run, daemon=True, name="scope-writers")
         self.thread.start()
 
     def _run(self) -> None:
         while (item := self.queue.get()) is not None:
             if self.error is None:
                 try:
-                    self.writer.write(annotate(item, self.names))
-                except BaseException as exc:  # surfaced on the next write or on commit
+                    for writer in self.writers:
+                        writer.write(item)
+                except BaseException as exc:
                     self.error = exc
 
     def write(self, result: FrameResult) -> None:
@@ -238,18 +259,46 @@ class VideoWriter:
             raise self.error
         self.queue.put(result)
 
-    def _finish(self) -> None:
-        self.queue.put(None)
-        self.thread.join()
-        self.writer.release()
+    def _drain(self) -> None:
+        if self.thread.is_alive():
+            self.queue.put(None)
+            self.thread.join()
 
     def commit(self) -> None:
-        self._finish()
+        self._drain()
         if self.error is not None:
-            self.temp.unlink(missing_ok=True)
+            self.abort()
             raise self.error
-        os.replace(self.temp, self.target)
+        for writer in self.writers:
+            writer.commit()
 
     def abort(self) -> None:
-        self._finish()
-        self.temp.unlink(missing_ok=True)
+        self._drain()
+        for writer in self.writers:
+            writer.abort()
+
+
+OUTPUT_SUFFIXES = {"mot": ".mot.txt", "visdrone": ".visdrone.txt", "coco": ".coco.json", "video": ".mp4",
+                   "summary": ".summary.json"}
+
+
+def open_writers(targets: dict[str, Path], names: list[str], name: str, width: int, height: int,
+                 fps: float) -> BackgroundWriters:
+    """The per-frame writers for these targets, on a background thread (the summary is
+    written once, at the end, by the caller)."""
+    makers = {
+        "mot": lambda p: MotWriter(p),
+        "visdrone": lambda p: VisDroneWriter(p, names),
+        "coco": lambda p: CocoWriter(p, names, width, height, name),
+        "video": lambda p: VideoWriter(p, names, width, height, fps),
+    }
+    writers: list[Writer] = []
+    try:
+        for key, path in targets.items():
+            if key in makers:
+                writers.append(makers[key](path))
+    except BaseException:
+        for writer in writers:
+            writer.abort()
+        raise
+    return BackgroundWriters(writers)

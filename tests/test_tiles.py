@@ -54,3 +54,27 @@ def test_full_frame_region_and_grid_parsing():
 def test_frames_smaller_than_a_tile_are_refused():
     with pytest.raises(ScopeError, match="smaller than 32 px"):
         GridSpec(2, 3).build(60, 40, "tiny.mp4")
+
+
+def test_detections_from_overlapping_tiles_are_merged_once_and_cut_objects_rejoined():
+    from scopecli.pipeline import detect_regions
+
+    frame = np.zeros((1080, 1920, 3), np.uint8)
+    grid = TileGrid(1920, 1080, 2, 3)  # rows overlap by 200 px (y 440..640)
+    whole = np.array([[100, 500, 140, 520]], np.float32)  # inside tiles 0 and 3
+    cut = np.array([[620, 100, 660, 120]], np.float32)  # across the border at x = 640
+
+    def truth_in_crop(crops):
+        out = []
+        for crop, (x0, y0, x1, y1) in zip(crops, grid.tiles):
+            xyxy = []
+            for b in np.concatenate([whole, cut]):
+                ix0, iy0, ix1, iy1 = max(b[0], x0), max(b[1], y0), min(b[2], x1), min(b[3], y1)
+                if ix1 > ix0 and iy1 > iy0:
+                    xyxy.append([ix0 - x0, iy0 - y0, ix1 - x0, iy1 - y0])
+            out.append(Detections(np.array(xyxy).reshape(-1, 4), np.full(len(xyxy), 0.9), np.zeros(len(xyxy))))
+        return out
+
+    found = detect_regions(frame, grid.tiles, truth_in_crop)
+    order = np.argsort(found.xyxy[:, 0])
+    np.testing.assert_allclose(found.xyxy[order], np.concatenate([whole, cut]))
