@@ -165,6 +165,7 @@ class Job:
 
     def __init__(self, ctx: click.Context, output: Path, quiet: bool, o: dict) -> None:
         self.output, self.quiet, self.o = output, quiet, o
+        self.names: dict[str, Path] = {}
         self.enabled = [k for k in OUTPUT_SUFFIXES if o[k]]
         self.detector = OnnxDetector(
             o["detector"], fmt=o["detector_format"], conf=o["conf"], nms_iou=o["nms_iou"],
@@ -185,6 +186,18 @@ class Job:
     def targets(self, name: str) -> dict[str, Path]:
         return {k: self.output / f"{name}{OUTPUT_SUFFIXES[k]}" for k in self.enabled}
 
+    def output_name(self, source_path: Path, name: str) -> str:
+        """The input's name, or parent_name when another input of this batch took it: drone
+        cameras reuse file names (DJI_0001.mp4) in every folder. Same list, same names, so
+        --skip-existing still finds a resumed batch's outputs."""
+        taken = self.names.setdefault(name, source_path)
+        if taken == source_path:
+            return name
+        unique = f"{source_path.resolve().parent.name}_{name}"
+        log.warning(f"{source_path}: another input is also named {name!r}; writing {unique}.*")
+        self.names[unique] = source_path
+        return unique
+
     def _complete(self, targets: dict[str, Path]) -> bool:
         if "summary" in targets:
             try:
@@ -200,7 +213,7 @@ class Job:
         except ScopeError as exc:
             log.error(str(exc))
             return {**record, "status": "failed", "error": str(exc)}
-        targets = self.targets(source.name)
+        targets = self.targets(self.output_name(source.path, source.name))
         record["outputs"] = {k: str(p) for k, p in targets.items()}
         if self.o["skip_existing"] and self._complete(targets):
             log.info(f"{path}: outputs complete, skipped")

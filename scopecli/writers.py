@@ -53,12 +53,18 @@ class Writer(Protocol):
     def abort(self) -> None: ...
 
 
+def temporary_name(target: Path) -> Path:
+    """Hidden, beside the target (so the final rename is atomic), same suffix (encoders pick
+    the container by it)."""
+    return target.with_name(f".{target.stem}.partial-{os.getpid()}{target.suffix}")
+
+
 class AtomicFile:
     """A file written under a temporary name in the target's folder, renamed on commit."""
 
     def __init__(self, target: Path, mode: str = "w") -> None:
         self.target = target
-        self.temp = target.with_name(f".{target.stem}.partial-{os.getpid()}{target.suffix}")
+        self.temp = temporary_name(target)
         self.handle: IO = open(self.temp, mode)
 
     def commit(self) -> None:
@@ -215,7 +221,7 @@ class VideoWriter:
 
     def __init__(self, target: Path, names: list[str], width: int, height: int, fps: float) -> None:
         self.target, self.names = target, names
-        self.temp = target.with_name(f".{target.stem}.partial-{os.getpid()}{target.suffix}")
+        self.temp = temporary_name(target)
         self.writer = cv2.VideoWriter(str(self.temp), cv2.VideoWriter_fourcc(*"mp4v"), fps, (width, height))
         if not self.writer.isOpened():
             raise OSError(f"{target}: cannot open a video encoder")

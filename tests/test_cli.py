@@ -197,3 +197,38 @@ def test_yaml_config_sets_options_flags_override_and_bad_keys_are_named(tmp_path
 def test_help_has_examples():
     result = CliRunner().invoke(main, ["detect", "--help"])
     assert result.exit_code == 0 and "scope detect - -o out/ --skip-existing" in result.output
+
+
+def test_inputs_with_the_same_name_do_not_overwrite_each_other(tmp_path, detector):
+    for day in ("day1", "day2"):
+        (tmp_path / day).mkdir()
+        write_video(tmp_path / day / "DJI_0001.mp4", frames=3)
+    out = tmp_path / "out"
+    result = run([str(tmp_path / "day*" / "DJI_0001.mp4"), "-o", out, "--no-video"], detector)
+    assert result.exit_code == 0
+    assert sorted(p.name for p in out.glob("*.summary.json")) == ["DJI_0001.summary.json", "day2_DJI_0001.summary.json"]
+
+
+def test_unavailable_execution_provider_is_a_usage_error(tmp_path, detector):
+    clip = write_video(tmp_path / "a.mp4", frames=2)
+    result = run([clip, "-o", tmp_path / "o", "--providers", "NoSuchExecutionProvider"], detector)
+    assert result.exit_code == 2 and "execution provider NoSuchExecutionProvider not available" in result.stderr
+
+
+def test_scopenet_policy_runs_end_to_end_on_the_tracker_marks(tmp_path, detector):
+    from conftest import scopenet_model
+
+    bias = np.array([0, 0, 0, 3, 0, 0, 0], np.float32)  # zoom into tile 2 (top right) ...
+    gain = np.zeros((7, 3), np.float32)
+    gain[0, :2] = [2e5, -2e5]  # ... until a magenta mark (blue, no green) appears: then skip
+    policy = scopenet_model(tmp_path / "policy.onnx", bias, gain)
+    clip = tmp_path / "grey"  # lossless neutral grey: blue == green, so only marks move the logits
+    clip.mkdir()
+    for i in range(12):
+        cv2.imwrite(str(clip / f"{i + 1:07d}.png"), np.full((240, 320, 3), 128, np.uint8))
+    result = run([clip, "-o", tmp_path / "o", "--policy", "scopenet", "--policy-model", policy], detector)
+    assert result.exit_code == 0, result.stderr
+    (record,) = records(result)
+    assert record["keyframe_ratio"] == pytest.approx(1 / 12, abs=1e-3) and record["detector_calls"] == 1
+    first = np.loadtxt(tmp_path / "o" / "grey.mot.txt", delimiter=",", ndmin=2)[0]
+    assert first[0] == 1 and 200 <= first[2] + first[4] / 2 <= 320  # the car found in tile 2 (x 200..320)

@@ -96,3 +96,22 @@ def test_annotated_video_has_every_frame_and_draws_the_tracks(tmp_path):
     # the key-frame shows its zoomed region outlined and a box drawn around track 1
     assert frames[0][60, 99].max() > 100 and frames[0][27, 10].max() > 60
     assert frames[1][60, 99].max() < 60  # no region on a skipped frame
+
+
+def test_a_failing_writer_surfaces_its_error_and_leaves_no_files(tmp_path):
+    from scopecli.writers import BackgroundWriters
+
+    class Broken(MotWriter):
+        def write(self, result):
+            raise OSError("disk full")
+
+    writers = BackgroundWriters([MotWriter(tmp_path / "a.mot.txt"), Broken(tmp_path / "b.mot.txt")])
+    with pytest.raises(OSError, match="disk full"):
+        try:  # the caller's contract: abort on any error from write or commit
+            for r in results() * 4:
+                writers.write(r)
+            writers.commit()
+        except OSError:
+            writers.abort()
+            raise
+    assert list(tmp_path.iterdir()) == []
