@@ -107,7 +107,7 @@ def main() -> None:
 @click.option("--nms-iou", type=click.FloatRange(0, 1), default=0.45, show_default=True, help="IoU of class-aware NMS.")
 @click.option("--classes", help="Keep only these classes, by name: car,truck,bus.")
 @click.option("--class-map", help="Rename classes, merging them: truck=vehicle,car=vehicle.")
-@click.option("--providers", help="onnxruntime execution providers, in order: CUDAExecutionProvider,CPUExecutionProvider.")
+@click.option("--providers", help="onnxruntime execution providers, in order (default: CUDA where available, else CPU).")
 @click.option("--threads", type=click.IntRange(0), default=0, help="Detector threads (0: onnxruntime's choice).")
 @click.option("--policy", default="round-robin:4", show_default=True, help=f"Where to look: {', '.join(POLICY_NAMES)}.")
 @click.option("--policy-model", type=click.Path(path_type=Path), help="ScopeNet ONNX model for --policy scopenet.")

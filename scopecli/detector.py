@@ -174,6 +174,18 @@ class OnnxDetector:
         return dets[np.argsort(-dets.confidence)[: self.max_det]]
 
 
+def execution_providers(requested: list[str] | None, model: Path) -> list[str]:
+    """The requested onnxruntime providers, checked; by default CUDA where this onnxruntime
+    build has it, then the CPU."""
+    available = ort.get_available_providers()
+    if not requested:
+        return [p for p in ("CUDAExecutionProvider", "CPUExecutionProvider") if p in available]
+    unknown = [p for p in requested if p not in available]
+    if unknown:
+        raise ScopeError(f"{model}: execution provider {unknown[0]} not available (have {', '.join(available)})")
+    return requested
+
+
 def _open_session(path: Path, providers: list[str] | None, threads: int) -> ort.InferenceSession:
     if not path.is_file():
         raise ScopeError(f"{path}: detector model not found")
@@ -184,12 +196,9 @@ def _open_session(path: Path, providers: list[str] | None, threads: int) -> ort.
     # Idle pool threads spinning after each call would steal the cores that decoding,
     # tracking and encoding run on between the (sparse) detector calls.
     options.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    available = ort.get_available_providers()
-    unknown = [p for p in providers or [] if p not in available]
-    if unknown:
-        raise ScopeError(f"{path}: execution provider {unknown[0]} not available (have {', '.join(available)})")
+    chosen = execution_providers(providers, path)
     try:
-        return ort.InferenceSession(str(path), options, providers=providers or ["CPUExecutionProvider"])
+        return ort.InferenceSession(str(path), options, providers=chosen)
     except Exception as exc:  # onnxruntime raises several unrelated types for unreadable files
         raise ScopeError(f"{path}: not a loadable ONNX model ({str(exc).splitlines()[0][:200]})") from None
 

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
+from scopecli.detector import execution_providers
 from scopecli.errors import ScopeError
 from scopecli.policies import SKIP, Plan, Policy
 from scopecli.tiles import TileGrid, parse_grid
@@ -29,8 +30,9 @@ class ScopeNetPolicy(Policy):
         path = Path(path)
         if not path.is_file():
             raise ScopeError(f"{path}: policy model not found")
+        chosen = execution_providers(providers, path)
         try:
-            self.session = ort.InferenceSession(str(path), providers=providers or ["CPUExecutionProvider"])
+            self.session = ort.InferenceSession(str(path), providers=chosen)
         except Exception as exc:
             raise ScopeError(f"{path}: not a loadable ONNX model ({str(exc).splitlines()[0][:200]})") from None
         meta = self.session.get_modelmeta().custom_metadata_map
