@@ -258,6 +258,81 @@ class Job:
         return record
 
 
+SYNTH_EXAMPLES = """
+\b
+Examples:
+  scope synth data/ --seed 3 --frames 300                         # procedural roads, 1080p
+  scope synth data/ --size 3840x2160 --objects 200 --name city4k
+  scope synth data/ --background still.jpg --labels still.txt     # fly over a labelled photo
+"""
+
+
+@main.command(epilog=SYNTH_EXAMPLES)
+@click.argument("output", type=click.Path(file_okay=False, path_type=Path))
+@click.option("--name", help="Sequence name (default: procedural-<seed> or flyover-<photo>-<seed>).")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--frames", type=click.IntRange(1), default=300, show_default=True)
+@click.option("--size", default="1920x1080", show_default=True, help="Frame size, WIDTHxHEIGHT.")
+@click.option("--fps", type=click.FloatRange(min=1), default=30.0, show_default=True)
+@click.option("--objects", type=click.IntRange(0), default=80, show_default=True, help="Vehicles (procedural).")
+@click.option("--speed", type=click.FloatRange(0), default=3.0, show_default=True, help="Top vehicle speed, px/frame.")
+@click.option("--altitude-change", type=click.FloatRange(0, 0.5), default=0.15, show_default=True,
+              help="Zoom swing as the camera climbs and descends.")
+@click.option("--roll", type=click.FloatRange(0, 20), default=2.0, show_default=True, help="Camera roll, degrees.")
+@click.option("--background", type=click.Path(dir_okay=False, path_type=Path), help="Aerial photo to fly over.")
+@click.option("--labels", type=click.Path(dir_okay=False, path_type=Path), help="YOLO labels of the photo.")
+@click.option("--names", type=click.Path(dir_okay=False, path_type=Path), help="Class names of the labels.")
+@click.option("--video/--no-video", default=True, help="Also write <name>.mp4.")
+def synth(output: Path, name: str | None, seed: int, frames: int, size: str, fps: float, objects: int, speed: float,
+          altitude_change: float, roll: float, background: Path | None, labels: Path | None, names: Path | None,
+          video: bool) -> None:
+    """Render a synthetic aerial sequence with exact boxes, in VisDrone-VID layout.
+
+    OUTPUT gets sequences/<name>/0000001.jpg..., annotations/<name>.txt and <name>.mp4;
+    every command that reads data (eval, train) reads it.
+    """
+    from scopecli import synth as synthetic
+
+    _setup_logging(False)
+    ctx = click.get_current_context()
+    try:
+        width, height = _size(size, "--size")
+        if background is not None:
+            scene = _flyover(background, labels, names, width, height, seed, frames, altitude_change, roll)
+            name = name or f"flyover-{background.stem}-{seed}"
+        elif labels is not None:
+            raise ScopeError("--labels needs --background (the photo they label)")
+        else:
+            scene = synthetic.ProceduralScene(width, height, objects, seed, size_range=(24, 56), speed=speed,
+                                              pan=(2.0, 1.0), roads=True, trees=4.0, altitude_change=altitude_change,
+                                              roll_degrees=roll, frames_hint=frames)
+            name = name or f"procedural-{seed}"
+        _prepare_output(output)
+        seq = synthetic.write_visdrone(output, name, scene, frames, fps, video)
+    except ScopeError as exc:
+        click.echo(f"scope: {exc}", err=True)
+        ctx.exit(EXIT_USAGE)
+    click.echo(json.dumps({"sequence": str(seq), "annotations": str(output / "annotations" / f"{name}.txt"),
+                           "frames": frames, "size": [width, height]}))
+
+
+def _flyover(background: Path, labels: Path | None, names: Path | None, width: int, height: int, seed: int,
+             frames: int, altitude_change: float, roll: float):
+    import cv2
+
+    from scopecli.datasets import find_names, read_labels_file
+    from scopecli.synth import FlyOver
+
+    image = cv2.imread(str(background), cv2.IMREAD_COLOR)
+    if image is None:
+        raise ScopeError(f"{background}: not a readable image")
+    if labels is None:
+        raise ScopeError("--background needs --labels (YOLO boxes of the photo)")
+    class_names = [l.strip() for l in names.read_text().splitlines() if l.strip()] if names else find_names(labels.parent)
+    xyxy, category = read_labels_file(labels, image.shape[1], image.shape[0], class_names)
+    return FlyOver(image, xyxy, list(category), width, height, seed, frames, altitude_change, roll)
+
+
 def _grid(value: str) -> tuple[int, int]:
     try:
         return parse_grid(value)
