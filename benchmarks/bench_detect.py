@@ -15,7 +15,6 @@ frame. Fixed schedules need no observation; the "+obs" row renders it anyway, to
 from __future__ import annotations
 
 import argparse
-import resource
 import subprocess
 import sys
 import tempfile
@@ -24,65 +23,22 @@ from pathlib import Path
 import numpy as np
 
 from scopecli import pipeline
-from scopecli.detections import Detections
 from scopecli.detector import OnnxDetector
+from scopecli.evaluate import IdealDetector, Recording
 from scopecli.motion import make_motion
-from scopecli.policies import Policy, make_policy
+from scopecli.policies import make_policy
 from scopecli.source import VideoSource
 from scopecli.synth import ProceduralScene, write_video
-from scopecli.tiles import region
 from scopecli.tracker import Tracker
 from scopecli.writers import OUTPUT_SUFFIXES, open_writers
 
 YOLOX = Path(__file__).resolve().parents[2] / "shared" / "models" / "yolox_nano" / "yolox_nano.onnx"
 
 
-class Recording(Policy):
-    """Wraps a policy to remember its last plan (and, with observe=True, to ask for observations)."""
-
-    def __init__(self, inner: Policy, observe: bool = False) -> None:
-        self.inner, self.needs_observation = inner, observe or inner.needs_observation
-        self.name = inner.name + ("+obs" if observe else "")
-        self.uses_tiles = inner.uses_tiles
-
-    def reset(self, grid) -> None:
-        super().reset(grid)
-        self.inner.reset(grid)
-
-    def plan(self, frame_index, observation):
-        self.last = self.inner(frame_index, observation)
-        return self.last
-
-
-class TruthAtCost:
-    """Runs the real detector on the crops, answers with the true boxes inside each crop."""
-
-    def __init__(self, detector: OnnxDetector, truth: list, policy: Recording) -> None:
-        self.detector, self.truth, self.policy, self.index = detector, truth, policy, -1
-
-    def frames(self, source):
-        for self.index, frame in enumerate(source):
-            yield frame
-
-    def __call__(self, crops: list[np.ndarray]) -> list[Detections]:
-        self.detector(crops)
-        t = self.truth[self.index]
-        out = []
-        for k in self.policy.last:
-            x0, y0, x1, y1 = region(self.policy.grid, k)
-            inside = (t.xyxy[:, 0] >= x0) & (t.xyxy[:, 1] >= y0) & (t.xyxy[:, 2] <= x1) & (t.xyxy[:, 3] <= y1)
-            xyxy = t.xyxy[inside] - np.array([x0, y0, x0, y0], np.float32)
-            out.append(Detections(xyxy, np.full(len(xyxy), 0.9), np.zeros(len(xyxy))))
-        return out
-
-
 def run_row(clip: Path, spec: str, detector: OnnxDetector, truth: list | None, out: Path, observe: bool = False) -> dict:
     source = VideoSource(clip)
     policy = Recording(make_policy(spec), observe)
-    frames, det = iter(source), detector
-    if truth is not None:
-        det = TruthAtCost(detector, truth, policy)
-        frames = det.frames(source)
+    det = detector if truth is None else IdealDetector(truth, policy, cost=detector)
     name = f"{spec.replace(':', '_')}{'_obs' if observe else ''}{'_truth' if truth else ''}"
     targets = {k: out / f"{name}{s}" for k, s in OUTPUT_SUFFIXES.items() if k != "summary"}
     writers = open_writers(targets, detector.names, name, source.width, source.height, source.fps)
@@ -96,7 +52,7 @@ def run_row(clip: Path, spec: str, detector: OnnxDetector, truth: list | None, o
         return result
 
     tracker.update = counting_update
-    stats = pipeline.run(frames, name, policy, det, tracker, writers, pipeline.GridSpec())
+    stats = pipeline.run(source, name, policy, det, tracker, writers, pipeline.GridSpec())
     writers.commit()
     s = stats.summary()
     ms = s["ms_per_frame"]

@@ -94,34 +94,77 @@ def main() -> None:
     """scope: a learned policy picks where the detector looks in high-resolution aerial video."""
 
 
+def _with(options: list) -> object:
+    def decorate(f: object) -> object:
+        for option in reversed(options):
+            f = option(f)
+        return f
+
+    return decorate
+
+
+CONFIG = click.option("--config", type=click.Path(dir_okay=False), callback=_load_config, is_eager=True,
+                      expose_value=False, help="YAML file of options (keys as the long option names); flags override it.")
+DETECTOR_OPTIONS = [
+    click.option("--detector-format", type=click.Choice(["auto", *FAMILIES]), default="auto", show_default=True,
+                 help="Output layout of the detector; auto reads it off the model."),
+    click.option("--labels", type=click.Path(dir_okay=False), help="Class names, one per line (else from the model)."),
+    click.option("--conf", type=click.FloatRange(0, 1), default=0.25, show_default=True, help="Confidence threshold."),
+    click.option("--nms-iou", type=click.FloatRange(0, 1), default=0.45, show_default=True, help="IoU of class-aware NMS."),
+    click.option("--classes", help="Keep only these classes, by name: car,truck,bus."),
+    click.option("--class-map", help="Rename classes, merging them: truck=vehicle,car=vehicle."),
+    click.option("--providers", help="onnxruntime execution providers, in order (default: CUDA where available, else CPU)."),
+    click.option("--threads", type=click.IntRange(0), default=0, help="Detector threads (0: onnxruntime's choice)."),
+]
+VIEW_OPTIONS = [
+    click.option("--policy-model", type=click.Path(path_type=Path), help="ScopeNet ONNX model for --policy scopenet."),
+    click.option("--grid", default="2x3", show_default=True, help="Zoom grid, ROWSxCOLS."),
+    click.option("--overlap", type=click.FloatRange(0, 0.9), default=0.0, show_default=True, help="Tile overlap fraction."),
+    click.option("--obs-size", default="640x360", show_default=True, help="Policy observation size, WIDTHxHEIGHT."),
+]
+TRACKER_OPTIONS = [
+    click.option("--tracker", type=click.Choice(TRACKERS), default="flow", show_default=True,
+                 help="flow: fast multi-object optical flow; csrt, kcf: OpenCV per-object trackers."),
+    click.option("--match-iou", type=click.FloatRange(0, 1), default=0.3, show_default=True,
+                 help="Least IoU for a detection to continue a track."),
+    click.option("--max-misses", type=click.IntRange(1), default=2, show_default=True,
+                 help="Looks in a row that miss a track before it ends."),
+    click.option("--max-lost", type=click.IntRange(0), default=30, show_default=True,
+                 help="Frames in a row the tracker may lose an object before its track ends."),
+]
+
+
+def build_detector(o: dict, path: Path) -> OnnxDetector:
+    return OnnxDetector(path, fmt=o["detector_format"], conf=o["conf"], nms_iou=o["nms_iou"],
+                        classes=_csv(o["classes"]), class_map=_class_map(o["class_map"]), labels=o["labels"],
+                        providers=_csv(o["providers"]), threads=o["threads"])
+
+
+def build_tracker(o: dict) -> Tracker:
+    return Tracker(make_motion(o["tracker"]), o["match_iou"], o["max_misses"], o["max_lost"])
+
+
+def view_settings(ctx: click.Context, o: dict, policy: object) -> tuple[pipeline.GridSpec, tuple[int, int]]:
+    """Grid and observation size: a ScopeNet model's own, unless given on the command line."""
+    rows, cols = _grid(o["grid"])
+    grid, obs = pipeline.GridSpec(rows, cols, o["overlap"]), _size(o["obs_size"], "--obs-size")
+    if hasattr(policy, "obs_size"):
+        if ctx.get_parameter_source("grid").name == "DEFAULT":
+            grid = pipeline.GridSpec(policy.rows, policy.cols, policy.overlap)
+        if ctx.get_parameter_source("obs_size").name == "DEFAULT":
+            obs = policy.obs_size
+    return grid, obs
+
+
 @main.command(epilog=EXAMPLES)
 @click.argument("inputs", nargs=-1)
 @click.option("-o", "--output", type=click.Path(path_type=Path), required=True, help="Folder for the outputs.")
-@click.option("--config", type=click.Path(dir_okay=False), callback=_load_config, is_eager=True, expose_value=False,
-              help="YAML file of options (keys as the long option names); flags override it.")
+@CONFIG
 @click.option("--detector", type=click.Path(path_type=Path), required=True, help="ONNX detector model.")
-@click.option("--detector-format", type=click.Choice(["auto", *FAMILIES]), default="auto", show_default=True,
-              help="Output layout of the detector; auto reads it off the model.")
-@click.option("--labels", type=click.Path(dir_okay=False), help="Class names, one per line (else from the model).")
-@click.option("--conf", type=click.FloatRange(0, 1), default=0.25, show_default=True, help="Confidence threshold.")
-@click.option("--nms-iou", type=click.FloatRange(0, 1), default=0.45, show_default=True, help="IoU of class-aware NMS.")
-@click.option("--classes", help="Keep only these classes, by name: car,truck,bus.")
-@click.option("--class-map", help="Rename classes, merging them: truck=vehicle,car=vehicle.")
-@click.option("--providers", help="onnxruntime execution providers, in order (default: CUDA where available, else CPU).")
-@click.option("--threads", type=click.IntRange(0), default=0, help="Detector threads (0: onnxruntime's choice).")
+@_with(DETECTOR_OPTIONS)
 @click.option("--policy", default="round-robin:4", show_default=True, help=f"Where to look: {', '.join(POLICY_NAMES)}.")
-@click.option("--policy-model", type=click.Path(path_type=Path), help="ScopeNet ONNX model for --policy scopenet.")
-@click.option("--grid", default="2x3", show_default=True, help="Zoom grid, ROWSxCOLS.")
-@click.option("--overlap", type=click.FloatRange(0, 0.9), default=0.0, show_default=True, help="Tile overlap fraction.")
-@click.option("--obs-size", default="640x360", show_default=True, help="Policy observation size, WIDTHxHEIGHT.")
-@click.option("--tracker", type=click.Choice(TRACKERS), default="flow", show_default=True,
-              help="flow: fast multi-object optical flow; csrt, kcf: OpenCV per-object trackers.")
-@click.option("--match-iou", type=click.FloatRange(0, 1), default=0.3, show_default=True,
-              help="Least IoU for a detection to continue a track.")
-@click.option("--max-misses", type=click.IntRange(1), default=2, show_default=True,
-              help="Looks in a row that miss a track before it ends.")
-@click.option("--max-lost", type=click.IntRange(0), default=30, show_default=True,
-              help="Frames in a row the tracker may lose an object before its track ends.")
+@_with(VIEW_OPTIONS)
+@_with(TRACKER_OPTIONS)
 @click.option("--fps", type=click.FloatRange(min=0, min_open=True), help="Frame rate of image folders (default 30).")
 @click.option("--mot/--no-mot", default=True, help="Write <name>.mot.txt.")
 @click.option("--visdrone/--no-visdrone", default=True, help="Write <name>.visdrone.txt.")
@@ -167,21 +210,9 @@ class Job:
         self.output, self.quiet, self.o = output, quiet, o
         self.names: dict[str, Path] = {}
         self.enabled = [k for k in OUTPUT_SUFFIXES if o[k]]
-        self.detector = OnnxDetector(
-            o["detector"], fmt=o["detector_format"], conf=o["conf"], nms_iou=o["nms_iou"],
-            classes=_csv(o["classes"]), class_map=_class_map(o["class_map"]), labels=o["labels"],
-            providers=_csv(o["providers"]), threads=o["threads"],
-        )
-        rows, cols = _grid(o["grid"])
-        self.grid = pipeline.GridSpec(rows, cols, o["overlap"])
-        self.obs_size = _size(o["obs_size"], "--obs-size")
+        self.detector = build_detector(o, o["detector"])
         policy = make_policy(o["policy"], o["policy_model"], _csv(o["providers"]))  # fails early if bad
-        if hasattr(policy, "obs_size"):
-            default = ctx.get_parameter_source
-            if default("grid").name == "DEFAULT":
-                self.grid = pipeline.GridSpec(policy.rows, policy.cols, policy.overlap)
-            if default("obs_size").name == "DEFAULT":
-                self.obs_size = policy.obs_size
+        self.grid, self.obs_size = view_settings(ctx, o, policy)
 
     def targets(self, name: str) -> dict[str, Path]:
         return {k: self.output / f"{name}{OUTPUT_SUFFIXES[k]}" for k in self.enabled}
@@ -224,7 +255,7 @@ class Job:
         bar = tqdm(total=source.count, desc=source.name, unit="frame", file=sys.stderr, disable=self.quiet, leave=False)
         try:
             writers = open_writers(targets, self.detector.names, source.name, source.width, source.height, source.fps)
-            tracker = Tracker(make_motion(self.o["tracker"]), self.o["match_iou"], self.o["max_misses"], self.o["max_lost"])
+            tracker = build_tracker(self.o)
             policy = make_policy(self.o["policy"], self.o["policy_model"], _csv(self.o["providers"]))
 
             def progress(s: pipeline.RunStats) -> None:
@@ -331,6 +362,123 @@ def _flyover(background: Path, labels: Path | None, names: Path | None, width: i
     class_names = [l.strip() for l in names.read_text().splitlines() if l.strip()] if names else find_names(labels.parent)
     xyxy, category = read_labels_file(labels, image.shape[1], image.shape[0], class_names)
     return FlyOver(image, xyxy, list(category), width, height, seed, frames, altitude_change, roll)
+
+
+EVAL_EXAMPLES = """
+\b
+Examples:
+  scope eval --data data/ --detector yolox_nano.onnx --classes car,truck,bus --categories car,van,truck,bus
+  scope eval --data visdrone/ --detector ideal --policy scopenet --policy-model policy.onnx --policy oracle
+  scope eval --data data/ --detector model.onnx -o results/ --policy tiles --policy interval:5
+"""
+DEFAULT_EVAL_POLICIES = ("full-frame", "tiles", "interval:5", "round-robin:4", "oracle")
+
+
+@main.command(name="eval", epilog=EVAL_EXAMPLES)
+@CONFIG
+@click.option("--data", "data", multiple=True, required=True, type=click.Path(path_type=Path),
+              help="Annotated sequences (VisDrone, MOTChallenge or YOLO layout); repeatable.")
+@click.option("--detector", required=True, help="ONNX detector, or 'ideal' for ground truth inside each zoom.")
+@_with(DETECTOR_OPTIONS)
+@click.option("--policy", "policies", multiple=True, help=f"Policies to compare (repeatable; also oracle, random[:R]). "
+              f"Default: {', '.join(DEFAULT_EVAL_POLICIES)}.")
+@_with(VIEW_OPTIONS)
+@_with(TRACKER_OPTIONS)
+@click.option("--categories", help="Dataset categories to score, by name: car,van,truck,bus (default: all).")
+@click.option("--containment", default=",".join(f"{c:.1f}" for c in (0.5, 0.6, 0.7, 0.8, 0.9, 1.0)), show_default=True,
+              help="Containment thresholds of the ideal-recall table.")
+@click.option("--ideal-recall/--no-ideal-recall", default=True, help="Also the ideal detector and tracker recall table.")
+@click.option("-o", "--output", type=click.Path(file_okay=False, path_type=Path), help="Folder for CSV, JSON and plots.")
+@click.option("-q", "--quiet", is_flag=True, help="No log lines.")
+@click.pass_context
+def evaluate(ctx: click.Context, data: tuple[Path, ...], detector: str, policies: tuple[str, ...], categories: str | None,
+             containment: str, ideal_recall: bool, output: Path | None, quiet: bool, **o: object) -> None:
+    """Run policies through the same pipeline over annotated sequences and compare them.
+
+    Prints Markdown tables: per policy, AP@0.5, AP@[.5:.95], MOTA, IDF1 and the cost
+    (key-frames, detector calls and megapixels per frame, fps, ms per stage); then the recall
+    of each policy alone with an ideal detector and tracker, against round-robin and random
+    at the same key-frame ratio and the oracle. Tracking always uses the real tracker.
+    """
+    from scopecli import evaluate as ev
+    from scopecli.datasets import open_dataset
+
+    _setup_logging(quiet)
+    try:
+        _need_eval_extra()
+        seqs = [s.select(_csv(categories)) for d in data for s in open_dataset(d)]
+        specs = list(policies or DEFAULT_EVAL_POLICIES)
+        det = None if detector == "ideal" else build_detector(o, Path(detector))
+        probe = next((s for s in specs if s.startswith("scopenet")), None)
+        view_policy = make_policy(probe, o["policy_model"], _csv(o["providers"])) if probe else None
+        for spec in specs:  # fail early on a bad name
+            if spec.partition(":")[0] not in ("oracle", "random"):
+                make_policy(spec, o["policy_model"], _csv(o["providers"]))
+        grid_spec, obs_size = view_settings(ctx, o, view_policy)
+        thresholds = [float(c) for c in _csv(containment) or []]
+        if output is not None:
+            _prepare_output(output)
+    except (ScopeError, ValueError) as exc:
+        click.echo(f"scope: {exc}", err=True)
+        ctx.exit(EXIT_USAGE)
+    notes = [f"{s.name}: no track ids in the labels; ids assigned by IoU association of consecutive frames"
+             for s in seqs if s.ids_assigned]
+    frames = sum(len(s.truth) for s in seqs)
+    log.info(f"{len(seqs)} sequences, {frames} frames, {sum(len(t.xyxy) for s in seqs for t in s.truth)} boxes")
+    try:
+        rows = []
+        for spec in specs:
+            run = ev.run_policy(seqs, spec, det, lambda: build_tracker(o), grid_spec, obs_size,
+                                policy_model=o["policy_model"], providers=_csv(o["providers"]))
+            rows.append(ev.score(run, seqs))
+            log.info(f"{run.name}: AP@0.5 {rows[-1]['AP50']:.3f}, {run.stats.summary()['fps']} fps")
+        recall = ev.recall_rows(seqs, specs, grid_spec, obs_size, thresholds, o["policy_model"],
+                                _csv(o["providers"])) if ideal_recall else []
+    except ScopeError as exc:
+        click.echo(f"scope: {exc}", err=True)
+        ctx.exit(EXIT_INPUT_FAILED)
+    detector_name = "ideal detector" if det is None else Path(detector).name
+    text = [f"Pipeline ({detector_name}, {o['tracker']} tracker, {frames} frames in {len(seqs)} sequences):", "",
+            ev.markdown(rows, ev.PIPELINE_COLUMNS)]
+    if recall:
+        text += ["", "Policy alone, ideal detector and ideal tracker (recall of object-frames):", "",
+                 ev.markdown(recall, ev.recall_columns(thresholds))]
+    text += [f"\nNote: {n}" for n in notes]
+    click.echo("\n".join(text))
+    if output is not None:
+        _save_eval(output, rows, recall, thresholds, notes)
+
+
+def _need_eval_extra() -> None:
+    import importlib.util
+
+    missing = [m for m in ("pycocotools", "motmetrics", "matplotlib") if importlib.util.find_spec(m) is None]
+    if missing:
+        raise ScopeError(f"scope eval needs {', '.join(missing)}: pip install 'scope[eval]'")
+
+
+def _save_eval(output: Path, rows: list[dict], recall: list[dict], thresholds: list[float], notes: list[str]) -> None:
+    import csv
+    import io
+
+    from scopecli import evaluate as ev
+
+    def csv_text(table: list[dict]) -> str:
+        buffer = io.StringIO()
+        keys = [k for k in table[0] if k != "pr"]
+        writer = csv.DictWriter(buffer, keys, extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(table)
+        return buffer.getvalue()
+
+    plain = [{k: v for k, v in r.items() if k != "pr"} for r in rows]
+    write_atomic(output / "pipeline.csv", csv_text(plain))
+    if recall:
+        write_atomic(output / "ideal_recall.csv", csv_text(recall))
+        ev.plot_recall(recall, thresholds, output / "ideal_recall.png")
+    write_atomic(output / "eval.json", json.dumps({"pipeline": plain, "ideal_recall": recall, "notes": notes}, indent=2) + "\n")
+    for r in rows:
+        ev.plot_pr(r, output / f"pr_{r['policy'].replace(':', '_').replace('+', '_')}.png")
 
 
 def _grid(value: str) -> tuple[int, int]:

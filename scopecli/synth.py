@@ -93,7 +93,8 @@ class Camera:
         m = self.matrix(t)
         exact = np.allclose(m[:, :2], np.eye(2)) and np.allclose(m[:, 2], np.round(m[:, 2]))
         flags = cv2.INTER_NEAREST if exact else cv2.INTER_LINEAR
-        return cv2.warpAffine(world, m, (self.width, self.height), flags=flags, borderMode=cv2.BORDER_REFLECT), m
+        # Outside the world is black: a mirrored border would show unlabelled copies of objects.
+        return cv2.warpAffine(world, m, (self.width, self.height), flags=flags, borderMode=cv2.BORDER_CONSTANT), m
 
 
 def project(world_xyxy: np.ndarray, m: np.ndarray, width: int, height: int, min_visible: float = 0.5):
@@ -276,14 +277,24 @@ class FlyOver:
         self.category = np.array(category, dtype=object)
         self.width, self.height = width, height
         wh, ww = background.shape[:2]
-        zoom = max(width / ww, height / wh, min(1.0, 0.6 * ww / width))  # frame never larger than the photo
-        view_w, view_h = width / zoom, height / zoom
-        span_x, span_y = max(ww - view_w * 1.25, 0), max(wh - view_h * 1.25, 0)
+        zoom = min(1.0, 0.6 * ww / width)
+        while True:  # the whole view, at the lowest altitude and widest roll, stays on the photo
+            half_x, half_y = self._half_extent(width / zoom / (1 - altitude_change), height / zoom / (1 - altitude_change),
+                                               roll_degrees)
+            if 2 * half_x <= ww and 2 * half_y <= wh:
+                break
+            zoom *= 1.1
+        span_x, span_y = ww - 2 * half_x, wh - 2 * half_y
         sx, sy = rng.choice([-1, 1], 2)
         start = (ww / 2 - sx * span_x / 2, wh / 2 - sy * span_y / 2)
         pan = (sx * span_x / frames_hint, sy * span_y / frames_hint * rng.uniform(0.3, 1.0))
-        self.camera = Camera(width, height, start, pan, zoom, altitude_change, roll_degrees, 0.05 * view_w, frames_hint)
+        self.camera = Camera(width, height, start, pan, zoom, altitude_change, roll_degrees, 0.0, frames_hint)
         self.index = 0
+
+    @staticmethod
+    def _half_extent(view_w: float, view_h: float, roll_degrees: float) -> tuple[float, float]:
+        a = math.radians(roll_degrees)
+        return (view_w * math.cos(a) + view_h * math.sin(a)) / 2, (view_w * math.sin(a) + view_h * math.cos(a)) / 2
 
     def frames(self, count: int) -> Iterator[Frame]:
         for _ in range(count):

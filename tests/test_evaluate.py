@@ -1,0 +1,126 @@
+"""Scores on hand-made cases with known answers, and `scope synth` / `scope eval` end to end."""
+
+import json
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from scopecli.cli import main
+from scopecli.datasets import FrameTruth, open_dataset
+from scopecli.detections import Detections
+from scopecli.evaluate import coco_ap, ideal_recall, make_eval_policy, mot_metrics
+from scopecli.pipeline import GridSpec
+from scopecli.policies import Policy, SKIP
+from scopecli.synth import ProceduralScene, write_visdrone
+
+TWO = np.array([[0, 0, 10, 10], [20, 20, 30, 30]], np.float32)
+
+
+def truth(xyxy=TWO, ids=(1, 2), ignore=None):
+    return FrameTruth(xyxy, np.array(ids), np.array(["car"] * len(xyxy), dtype=object),
+                      np.zeros((0, 4), np.float32) if ignore is None else np.array(ignore, np.float32))
+
+
+def dets(xyxy, scores, ids=None):
+    return Detections(np.array(xyxy, np.float32).reshape(-1, 4), scores, np.zeros(len(scores)),
+                      np.arange(1, len(scores) + 1) if ids is None else ids)
+
+
+def test_ap_perfect_one_missed_and_false_positive():
+    assert coco_ap([truth()], [dets(TWO, [0.9, 0.8])])["AP50"] == pytest.approx(1.0)
+    assert coco_ap([truth()], [dets(TWO[:1], [0.9])])["AP50"] == pytest.approx(51 / 101)  # recall stops at 0.5
+    # a false positive scored above both hits: precision 1/2 at recall 0.5, 2/3 at recall 1
+    fp = coco_ap([truth()], [dets([[50, 50, 60, 60], *TWO], [0.95, 0.9, 0.8])])
+    assert fp["AP50"] == pytest.approx(2 / 3, abs=0.01)
+
+
+def test_detections_in_ignore_regions_are_not_false_positives():
+    t = truth(ignore=[[40, 40, 80, 80]])
+    assert coco_ap([t], [dets([[50, 50, 60, 60], *TWO], [0.95, 0.9, 0.8])])["AP50"] == pytest.approx(1.0)
+
+
+def test_ap_counts_up_to_500_detections_per_frame():
+    xs = np.arange(300, dtype=np.float32) * 12
+    many = np.stack([xs, xs * 0, xs + 10, xs * 0 + 10], 1)
+    t = FrameTruth(many, np.arange(300), np.array(["car"] * 300, dtype=object))
+    assert coco_ap([t], [dets(many, np.linspace(0.9, 0.5, 300))])["AP50"] == pytest.approx(1.0)
+
+
+def test_mot_metrics_see_an_id_switch():
+    frames = [truth(), truth()]
+    perfect = mot_metrics([frames], [[dets(TWO, [1, 1], [1, 2]), dets(TWO, [1, 1], [1, 2])]])
+    assert perfect == {"MOTA": 1.0, "IDF1": 1.0}
+    swapped = mot_metrics([frames], [[dets(TWO, [1, 1], [1, 2]), dets(TWO, [1, 1], [2, 1])]])
+    assert swapped["MOTA"] == pytest.approx(0.5) and swapped["IDF1"] < 1.0
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    root = tmp_path_factory.mktemp("tiny")
+    scene = ProceduralScene(480, 270, n_objects=20, seed=3, size_range=(16, 30), roads=True, frames_hint=24, speed=2)
+    write_visdrone(root, "tiny", scene, 24, video=False)
+    return root
+
+
+class Never(Policy):
+    name = "never"
+
+    def plan(self, frame_index, observation):
+        return SKIP
+
+
+def test_ideal_recall_orders_policies_sensibly(tiny):
+    (seq,) = open_dataset(tiny)
+    grid = GridSpec().build(480, 270, "tiny")
+    every = ideal_recall(seq, lambda tracked: make_eval_policy("tiles", seq, tracked, 0.25), grid)
+    never = ideal_recall(seq, lambda tracked: Never(), grid)
+    oracle = ideal_recall(seq, lambda tracked: make_eval_policy("oracle", seq, tracked, 0.25), grid)
+    rr = ideal_recall(seq, lambda tracked: make_eval_policy("round-robin:4", seq, tracked, 0.25), grid)
+    assert every.recall[0.5] == pytest.approx(1.0) and every.keyframe_ratio == 1.0
+    assert never.recall[0.5] == 0.0 and never.keyframe_ratio == 0.0
+    assert oracle.recall[1.0] >= rr.recall[1.0]
+    assert every.recall[1.0] <= every.recall[0.5]  # stricter containment never tracks more
+
+
+def test_scope_synth_writes_a_visdrone_sequence(tmp_path):
+    result = CliRunner().invoke(main, ["synth", str(tmp_path), "--frames", "5", "--size", "320x180", "--seed", "1"])
+    assert result.exit_code == 0, result.output
+    record = json.loads(result.stdout)
+    assert record["frames"] == 5
+    assert len(list((tmp_path / "sequences" / "procedural-1").glob("*.jpg"))) == 5
+    assert (tmp_path / "procedural-1.mp4").exists() and (tmp_path / "annotations" / "procedural-1.txt").exists()
+    bad = CliRunner().invoke(main, ["synth", str(tmp_path), "--labels", str(tmp_path / "x.txt")])
+    assert bad.exit_code == 2 and "--labels needs --background" in bad.stderr
+
+
+def test_scope_eval_end_to_end_with_the_ideal_detector(tiny, tmp_path):
+    out = tmp_path / "results"
+    result = CliRunner().invoke(main, ["eval", "--data", str(tiny), "--detector", "ideal", "-o", str(out), "-q",
+                                       "--policy", "tiles", "--policy", "round-robin:4", "--policy", "oracle"])
+    assert result.exit_code == 0, result.output
+    assert "| tiles |" in result.stdout and "| oracle |" in result.stdout and "recall @1.0" in result.stdout
+    report = json.loads((out / "eval.json").read_text())
+    rows = {r["policy"]: r for r in report["pipeline"]}
+    assert rows["tiles"]["AP50"] > 0.9 and rows["tiles"]["detector_calls_per_frame"] == 6
+    assert rows["round-robin:4"]["keyframe_ratio"] == pytest.approx(0.25)
+    assert [r["policy"] for r in report["ideal_recall"]] == ["round-robin:4", "random:0.25", "oracle"]
+    for name in ("pipeline.csv", "ideal_recall.csv", "ideal_recall.png", "pr_tiles.png", "pr_oracle.png"):
+        assert (out / name).stat().st_size > 0
+
+
+def test_scope_eval_with_an_onnx_detector_and_bad_inputs(tiny, tmp_path):
+    from test_cli import detector as _  # noqa: F401
+    from conftest import constant_model
+
+    out = np.zeros((1, 6, 84), np.float32)
+    out[0, :, 40] = [32, 32, 12, 8, 0.9, 0.1]
+    model = constant_model(tmp_path / "d.onnx", {"output0": out}, metadata={"names": "{0: 'car', 1: 'truck'}"})
+    ok = CliRunner().invoke(main, ["eval", "--data", str(tiny), "--detector", str(model), "--policy", "round-robin",
+                                   "--no-ideal-recall", "-q"])
+    assert ok.exit_code == 0, ok.output
+    assert "| round-robin |" in ok.stdout
+    missing = CliRunner().invoke(main, ["eval", "--data", str(tmp_path / "nothing"), "--detector", "ideal"])
+    assert missing.exit_code == 2 and "no such folder" in missing.stderr
+    unknown = CliRunner().invoke(main, ["eval", "--data", str(tiny), "--detector", "ideal", "--categories", "boat"])
+    assert unknown.exit_code == 2 and "none of the categories boat occur" in unknown.stderr
