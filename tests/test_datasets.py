@@ -13,6 +13,16 @@ from scopecli.synth import FlyOver, ProceduralScene, write_visdrone
 from conftest import KIT_MOS, need
 
 
+@pytest.fixture
+def warnings_log(caplog):
+    """Warnings of the `scope` logger (the CLI stops it propagating to the root logger)."""
+    logger = logging.getLogger("scope")
+    logger.addHandler(caplog.handler)
+    caplog.handler.setLevel(logging.WARNING)
+    yield caplog
+    logger.removeHandler(caplog.handler)
+
+
 def frames(folder, count=3, size=(200, 120)):
     folder.mkdir(parents=True)
     for i in range(count):
@@ -63,12 +73,11 @@ def test_malformed_visdrone_lines_name_file_and_line(tmp_path, line, message):
         open_dataset(root)
 
 
-def test_boxes_outside_the_image_are_clipped_or_dropped_with_a_warning(tmp_path, caplog):
+def test_boxes_outside_the_image_are_clipped_or_dropped_with_a_warning(tmp_path, warnings_log):
     root = visdrone(tmp_path, ["1,1,190,100,30,40,1,4,0,0", "1,2,300,10,20,20,1,4,0,0", "1,3,10,10,0,5,1,4,0,0"])
-    with caplog.at_level(logging.WARNING, logger="scope"):
-        (seq,) = open_dataset(root)
+    (seq,) = open_dataset(root)
     np.testing.assert_allclose(seq.truth[0].xyxy, [[190, 100, 200, 120]])
-    text = caplog.text
+    text = warnings_log.text
     assert "seq1.txt:1: box extends outside the 200x120 image; clipped" in text
     assert "seq1.txt:2: box lies outside" in text and "seq1.txt:3: box has no area" in text
 
@@ -91,17 +100,16 @@ def test_mot_challenge_layout(tmp_path):
     assert len(s.truth[1].ignore) == 1  # conf 0: not considered
 
 
-def test_yolo_sequence_gets_ids_by_association_and_warns_on_missing_labels(tmp_path, caplog):
+def test_yolo_sequence_gets_ids_by_association_and_warns_on_missing_labels(tmp_path, warnings_log):
     folder = tmp_path / "seq"
     frames(folder, 3)
     (tmp_path / "my.names").write_text("car\ntruck\n")
     (folder / "0000001.txt").write_text("0 0.25 0.5 0.1 0.1\n1 0.75 0.5 0.1 0.1\n")
     (folder / "0000002.txt").write_text("1 0.76 0.5 0.1 0.1\n0 0.26 0.5 0.1 0.1\n")
-    with caplog.at_level(logging.WARNING, logger="scope"):
-        s = read_yolo(folder)
+    s = read_yolo(folder)
     assert s.ids_assigned
     assert dict(zip(s.truth[0].category, s.truth[0].ids)) == dict(zip(s.truth[1].category, s.truth[1].ids))
-    assert "0000003.txt: no label file" in caplog.text
+    assert "0000003.txt: no label file" in warnings_log.text
     (folder / "0000003.txt").write_text("5 0.5 0.5 0.1 0.1\n")
     with pytest.raises(ScopeError, match=r"0000003.txt:1: class 5 is not in the names file"):
         read_yolo(folder)
