@@ -28,13 +28,23 @@ def load(path: Path, command: click.Command) -> dict[str, object]:
         return {}
     if not isinstance(data, dict):
         raise ScopeError(f"{path}: a config must be a mapping of option: value, got {type(data).__name__}")
-    valid = {p.name for p in command.params if p.name not in ("config",)}
+    params = {}  # key (long option name or parameter name, with underscores) -> parameter
+    for p in command.params:
+        if p.name != "config":
+            for key in [p.name, *(o.lstrip("-") for o in p.opts if o.startswith("--"))]:
+                params[key.replace("-", "_")] = p
     out: dict[str, object] = {}
     for key, value in data.items():
-        name = str(key).replace("-", "_")
-        if name not in valid:
-            close = difflib.get_close_matches(name, sorted(valid), n=1)
+        if str(key).replace("-", "_") not in params:
+            close = difflib.get_close_matches(str(key).replace("-", "_"), sorted(params), n=1)
             hint = f"; did you mean {close[0].replace('_', '-')!r}?" if close else ""
             raise ScopeError(f"{path}: unknown key {key!r}{hint}")
-        out[name] = ",".join(map(str, value)) if isinstance(value, list) and name != "inputs" else value
+        param = params[str(key).replace("-", "_")]
+        name = param.name
+        many = getattr(param, "multiple", False) or param.nargs == -1
+        if isinstance(value, list) and not many:
+            value = ",".join(map(str, value))  # classes: [car, truck] -> "car,truck"
+        elif many and not isinstance(value, list):
+            value = [value]
+        out[name] = value
     return out

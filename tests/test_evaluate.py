@@ -124,3 +124,11 @@ def test_scope_eval_with_an_onnx_detector_and_bad_inputs(tiny, tmp_path):
     assert missing.exit_code == 2 and "no such folder" in missing.stderr
     unknown = CliRunner().invoke(main, ["eval", "--data", str(tiny), "--detector", "ideal", "--categories", "boat"])
     assert unknown.exit_code == 2 and "none of the categories boat occur" in unknown.stderr
+
+
+def test_eval_reads_repeatable_options_from_yaml(tiny, tmp_path):
+    cfg = tmp_path / "eval.yaml"
+    cfg.write_text(f"data: [{tiny}]\ndetector: ideal\npolicy: [tiles, oracle]\nideal-recall: false\n")
+    result = CliRunner().invoke(main, ["eval", "--config", str(cfg), "-q"])
+    assert result.exit_code == 0, result.output
+    assert "| tiles |" in result.stdout and "| oracle |" in result.stdout and "| full-frame |" not in result.stdout
