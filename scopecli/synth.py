@@ -151,7 +151,8 @@ class ProceduralScene:
         wh = int(height * grow + extra[1]) + 2 * margin
         self.world = ground_texture(ww, wh, rng)
         start = (margin + width * grow / 2 + (extra[0] if pan[0] < 0 else 0), margin + height * grow / 2 + (extra[1] if pan[1] < 0 else 0))
-        self.camera = Camera(width, height, start, pan, 1.0, altitude_change, roll_degrees, 0.0, max(frames_hint, 60))
+        drift = 0.03 * min(width, height) if roads else 0.0  # a hand-flown drone wanders a little
+        self.camera = Camera(width, height, start, pan, 1.0, altitude_change, roll_degrees, drift, max(frames_hint, 60))
         if not roads:  # the simple world: the camera pans at integer steps and stays inside
             self.camera.start = (margin + width / 2, margin + height / 2)
         self.sprites, self.pos, self.vel, self.category = [], [], [], []

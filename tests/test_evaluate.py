@@ -132,3 +132,28 @@ def test_eval_reads_repeatable_options_from_yaml(tiny, tmp_path):
     result = CliRunner().invoke(main, ["eval", "--config", str(cfg), "-q"])
     assert result.exit_code == 0, result.output
     assert "| tiles |" in result.stdout and "| oracle |" in result.stdout and "| full-frame |" not in result.stdout
+
+
+def test_ideal_recall_feeds_a_learned_policy_observations_with_marks(tmp_path):
+    import cv2
+
+    from conftest import scopenet_model
+    from scopecli.scopenet import ScopeNetPolicy
+
+    seq_dir = tmp_path / "sequences" / "grey"  # lossless neutral grey: only marks move blue - green
+    seq_dir.mkdir(parents=True)
+    for i in range(10):
+        cv2.imwrite(str(seq_dir / f"{i + 1:07d}.png"), np.full((270, 480, 3), 128, np.uint8))
+    (tmp_path / "annotations").mkdir()
+    lines = [f"{f},{k},{x},40,20,10,1,4,0,0" for f in range(1, 11) for k, x in ((1, 340), (2, 400))]
+    (tmp_path / "annotations" / "grey.txt").write_text("\n".join(lines) + "\n")
+    (seq,) = open_dataset(tmp_path)
+    bias = np.zeros(7, np.float32)
+    bias[3] = 3  # zoom into tile 2 (top right, where both cars are) ...
+    gain = np.zeros((7, 3), np.float32)
+    gain[0, :2] = [2e5, -2e5]  # ... until their marks show: then skip
+    model = scopenet_model(tmp_path / "p.onnx", bias, gain, obs=(160, 90))
+    grid = GridSpec().build(480, 270, "grey")
+    result = ideal_recall(seq, lambda tracked: ScopeNetPolicy(model), grid, obs_size=(160, 90), thresholds=(0.5,))
+    assert result.keyframe_ratio == pytest.approx(0.1)  # one zoom, then the marks make it skip
+    assert result.recall[0.5] == pytest.approx(1.0)
