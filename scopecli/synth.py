@@ -158,7 +158,7 @@ class ProceduralScene:
         self.sprites, self.pos, self.vel, self.category = [], [], [], []
         lo, hi = size_range
         lanes = self._draw_roads(rng, lo, hi) if roads else []
-        for k in range(n_objects):
+        for _ in range(n_objects):
             length = int(rng.integers(lo, hi))
             breadth = max(6, int(length * rng.uniform(0.4, 0.55)))
             big = length > lo + 0.8 * (hi - lo)

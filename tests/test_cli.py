@@ -1,7 +1,6 @@
 """`scope detect` end to end on files the tests write: shell habits, exit codes, bad inputs."""
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from scopecli.datasets import open_dataset, read_mot, read_visdrone, read_yolo
+from scopecli.datasets import open_dataset, read_mot, read_yolo
 from scopecli.errors import ScopeError
 from scopecli.synth import FlyOver, ProceduralScene, write_visdrone
 

@@ -8,7 +8,6 @@ import time
 
 import cv2
 import numpy as np
-import pytest
 from click.testing import CliRunner
 
 from scopecli import boxes

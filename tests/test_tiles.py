@@ -66,7 +66,7 @@ def test_detections_from_overlapping_tiles_are_merged_once_and_cut_objects_rejoi
 
     def truth_in_crop(crops):
         out = []
-        for crop, (x0, y0, x1, y1) in zip(crops, grid.tiles):
+        for _crop, (x0, y0, x1, y1) in zip(crops, grid.tiles):
             xyxy = []
             for b in np.concatenate([whole, cut]):
                 ix0, iy0, ix1, iy1 = max(b[0], x0), max(b[1], y0), min(b[2], x1), min(b[3], y1)
