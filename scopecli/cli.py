@@ -405,7 +405,7 @@ def evaluate(ctx: click.Context, data: tuple[Path, ...], detector: str, policies
 
     _setup_logging(quiet)
     try:
-        _need_eval_extra()
+        _need("pycocotools", "motmetrics", "matplotlib", extra="eval")
         seqs = [s.select(_csv(categories)) for d in data for s in open_dataset(d)]
         specs = list(policies or DEFAULT_EVAL_POLICIES)
         det = None if detector == "ideal" else build_detector(o, Path(detector))
@@ -449,14 +449,6 @@ def evaluate(ctx: click.Context, data: tuple[Path, ...], detector: str, policies
         _save_eval(output, rows, recall, thresholds, notes)
 
 
-def _need_eval_extra() -> None:
-    import importlib.util
-
-    missing = [m for m in ("pycocotools", "motmetrics", "matplotlib") if importlib.util.find_spec(m) is None]
-    if missing:
-        raise ScopeError(f"scope eval needs {', '.join(missing)}: pip install 'scope[eval]'")
-
-
 def _save_eval(output: Path, rows: list[dict], recall: list[dict], thresholds: list[float], notes: list[str]) -> None:
     import csv
     import io
@@ -479,6 +471,89 @@ def _save_eval(output: Path, rows: list[dict], recall: list[dict], thresholds: l
     write_atomic(output / "eval.json", json.dumps({"pipeline": plain, "ideal_recall": recall, "notes": notes}, indent=2) + "\n")
     for r in rows:
         ev.plot_pr(r, output / f"pr_{r['policy'].replace(':', '_').replace('+', '_')}.png")
+
+
+def _train_options(f: object) -> object:
+    """One option per TrainConfig field: the dataclass is the single source of hyperparameters."""
+    import dataclasses
+
+    from scopecli.train import TrainConfig
+
+    for fld in reversed(dataclasses.fields(TrainConfig)):
+        name, default, text = fld.name.replace("_", "-"), fld.default, fld.metadata["help"]
+        if isinstance(default, bool):
+            option = click.option(f"--{name}/--no-{name}", default=default, show_default=True, help=text)
+        elif isinstance(default, tuple):
+            option = click.option(f"--{name}", multiple=True, help=text)
+        else:
+            option = click.option(f"--{name}", type=type(default), default=default, show_default=True, help=text)
+        f = option(f)
+    return f
+
+
+TRAIN_EXAMPLES = """
+\b
+Examples:
+  scope synth data/ --seed 1 && scope synth data/ --seed 2
+  scope train --data data/ --output runs/c320 --updates 20000
+  scope train --config train.yaml --resume runs/c320/checkpoints/update-0005000.pt
+  scope export-onnx runs/c320/checkpoints/update-0020000.pt -o policy.onnx --fp16
+"""
+
+
+@main.command(epilog=TRAIN_EXAMPLES)
+@CONFIG
+@_train_options
+@click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
+@click.pass_context
+def train(ctx: click.Context, quiet: bool, **options: object) -> None:
+    """Train ScopeNet with A2C on annotated sequences (needs the train extra: torch, gymnasium).
+
+    Prints the final checkpoint as JSON on stdout; metrics.csv and training.png go to --output.
+    """
+    _setup_logging(quiet)
+    try:
+        _need("torch", "gymnasium", extra="train")
+        from scopecli import train as trainer
+
+        if not options["data"]:
+            raise ScopeError("no --data given (annotated sequences to train on)")
+        cfg = trainer.TrainConfig(**{k: tuple(v) if isinstance(v, tuple) else v for k, v in options.items()})
+        checkpoint = trainer.train(cfg, quiet)
+    except ScopeError as exc:
+        click.echo(f"scope: {exc}", err=True)
+        ctx.exit(EXIT_USAGE)
+    click.echo(json.dumps({"checkpoint": str(checkpoint), "metrics": str(Path(cfg.output) / "metrics.csv")}))
+
+
+@main.command(name="export-onnx")
+@click.argument("checkpoint", type=click.Path(path_type=Path))
+@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), required=True, help="ONNX file to write.")
+@click.option("--fp16", is_flag=True, help="Store weights in half precision (half the size), if parity holds.")
+@click.pass_context
+def export_onnx(ctx: click.Context, checkpoint: Path, output: Path, fp16: bool) -> None:
+    """Export a `scope train` checkpoint to the ScopeNet ONNX model `scope detect` runs.
+
+    Checks that onnxruntime and torch pick the same actions; prints the parity as JSON.
+    """
+    try:
+        _need("torch", "onnx", extra="train")
+        from scopecli.export import export
+
+        parity = export(checkpoint, output, fp16)
+    except ScopeError as exc:
+        click.echo(f"scope: {exc}", err=True)
+        ctx.exit(EXIT_USAGE)
+    click.echo(json.dumps({"model": str(output), "same_actions": parity.same_actions, "checked": parity.total,
+                           "max_abs_logit_diff": parity.max_abs_diff}))
+
+
+def _need(*modules: str, extra: str) -> None:
+    import importlib.util
+
+    missing = [m for m in modules if importlib.util.find_spec(m) is None]
+    if missing:
+        raise ScopeError(f"this command needs {', '.join(missing)}: pip install 'scope[{extra}]'")
 
 
 def _grid(value: str) -> tuple[int, int]:

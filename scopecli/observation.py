@@ -39,31 +39,44 @@ def mark_size(obs_width: int) -> int:
     return max(1, round(MARK_SIZE_AT_640 * obs_width / 640))
 
 
-def render(frame: np.ndarray, tracked_xyxy: np.ndarray, size: tuple[int, int] = (640, 360)) -> np.ndarray:
-    """Downsample `frame` into a `size` (width, height) letterbox and mark tracked box centres.
+def downsample(frame: np.ndarray, size: tuple[int, int] = (640, 360)) -> tuple[np.ndarray, Letterbox]:
+    """The frame letterboxed into `size` (width, height), no marks yet, and the mapping used.
 
-    Returns a uint8 BGR image of shape (height, width, 3). Bilinear resampling: at 640x360 it
-    costs a fifth of area averaging and the policy only needs the coarse layout.
+    Bilinear resampling: at 640x360 it costs a fifth of area averaging and the policy only
+    needs the coarse layout. Training caches this image once per frame.
     """
     h, w = frame.shape[:2]
     box = Letterbox.fit(w, h, size)
     nw, nh = round(w * box.scale), round(h * box.scale)
     small = cv2.resize(frame, (nw, nh), interpolation=cv2.INTER_LINEAR)
     if (nw, nh) == size:
-        obs = small
-    else:
-        obs = np.zeros((size[1], size[0], 3), dtype=np.uint8)
-        obs[box.pad_y : box.pad_y + nh, box.pad_x : box.pad_x + nw] = small
-    if len(tracked_xyxy):
-        centres = np.stack(
-            [(tracked_xyxy[:, 0] + tracked_xyxy[:, 2]) / 2, (tracked_xyxy[:, 1] + tracked_xyxy[:, 3]) / 2], 1
-        )
-        m = mark_size(size[0])
-        top_left = np.floor(box.points(centres) - m / 2).astype(np.int64)
-        top_left[:, 0] = np.clip(top_left[:, 0], 0, size[0] - m)
-        top_left[:, 1] = np.clip(top_left[:, 1], 0, size[1] - m)
-        offsets = np.arange(m)
-        ys = (top_left[:, 1, None, None] + offsets[None, :, None]).repeat(m, axis=2)
-        xs = (top_left[:, 0, None, None] + offsets[None, None, :]).repeat(m, axis=1)
-        obs[ys, xs] = MARK_COLOR
+        return small, box
+    obs = np.zeros((size[1], size[0], 3), dtype=np.uint8)
+    obs[box.pad_y : box.pad_y + nh, box.pad_x : box.pad_x + nw] = small
+    return obs, box
+
+
+def draw_marks(obs: np.ndarray, tracked_xyxy: np.ndarray, box: Letterbox) -> np.ndarray:
+    """Mark the centre of each tracked box (frame pixels) on the observation, in place."""
+    if not len(tracked_xyxy):
+        return obs
+    size = box.size
+    centres = np.stack([(tracked_xyxy[:, 0] + tracked_xyxy[:, 2]) / 2, (tracked_xyxy[:, 1] + tracked_xyxy[:, 3]) / 2], 1)
+    m = mark_size(size[0])
+    top_left = np.floor(box.points(centres) - m / 2).astype(np.int64)
+    top_left[:, 0] = np.clip(top_left[:, 0], 0, size[0] - m)
+    top_left[:, 1] = np.clip(top_left[:, 1], 0, size[1] - m)
+    offsets = np.arange(m)
+    ys = (top_left[:, 1, None, None] + offsets[None, :, None]).repeat(m, axis=2)
+    xs = (top_left[:, 0, None, None] + offsets[None, None, :]).repeat(m, axis=1)
+    obs[ys, xs] = MARK_COLOR
     return obs
+
+
+def render(frame: np.ndarray, tracked_xyxy: np.ndarray, size: tuple[int, int] = (640, 360)) -> np.ndarray:
+    """What the policy sees: `frame` downsampled into `size`, with tracked box centres marked.
+
+    Returns a uint8 BGR image of shape (height, width, 3).
+    """
+    obs, box = downsample(frame, size)
+    return draw_marks(obs, tracked_xyxy, box)

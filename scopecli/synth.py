@@ -157,7 +157,11 @@ class ProceduralScene:
             self.camera.start = (margin + width / 2, margin + height / 2)
         self.sprites, self.pos, self.vel, self.category = [], [], [], []
         lo, hi = size_range
-        lanes = self._draw_roads(rng, lo, hi) if roads else []
+        # the world region the camera sweeps: roads and traffic go where the drone looks
+        sx, sy = self.camera.start
+        seen = (sx - width * grow / 2 + min(0, pan[0] * frames_hint), sy - height * grow / 2 + min(0, pan[1] * frames_hint),
+                sx + width * grow / 2 + max(0, pan[0] * frames_hint), sy + height * grow / 2 + max(0, pan[1] * frames_hint))
+        lanes = self._draw_roads(rng, lo, hi, seen) if roads else []
         for _ in range(n_objects):
             length = int(rng.integers(lo, hi))
             breadth = max(6, int(length * rng.uniform(0.4, 0.55)))
@@ -167,7 +171,7 @@ class ProceduralScene:
             moving = rng.random() >= parked
             if lanes:
                 x, y, horizontal, direction = lanes[rng.integers(len(lanes))]
-                along = rng.uniform(0, ww if horizontal else wh)
+                along = rng.uniform(seen[0], seen[2]) if horizontal else rng.uniform(seen[1], seen[3])
                 offset = 0 if moving else (1.6 * hi) * (1 if rng.random() < 0.5 else -1)
                 v = direction * rng.uniform(0.4, 1.0) * speed * moving
                 pos = (along, y + offset - breadth / 2) if horizontal else (x + offset - breadth / 2, along)
@@ -186,13 +190,15 @@ class ProceduralScene:
         self.tree_mask = self._plant_trees(rng, trees)
         self.index = 0
 
-    def _draw_roads(self, rng: np.random.Generator, lo: int, hi: int) -> list[tuple[float, float, bool, int]]:
+    def _draw_roads(self, rng: np.random.Generator, lo: int, hi: int,
+                    seen: tuple[float, float, float, float]) -> list[tuple[float, float, bool, int]]:
         """Asphalt bands with lane marks; returns lanes (x, y, horizontal, direction)."""
         wh, ww = self.world.shape[:2]
         lane = 1.3 * hi
         lanes = []
-        for horizontal, extent, across in ((True, ww, wh), (False, wh, ww)):
-            for centre in rng.uniform(0.15, 0.85, max(1, int(across / 900))) * across:
+        for horizontal, extent in ((True, ww), (False, wh)):
+            a, b = (seen[1], seen[3]) if horizontal else (seen[0], seen[2])
+            for centre in a + rng.uniform(0.15, 0.85, max(1, int((b - a) / 700))) * (b - a):
                 half = int(lane)
                 asphalt = (np.full(3, 85) + rng.integers(-8, 8, 3)).astype(np.uint8)
                 lo_, hi_ = int(centre - half), int(centre + half)

@@ -1,0 +1,144 @@
+"""ScopeNet's training environment (gymnasium API): annotated video seen as the policy sees it.
+
+An episode plays every stage (a sequence, or with augmentation one of its four quadrants,
+each downsampled to the observation size) in a fresh random order. On each frame the agent
+skips (action 0) or zooms into tile k (action k); an object becomes tracked when a zoom
+contains it (`containment` of its box inside the tile) and stays tracked while in view:
+ground truth is the tracker here, the detector is no part of training.
+
+Rewards (`reward`):
+- "model-c" (the thesis's second function, default): skip +1 if every object in view is
+  tracked, else -1; zoom: the number of objects it newly catches, or -zoom_cost (2) if none.
+- "thesis-1" (its first): zoom 2k - zoom_cost (1) for k new objects; skip 0.
+The zoom cost is the knob between compute and recall.
+
+`info` holds the true number of objects and of tracked objects in the returned observation:
+the targets of ScopeNet's auxiliary heads.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from scopecli import boxes, observation
+from scopecli.datasets import FrameTruth, Sequence
+from scopecli.tiles import TileGrid
+
+REWARDS = {"model-c": 2.0, "thesis-1": 1.0}  # reward function -> its default zoom cost
+
+
+@dataclass
+class Stage:
+    """One playable clip: cached observations without marks (T, H, W, 3) and its truth."""
+
+    name: str
+    frames: np.ndarray
+    truth: list[FrameTruth]
+    grid: TileGrid
+    letterbox: observation.Letterbox
+
+
+def _crop_truth(t: FrameTruth, rect: tuple[int, int, int, int]) -> FrameTruth:
+    """Truth of a sub-image: boxes at least half inside it, clipped and shifted."""
+    x0, y0, x1, y1 = rect
+    keep = boxes.containment(t.xyxy, rect) >= 0.5 if len(t.xyxy) else np.zeros(0, bool)
+    xyxy = np.clip(t.xyxy[keep] - np.array([x0, y0, x0, y0], np.float32), 0, [x1 - x0, y1 - y0] * 2)
+    return FrameTruth(xyxy.astype(np.float32), t.ids[keep], t.category[keep])
+
+
+def build_stages(seqs: list[Sequence], obs_size: tuple[int, int], rows: int = 2, cols: int = 3, overlap: float = 0.0,
+                 quadrants: bool = True, cache: Path | None = None) -> list[Stage]:
+    """Decode every frame once and downsample it (and its quadrants) to the observation size.
+
+    With `cache`, the arrays are saved there (`<stage>.npy`) and memory-mapped, so parallel
+    environment processes share one copy through the page cache, and a rerun skips decoding.
+    """
+    stages = []
+    for seq in seqs:
+        w, h = seq.frames.width, seq.frames.height
+        views = [("", (0, 0, w, h))]
+        if quadrants:
+            hw, hh = w // 2, h // 2
+            views += [(f"-q{i}", r) for i, r in enumerate([(0, 0, hw, hh), (hw, 0, w, hh), (0, hh, hw, h), (hw, hh, w, h)])]
+        paths = {suffix: cache / f"{seq.name}{suffix}-{obs_size[0]}x{obs_size[1]}.npy" if cache else None for suffix, _ in views}
+        arrays = {s: np.load(p, mmap_mode="r") for s, p in paths.items() if p is not None and p.exists()}
+        if len(arrays) < len(views):
+            buffers = {s: np.zeros((len(seq.truth), obs_size[1], obs_size[0], 3), np.uint8) for s, _ in views}
+            for i, frame in enumerate(seq.frames):
+                for suffix, (x0, y0, x1, y1) in views:
+                    buffers[suffix][i] = observation.downsample(frame[y0:y1, x0:x1], obs_size)[0]
+            for suffix, path in paths.items():
+                if path is not None:
+                    path.parent.mkdir(parents=True, exist_ok=True)
+                    tmp = path.with_name(f".{path.stem}.partial.npy")
+                    np.save(tmp, buffers[suffix])
+                    tmp.replace(path)
+                    buffers[suffix] = np.load(path, mmap_mode="r")
+            arrays = buffers
+        for suffix, rect in views:
+            vw, vh = rect[2] - rect[0], rect[3] - rect[1]
+            truth = seq.truth if suffix == "" else [_crop_truth(t, rect) for t in seq.truth]
+            stages.append(Stage(seq.name + suffix, arrays[suffix], truth, TileGrid(vw, vh, rows, cols, overlap),
+                                observation.Letterbox.fit(vw, vh, obs_size)))
+    return stages
+
+
+class ScopeEnv(gym.Env):
+    """Skip or zoom, frame by frame, over shuffled stages; ideal (ground-truth) tracking."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, stages: list[Stage], reward: str = "model-c", zoom_cost: float | None = None,
+                 containment: float = 0.5) -> None:
+        if reward not in REWARDS:
+            raise ValueError(f"unknown reward {reward!r}; choose one of {', '.join(REWARDS)}")
+        self.stages, self.reward_name = stages, reward
+        self.zoom_cost = REWARDS[reward] if zoom_cost is None else zoom_cost
+        self.containment = containment
+        h, w = stages[0].frames.shape[1:3]
+        self.observation_space = spaces.Box(0, 255, (h, w, 3), np.uint8)
+        self.action_space = spaces.Discrete(1 + len(stages[0].grid))
+
+    def _observe(self) -> tuple[np.ndarray, dict[str, int]]:
+        stage, t = self.stages[self.order[self.stage]], self.frame
+        truth = stage.truth[t]
+        self.tracked &= set(truth.ids.tolist())  # an object that leaves the view is no longer tracked
+        held = np.isin(truth.ids, list(self.tracked))
+        obs = observation.draw_marks(np.array(stage.frames[t]), truth.xyxy[held], stage.letterbox)
+        return obs, {"objects": len(truth.ids), "tracked": int(held.sum()), "stage": stage.name}
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self.order = self.np_random.permutation(len(self.stages))
+        self.stage, self.frame, self.tracked = 0, 0, set()
+        return self._observe()
+
+    def step(self, action: int):
+        stage = self.stages[self.order[self.stage]]
+        truth = stage.truth[self.frame]
+        present = set(truth.ids.tolist())
+        if action == 0:
+            reward = (1.0 if present <= self.tracked else -1.0) if self.reward_name == "model-c" else 0.0
+        else:
+            inside = boxes.containment(truth.xyxy, stage.grid.tiles[action - 1]) >= self.containment - 1e-6
+            new = set(truth.ids[inside].tolist()) - self.tracked if len(truth.ids) else set()
+            self.tracked |= new
+            if self.reward_name == "model-c":
+                reward = float(len(new)) if new else -self.zoom_cost
+            else:
+                reward = 2.0 * len(new) - self.zoom_cost
+        self.frame += 1
+        terminated = False
+        if self.frame == len(stage.truth):
+            self.stage, self.frame, self.tracked = self.stage + 1, 0, set()
+            terminated = self.stage == len(self.stages)
+        if terminated:
+            obs = np.zeros(self.observation_space.shape, np.uint8)
+            return obs, reward, True, False, {"objects": 0, "tracked": 0, "stage": ""}
+        obs, info = self._observe()
+        return obs, reward, False, False, info

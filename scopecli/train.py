@@ -1,0 +1,251 @@
+"""`scope train`: synchronous advantage actor-critic (A2C) with an LSTM, read top to bottom.
+
+Environments (`env.ScopeEnv`, ground-truth tracking) run in gymnasium's sub-process vector
+env; every update collects `num_steps` steps from each of `num_envs` environments, then takes
+one RMSProp step on policy loss + value_coef * value loss - entropy_coef * entropy +
+aux_coef * (count regression losses). The LSTM state carries across rollouts and is reset
+where an episode ends. Writes `metrics.csv`, `training.png`, and checkpoints.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import dataclasses
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torch.distributions import Categorical
+from tqdm import tqdm
+
+from scopecli.datasets import open_dataset
+from scopecli.env import ScopeEnv, build_stages
+from scopecli.errors import ScopeError
+from scopecli.model import ScopeNet
+from scopecli.tiles import parse_grid
+
+
+def _h(text: str, default: object) -> object:
+    return field(default=default, metadata={"help": text})
+
+
+@dataclass
+class TrainConfig:
+    """Hyperparameters; each is a `scope train` option and a YAML key."""
+
+    data: tuple[str, ...] = _h("annotated sequences: VisDrone, MOTChallenge or YOLO layout (repeatable)", ())
+    output: str = _h("run folder: checkpoints, metrics.csv, training.png", "runs/scopenet")
+    obs_size: str = _h("observation WIDTHxHEIGHT (the thesis: 640x360; 320x180 trains 4x faster)", "320x180")
+    grid: str = _h("zoom grid ROWSxCOLS", "2x3")
+    overlap: float = _h("tile overlap fraction", 0.0)
+    model: str = _h("A (wide, no auxiliary heads), B (ResNet-18 style), C (the thesis's best)", "C")
+    reward: str = _h("model-c (skip +-1, zoom: new objects or -cost) or thesis-1 (zoom 2k-cost, skip 0)", "model-c")
+    zoom_cost: float = _h("cost of a zoom that catches nothing (default 2 for model-c, 1 for thesis-1; < 0: default)", -1.0)
+    containment: float = _h("share of a box a zoom must contain to catch it", 0.5)
+    categories: str = _h("dataset categories that count as objects, comma-separated (default: all)", "")
+    quadrants: bool = _h("augment: each frame's four quadrants are extra stages", True)
+    num_envs: int = _h("parallel environments (sub-processes)", 8)
+    num_steps: int = _h("steps per environment per update (rollout length)", 8)
+    updates: int = _h("number of A2C updates", 10000)
+    gamma: float = _h("discount", 0.99)
+    lr: float = _h("RMSProp learning rate", 7e-4)
+    alpha: float = _h("RMSProp smoothing", 0.99)
+    eps: float = _h("RMSProp epsilon", 1e-5)
+    entropy_coef: float = _h("entropy bonus", 0.01)
+    value_coef: float = _h("value loss weight", 0.5)
+    aux_coef: float = _h("weight of each count regression loss", 0.5)
+    max_grad_norm: float = _h("gradient clipping", 0.5)
+    checkpoint_every: int = _h("updates between checkpoints", 500)
+    seed: int = _h("random seed", 0)
+    threads: int = _h("torch threads for the learner (0: torch's default)", 0)
+    resume: str = _h("checkpoint to continue from", "")
+
+
+def _size(text: str) -> tuple[int, int]:
+    w, h = (int(v) for v in text.lower().split("x"))
+    return w, h
+
+
+def _make_env(cfg: TrainConfig):
+    """Runs in each sub-process: the cached stages are memory-mapped, not decoded again."""
+
+    def thunk() -> gym.Env:
+        stages = _stages(cfg)
+        return ScopeEnv(stages, cfg.reward, None if cfg.zoom_cost < 0 else cfg.zoom_cost, cfg.containment)
+
+    return thunk
+
+
+def _stages(cfg: TrainConfig):
+    cats = [c for c in cfg.categories.split(",") if c]
+    seqs = [s.select(cats or None) for d in cfg.data for s in open_dataset(d)]
+    rows, cols = parse_grid(cfg.grid)
+    return build_stages(seqs, _size(cfg.obs_size), rows, cols, cfg.overlap, cfg.quadrants, Path(cfg.output) / "cache")
+
+
+def _tensor(obs: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(np.ascontiguousarray(obs)).permute(0, 3, 1, 2).float().div_(255.0)
+
+
+def train(cfg: TrainConfig, quiet: bool = False) -> Path:
+    """Train; returns the final checkpoint's path."""
+    out = Path(cfg.output)
+    (out / "checkpoints").mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg.seed)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    obs_size, (rows, cols) = _size(cfg.obs_size), parse_grid(cfg.grid)
+    _stages(cfg)  # decode once here; the workers memory-map the cache
+    envs = gym.vector.AsyncVectorEnv([_make_env(cfg) for _ in range(cfg.num_envs)],
+                                     autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+    actions = 1 + rows * cols
+    model = ScopeNet(actions, obs_size, cfg.model)
+    optimizer = torch.optim.RMSprop(model.parameters(), lr=cfg.lr, alpha=cfg.alpha, eps=cfg.eps)
+    start, env_steps, wall = 0, 0, 0.0
+    if cfg.resume:
+        ckpt = torch.load(cfg.resume, weights_only=False)
+        model.load_state_dict(ckpt["model"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        start, env_steps, wall = ckpt["update"], ckpt["env_steps"], ckpt["wall"]
+
+    N, T = cfg.num_envs, cfg.num_steps
+    obs, info = envs.reset(seed=cfg.seed)  # sub-environment i is seeded cfg.seed + i
+    counts = np.stack([info["objects"], info["tracked"]], 1).astype(np.float32)
+    done = np.zeros(N, np.float32)
+    h, c = model.initial_state(N)
+    episode_reward, finished = np.zeros(N), []
+    metrics_file = out / "metrics.csv"
+    writer = None
+    with contextlib.closing(envs), open(metrics_file, "a", newline="") as log:
+        bar = tqdm(range(start, cfg.updates), initial=start, total=cfg.updates, unit="update", disable=quiet)
+        t0 = time.perf_counter()
+        for update in bar:
+            # --- rollout (no gradients) ---
+            state0 = (h.clone(), c.clone())
+            obs_buf = np.zeros((T, N, *obs.shape[1:]), np.uint8)
+            act_buf, rew_buf = torch.zeros(T, N, dtype=torch.long), torch.zeros(T, N)
+            start_buf, term_buf = torch.zeros(T, N), torch.zeros(T, N)
+            count_buf = torch.zeros(T, N, 2)
+            with torch.no_grad():
+                for t in range(T):
+                    obs_buf[t], start_buf[t], count_buf[t] = obs, torch.from_numpy(done), torch.from_numpy(counts)
+                    keep = 1.0 - torch.from_numpy(done)[None, :, None]
+                    logits, _, h, c, _ = model(_tensor(obs), h * keep, c * keep)
+                    if not torch.isfinite(logits).all():
+                        raise _diverged(update, "policy output", out)
+                    action = Categorical(logits=logits).sample()
+                    obs, reward, terminated, truncated, info = envs.step(action.numpy())
+                    done = (terminated | truncated).astype(np.float32)
+                    counts = np.stack([info["objects"], info["tracked"]], 1).astype(np.float32)
+                    act_buf[t], rew_buf[t], term_buf[t] = action, torch.from_numpy(reward.astype(np.float32)), torch.from_numpy(done)
+                    episode_reward += reward
+                    for i in np.flatnonzero(done):
+                        finished.append(episode_reward[i])
+                        episode_reward[i] = 0
+                keep = 1.0 - torch.from_numpy(done)[None, :, None]
+                _, next_value, _, _, _ = model(_tensor(obs), h * keep, c * keep)
+                returns = torch.zeros(T, N)
+                running = next_value[:, 0]
+                for t in reversed(range(T)):
+                    running = rew_buf[t] + cfg.gamma * running * (1.0 - term_buf[t])
+                    returns[t] = running
+
+            # --- update (gradients through the rollout, from the state it started in) ---
+            hh, cc = state0
+            logits_all, values_all, counts_all = [], [], []
+            for t in range(T):
+                keep = (1.0 - start_buf[t])[None, :, None]
+                logits, value, hh, cc, pred = model(_tensor(obs_buf[t]), hh * keep, cc * keep)
+                logits_all.append(logits), values_all.append(value[:, 0]), counts_all.append(pred)
+            logits, values = torch.stack(logits_all), torch.stack(values_all)
+            dist = Categorical(logits=logits)
+            advantage = returns - values
+            policy_loss = -(dist.log_prob(act_buf) * advantage.detach()).mean()
+            value_loss = advantage.pow(2).mean()
+            entropy = dist.entropy().mean()
+            pred = torch.stack(counts_all)
+            targets = torch.log1p(count_buf[..., : pred.shape[-1]])  # counts span 0..hundreds: regress log(1+n)
+            aux_loss = (pred - targets).pow(2).mean() if pred.shape[-1] else torch.zeros(())
+            loss = policy_loss + cfg.value_coef * value_loss - cfg.entropy_coef * entropy + cfg.aux_coef * aux_loss
+            if not torch.isfinite(loss):
+                raise _diverged(update, f"loss {loss.item()}", out)
+            optimizer.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.max_grad_norm)
+            optimizer.step()
+
+            env_steps += T * N
+            elapsed = wall + time.perf_counter() - t0
+            probs = dist.probs.detach().mean((0, 1)).numpy()
+            row = {"update": update + 1, "env_steps": env_steps, "steps_per_s": round(T * N * (update + 1 - start) / (elapsed - wall), 1),
+                   "reward_per_step": round(float(rew_buf.mean()), 4),
+                   "episode_reward": round(float(np.mean(finished[-10:])), 2) if finished else "",
+                   "policy_loss": round(policy_loss.item(), 5), "value_loss": round(value_loss.item(), 5),
+                   "entropy": round(entropy.item(), 5), "aux_loss": round(aux_loss.item(), 5),
+                   "count_mae": round(float((pred.detach() - targets).abs().mean()) if pred.shape[-1] else 0.0, 4),
+                   **{f"p_a{k}": round(float(p), 4) for k, p in enumerate(probs)}}
+            if writer is None:
+                writer = csv.DictWriter(log, row.keys())
+                if metrics_file.stat().st_size == 0:
+                    writer.writeheader()
+            writer.writerow(row)
+            bar.set_postfix(sps=row["steps_per_s"], r=row["reward_per_step"], skip=f"{probs[0]:.2f}")
+            if (update + 1) % cfg.checkpoint_every == 0 or update + 1 == cfg.updates:
+                log.flush()
+                path = _save(out, model, optimizer, cfg, update + 1, env_steps, elapsed, obs_size)
+    plot(metrics_file, out / "training.png")
+    return path if cfg.updates > start else Path(cfg.resume)
+
+
+def _diverged(update: int, what: str, out: Path) -> ScopeError:
+    """The NaN guard: stop with a message rather than save a broken model."""
+    return ScopeError(f"training diverged at update {update + 1} ({what} not finite); nothing saved for it; "
+                      f"resume from the last checkpoint in {out / 'checkpoints'} with a lower --lr")
+
+
+def _save(out: Path, model: ScopeNet, optimizer, cfg: TrainConfig, update: int, env_steps: int, wall: float,
+          obs_size: tuple[int, int]) -> Path:
+    ckpt = {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "update": update, "env_steps": env_steps,
+            "wall": wall, "config": dataclasses.asdict(cfg), "obs_size": obs_size, "variant": cfg.model,
+            "actions": model.policy.out_features, "date": time.strftime("%Y-%m-%d")}
+    path = out / "checkpoints" / f"update-{update:07d}.pt"
+    tmp = path.with_suffix(".partial")
+    torch.save(ckpt, tmp)
+    tmp.replace(path)
+    (out / "last.json").write_text(json.dumps({"checkpoint": str(path), "update": update}) + "\n")
+    return path
+
+
+def plot(metrics: Path, target: Path) -> None:
+    """Action probabilities, reward and losses over training, as in the thesis's figures."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    with open(metrics) as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        return
+    steps = [int(r["env_steps"]) for r in rows]
+    fig, axes = plt.subplots(3, 1, figsize=(7, 8), dpi=100, sharex=True)
+    for k in sorted(key for key in rows[0] if key.startswith("p_a")):
+        axes[0].plot(steps, [float(r[k]) for r in rows], label="skip" if k == "p_a0" else f"tile {int(k[3:])}")
+    axes[0].set(ylabel="action probability")
+    axes[0].legend(fontsize=7, ncol=4)
+    axes[1].plot(steps, [float(r["reward_per_step"]) for r in rows])
+    axes[1].set(ylabel="reward per step")
+    for k in ("policy_loss", "value_loss", "entropy", "aux_loss"):
+        axes[2].plot(steps, [float(r[k]) for r in rows], label=k)
+    axes[2].set(ylabel="loss", xlabel="environment steps")
+    axes[2].legend(fontsize=7)
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(target)
+    plt.close(fig)

@@ -1,0 +1,97 @@
+"""`scope train` smoke runs through the real CLI on a tiny synthetic set, export parity, and
+`scope detect` running the exported policy."""
+
+import csv
+import json
+import math
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("gymnasium")
+
+from scopecli.cli import main  # noqa: E402
+from scopecli.model import ScopeNet  # noqa: E402
+from scopecli.synth import ProceduralScene, write_visdrone  # noqa: E402
+
+TINY = ["--obs-size", "96x54", "--num-envs", "2", "--num-steps", "4", "-q"]
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("train-data")
+    write_visdrone(root, "a", ProceduralScene(384, 216, 16, seed=1, size_range=(14, 24), roads=True, frames_hint=12), 12,
+                   video=False)
+    return root
+
+
+@pytest.fixture(scope="module")
+def run(data, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run")
+    result = CliRunner().invoke(main, ["train", "--data", str(data), "--output", str(out), "--updates", "24",
+                                       "--checkpoint-every", "12", *TINY])
+    assert result.exit_code == 0, result.output
+    return out, json.loads(result.stdout.strip().splitlines()[-1])
+
+
+def test_smoke_run_writes_checkpoints_metrics_and_plot(run):
+    out, record = run
+    assert record["checkpoint"].endswith("update-0000024.pt")
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["update-0000012.pt", "update-0000024.pt"]
+    rows = list(csv.DictReader(open(out / "metrics.csv")))
+    assert len(rows) == 24 and int(rows[-1]["env_steps"]) == 24 * 2 * 4
+    for key in ("policy_loss", "value_loss", "entropy", "aux_loss"):
+        assert all(math.isfinite(float(r[key])) for r in rows)
+    probs = [float(rows[-1][f"p_a{k}"]) for k in range(7)]
+    assert sum(probs) == pytest.approx(1.0, abs=1e-3)
+    assert (out / "training.png").stat().st_size > 0
+
+
+def test_resume_continues_from_the_checkpoint(run, data, tmp_path):
+    out, record = run
+    result = CliRunner().invoke(main, ["train", "--data", str(data), "--output", str(out), "--updates", "30",
+                                       "--resume", record["checkpoint"], *TINY])
+    assert result.exit_code == 0, result.output
+    rows = list(csv.DictReader(open(out / "metrics.csv")))
+    assert [int(r["update"]) for r in rows[-6:]] == [25, 26, 27, 28, 29, 30]
+    assert int(rows[-1]["env_steps"]) == 30 * 2 * 4
+
+
+def test_export_parity_and_detect_runs_the_exported_policy(run, tmp_path):
+    import cv2
+
+    from test_cli import write_video
+    from conftest import constant_model
+
+    _, record = run
+    policy = tmp_path / "policy.onnx"
+    result = CliRunner().invoke(main, ["export-onnx", record["checkpoint"], "-o", str(policy), "--fp16"])
+    assert result.exit_code == 0, result.output
+    parity = json.loads(result.stdout)
+    assert parity["same_actions"] == parity["checked"] and parity["max_abs_logit_diff"] < 1e-2
+    out = np.zeros((1, 6, 84), np.float32)
+    out[0, :, 40] = [32, 32, 12, 8, 0.9, 0.1]
+    det = constant_model(tmp_path / "d.onnx", {"output0": out}, metadata={"names": "{0: 'car', 1: 'truck'}"})
+    clip = write_video(tmp_path / "c.mp4", frames=6)
+    ran = CliRunner().invoke(main, ["detect", str(clip), "-o", str(tmp_path / "o"), "--detector", str(det),
+                                    "--policy", "scopenet", "--policy-model", str(policy), "-q", "--no-video"])
+    assert ran.exit_code == 0, ran.output
+    assert json.loads(ran.stdout)["frames"] == 6
+    assert cv2 is not None
+
+
+@pytest.mark.parametrize("variant,aux", [("A", 0), ("B", 1), ("C", 2)])
+def test_model_variants_have_the_interface_shapes(variant, aux):
+    model = ScopeNet(7, (96, 54), variant)
+    h, c = model.initial_state(3)
+    logits, value, h1, c1, counts = model(torch.rand(3, 3, 54, 96), h, c)
+    assert logits.shape == (3, 7) and value.shape == (3, 1) and h1.shape == (1, 3, 512) and counts.shape == (3, aux)
+
+
+def test_nan_guard_stops_with_a_message_and_saves_nothing_broken(data, tmp_path):
+    result = CliRunner().invoke(main, ["train", "--data", str(data), "--output", str(tmp_path), "--updates", "40",
+                                       "--lr", "1e30", "--checkpoint-every", "1000", *TINY])
+    assert result.exit_code == 2 and "training diverged at update" in result.stderr
+    assert list((tmp_path / "checkpoints").iterdir()) == []
