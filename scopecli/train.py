@@ -214,6 +214,7 @@ def _save(out: Path, model: ScopeNet, optimizer, cfg: TrainConfig, update: int, 
             "wall": wall, "config": dataclasses.asdict(cfg), "obs_size": obs_size, "variant": cfg.model,
             "actions": model.policy.out_features, "date": time.strftime("%Y-%m-%d")}
     path = out / "checkpoints" / f"update-{update:07d}.pt"
+    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".partial")
     torch.save(ckpt, tmp)
     tmp.replace(path)
