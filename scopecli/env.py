@@ -12,8 +12,9 @@ Rewards (`reward`):
 - "thesis-1" (its first): zoom 2k - zoom_cost (1) for k new objects; skip 0.
 The zoom cost is the knob between compute and recall.
 
-`info` holds the true number of objects and of tracked objects in the returned observation:
-the targets of ScopeNet's auxiliary heads.
+`info` holds the true number of objects and of tracked objects in the returned observation
+(the targets of ScopeNet's auxiliary heads) and `oracle`: the action of the greedy oracle
+(the tile holding the most untracked objects, or skip when none), for imitation warm starts.
 """
 
 from __future__ import annotations
@@ -110,7 +111,11 @@ class ScopeEnv(gym.Env):
         self.tracked &= set(truth.ids.tolist())  # an object that leaves the view is no longer tracked
         held = np.isin(truth.ids, list(self.tracked))
         obs = observation.draw_marks(np.array(stage.frames[t]), truth.xyxy[held], stage.letterbox)
-        return obs, {"objects": len(truth.ids), "tracked": int(held.sum()), "stage": stage.name}
+        untracked = truth.xyxy[~held]
+        counts = [int((boxes.containment(untracked, r) >= self.containment - 1e-6).sum()) if len(untracked) else 0
+                  for r in stage.grid.tiles]
+        oracle = 1 + int(np.argmax(counts)) if max(counts, default=0) > 0 else 0
+        return obs, {"objects": len(truth.ids), "tracked": int(held.sum()), "oracle": oracle, "stage": stage.name}
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
@@ -139,6 +144,6 @@ class ScopeEnv(gym.Env):
             terminated = self.stage == len(self.stages)
         if terminated:
             obs = np.zeros(self.observation_space.shape, np.uint8)
-            return obs, reward, True, False, {"objects": 0, "tracked": 0, "stage": ""}
+            return obs, reward, True, False, {"objects": 0, "tracked": 0, "oracle": 0, "stage": ""}
         obs, info = self._observe()
         return obs, reward, False, False, info

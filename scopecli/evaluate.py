@@ -316,7 +316,7 @@ def recall_rows(seqs: list[Sequence], specs: list[str], grid_spec, obs_size, thr
 
     reference = 0.25
     for spec in learned:
-        reference = add(spec, reference)
+        reference = max(add(spec, reference), 0.01)  # a policy that never zooms has no ratio to match
     add(f"round-robin:{max(1, round(1 / max(reference, 1e-6)))}", reference)
     add("random", reference)
     add("oracle", reference)

@@ -60,6 +60,11 @@ class TrainConfig:
     value_coef: float = _h("value loss weight", 0.5)
     aux_coef: float = _h("weight of each count regression loss", 0.5)
     max_grad_norm: float = _h("gradient clipping", 0.5)
+    normalize_advantages: bool = _h("scale advantages to unit variance per update, so the entropy bonus keeps its weight "
+                                    "against returns of +-100 (the thesis's A2C had none)", True)
+    imitation_updates: int = _h("warm start: for this many first updates, imitate the greedy oracle (cross-entropy "
+                                "on its action; the oracle acts with probability falling from 1 to 0) before A2C "
+                                "takes over; 0: pure A2C as in the thesis", 0)
     checkpoint_every: int = _h("updates between checkpoints", 500)
     seed: int = _h("random seed", 0)
     threads: int = _h("torch threads for the learner (0: torch's default)", 0)
@@ -116,7 +121,9 @@ def train(cfg: TrainConfig, quiet: bool = False) -> Path:
     N, T = cfg.num_envs, cfg.num_steps
     obs, info = envs.reset(seed=cfg.seed)  # sub-environment i is seeded cfg.seed + i
     counts = np.stack([info["objects"], info["tracked"]], 1).astype(np.float32)
+    oracle = np.asarray(info["oracle"], np.int64)
     done = np.zeros(N, np.float32)
+    rng = np.random.default_rng(cfg.seed)
     h, c = model.initial_state(N)
     episode_reward, finished = np.zeros(N), []
     metrics_file = out / "metrics.csv"
@@ -131,15 +138,22 @@ def train(cfg: TrainConfig, quiet: bool = False) -> Path:
             act_buf, rew_buf = torch.zeros(T, N, dtype=torch.long), torch.zeros(T, N)
             start_buf, term_buf = torch.zeros(T, N), torch.zeros(T, N)
             count_buf = torch.zeros(T, N, 2)
+            oracle_buf = torch.zeros(T, N, dtype=torch.long)
+            imitating = update < cfg.imitation_updates
             with torch.no_grad():
                 for t in range(T):
                     obs_buf[t], start_buf[t], count_buf[t] = obs, torch.from_numpy(done), torch.from_numpy(counts)
+                    oracle_buf[t] = torch.from_numpy(oracle)
                     keep = 1.0 - torch.from_numpy(done)[None, :, None]
                     logits, _, h, c, _ = model(_tensor(obs), h * keep, c * keep)
                     if not torch.isfinite(logits).all():
                         raise _diverged(update, "policy output", out)
                     action = Categorical(logits=logits).sample()
+                    if imitating:  # the oracle drives, less and less, so the policy also sees its own mistakes
+                        follow = rng.random(N) < 1 - update / cfg.imitation_updates
+                        action = torch.where(torch.from_numpy(follow), oracle_buf[t], action)
                     obs, reward, terminated, truncated, info = envs.step(action.numpy())
+                    oracle = np.asarray(info["oracle"], np.int64)
                     done = (terminated | truncated).astype(np.float32)
                     counts = np.stack([info["objects"], info["tracked"]], 1).astype(np.float32)
                     act_buf[t], rew_buf[t], term_buf[t] = action, torch.from_numpy(reward.astype(np.float32)), torch.from_numpy(done)
@@ -165,7 +179,12 @@ def train(cfg: TrainConfig, quiet: bool = False) -> Path:
             logits, values = torch.stack(logits_all), torch.stack(values_all)
             dist = Categorical(logits=logits)
             advantage = returns - values
-            policy_loss = -(dist.log_prob(act_buf) * advantage.detach()).mean()
+            weight = advantage.detach()
+            if cfg.normalize_advantages:
+                weight = (weight - weight.mean()) / (weight.std() + 1e-8)
+            policy_loss = -(dist.log_prob(act_buf) * weight).mean()
+            if imitating:
+                policy_loss = torch.nn.functional.cross_entropy(logits.reshape(T * N, -1), oracle_buf.reshape(-1))
             value_loss = advantage.pow(2).mean()
             entropy = dist.entropy().mean()
             pred = torch.stack(counts_all)
