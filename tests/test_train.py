@@ -95,3 +95,13 @@ def test_nan_guard_stops_with_a_message_and_saves_nothing_broken(data, tmp_path)
                                        "--lr", "1e30", "--checkpoint-every", "1000", *TINY])
     assert result.exit_code == 2 and "training diverged at update" in result.stderr
     assert list((tmp_path / "checkpoints").iterdir()) == []
+
+
+def test_oracle_imitation_warm_start_runs_then_hands_over_to_a2c(data, tmp_path):
+    result = CliRunner().invoke(main, ["train", "--data", str(data), "--output", str(tmp_path), "--updates", "10",
+                                       "--imitation-updates", "6", "--checkpoint-every", "1000", *TINY])
+    assert result.exit_code == 0, result.output
+    rows = list(csv.DictReader(open(tmp_path / "metrics.csv")))
+    assert len(rows) == 10 and all(math.isfinite(float(r["policy_loss"])) for r in rows)
+    # cross-entropy on the oracle's action is positive; the A2C loss after it need not be
+    assert all(float(r["policy_loss"]) > 0 for r in rows[:6])
