@@ -213,6 +213,8 @@ def train(cfg: TrainConfig, quiet: bool = False) -> Path:
                 if metrics_file.stat().st_size == 0:
                     writer.writeheader()
             writer.writerow(row)
+            if (update + 1) % 10 == 0:
+                log.flush()  # readable while training runs
             bar.set_postfix(sps=row["steps_per_s"], r=row["reward_per_step"], skip=f"{probs[0]:.2f}")
             if (update + 1) % cfg.checkpoint_every == 0 or update + 1 == cfg.updates:
                 log.flush()
