@@ -23,7 +23,7 @@ import torch
 
 from scopecli.env import ScopeEnv, build_stages
 from scopecli.datasets import open_dataset
-from scopecli.export import check_parity, export
+from scopecli.export import export
 from scopecli.model import ScopeNet
 from scopecli.synth import ProceduralScene, write_visdrone
 from scopecli.train import TrainConfig, _save, train
