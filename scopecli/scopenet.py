@@ -20,8 +20,17 @@ def _size(text: str) -> tuple[int, int]:
     return w, h
 
 
+def decide(logits: np.ndarray) -> Plan:
+    """Skip when the policy gives skipping at least half its probability, else the most
+    probable tile. A plain argmax over all actions under-zooms: when the policy is sure a zoom
+    is due but unsure where, the tiles split the zoom probability and skip wins."""
+    p = np.exp(logits - logits.max())
+    p /= p.sum()
+    return SKIP if p[0] >= 0.5 else (int(np.argmax(p[1:])),)
+
+
 class ScopeNetPolicy(Policy):
-    """Greedy (argmax) actions of a trained ScopeNet; LSTM state carried across frames."""
+    """Greedy actions of a trained ScopeNet (see `decide`); LSTM state carried across frames."""
 
     name = "scopenet"
     needs_observation = True
@@ -64,5 +73,4 @@ class ScopeNetPolicy(Policy):
     def plan(self, frame_index: int, observation: np.ndarray | None) -> Plan:
         x = observation.transpose(2, 0, 1)[None].astype(np.float32) / 255.0
         logits, self.h, self.c = self.session.run(["logits", "h1", "c1"], {"observation": x, "h0": self.h, "c0": self.c})
-        action = int(np.argmax(logits[0]))
-        return SKIP if action == 0 else (action - 1,)
+        return decide(logits[0])

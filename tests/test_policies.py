@@ -71,3 +71,12 @@ def test_scopenet_refuses_another_grid_and_non_policy_models(tmp_path):
     other = constant_model(tmp_path / "d.onnx", {"output": np.zeros((1, 84, 6), np.float32)})
     with pytest.raises(ScopeError, match="not a ScopeNet policy"):
         ScopeNetPolicy(other)
+
+
+def test_scopenet_decides_skip_or_zoom_first_then_the_tile():
+    from scopecli.scopenet import decide
+
+    # skip 0.3 beats every single tile (0.7 spread over six), yet a zoom is what the policy wants
+    logits = np.log(np.array([0.3, 0.05, 0.05, 0.4, 0.1, 0.05, 0.05]))
+    assert decide(logits) == (2,)
+    assert decide(np.log(np.array([0.6, 0.3, 0.02, 0.02, 0.02, 0.02, 0.02]))) == SKIP
