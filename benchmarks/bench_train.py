@@ -26,7 +26,8 @@ from scopecli.datasets import open_dataset
 from scopecli.export import export
 from scopecli.model import ScopeNet
 from scopecli.synth import ProceduralScene, write_visdrone
-from scopecli.train import TrainConfig, _save, train
+from scopecli.train import _save, train
+from scopecli.trainconfig import TrainConfig
 
 
 def env_only(data: Path, size: tuple[int, int], steps: int = 400) -> float:

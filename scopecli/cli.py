@@ -477,7 +477,7 @@ def _train_options(f: object) -> object:
     """One option per TrainConfig field: the dataclass is the single source of hyperparameters."""
     import dataclasses
 
-    from scopecli.train import TrainConfig
+    from scopecli.trainconfig import TrainConfig
 
     for fld in reversed(dataclasses.fields(TrainConfig)):
         name, default, text = fld.name.replace("_", "-"), fld.default, fld.metadata["help"]
@@ -515,10 +515,11 @@ def train(ctx: click.Context, quiet: bool, **options: object) -> None:
     try:
         _need("torch", "gymnasium", extra="train")
         from scopecli import train as trainer
+        from scopecli.trainconfig import TrainConfig
 
         if not options["data"]:
             raise ScopeError("no --data given (annotated sequences to train on)")
-        cfg = trainer.TrainConfig(**{k: tuple(v) if isinstance(v, tuple) else v for k, v in options.items()})
+        cfg = TrainConfig(**{k: tuple(v) if isinstance(v, tuple) else v for k, v in options.items()})
         checkpoint = trainer.train(cfg, quiet)
     except ScopeError as exc:
         click.echo(f"scope: {exc}", err=True)

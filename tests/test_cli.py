@@ -231,3 +231,29 @@ def test_scopenet_policy_runs_end_to_end_on_the_tracker_marks(tmp_path, detector
     assert record["keyframe_ratio"] == pytest.approx(1 / 12, abs=1e-3) and record["detector_calls"] == 1
     first = np.loadtxt(tmp_path / "o" / "grey.mot.txt", delimiter=",", ndmin=2)[0]
     assert first[0] == 1 and 200 <= first[2] + first[4] / 2 <= 320  # the car found in tile 2 (x 200..320)
+
+
+def test_the_cli_works_without_the_optional_extras_installed():
+    """`pip install .` has no torch or gymnasium: every command must still load and say what
+    it needs instead of crashing."""
+    code = """
+import importlib.abc, sys
+class Block(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name.split('.')[0] in ('torch', 'gymnasium', 'onnx'):
+            raise ImportError('blocked: ' + name)
+sys.meta_path.insert(0, Block())
+import importlib.util
+importlib.util.find_spec = lambda name, *a: None if name.split('.')[0] in ('torch', 'gymnasium', 'onnx') else _find(name, *a)
+"""
+    code = "import importlib.util\n_find = importlib.util.find_spec\n" + code + """
+from click.testing import CliRunner
+from scopecli.cli import main
+for cmd in ('detect', 'synth', 'eval', 'train', 'export-onnx'):
+    assert CliRunner().invoke(main, [cmd, '--help']).exit_code == 0, cmd
+r = CliRunner().invoke(main, ['train', '--data', 'x'])
+assert r.exit_code == 2 and "pip install 'scope[train]'" in r.output, r.output
+print('ok')
+"""
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr

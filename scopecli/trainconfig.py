@@ -1,0 +1,47 @@
+"""The hyperparameters of `scope train`, apart from the trainer so the CLI can list them
+without importing torch."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+def _h(text: str, default: object) -> object:
+    return field(default=default, metadata={"help": text})
+
+
+@dataclass
+class TrainConfig:
+    """Hyperparameters; each is a `scope train` option and a YAML key."""
+
+    data: tuple[str, ...] = _h("annotated sequences: VisDrone, MOTChallenge or YOLO layout (repeatable)", ())
+    output: str = _h("run folder: checkpoints, metrics.csv, training.png", "runs/scopenet")
+    obs_size: str = _h("observation WIDTHxHEIGHT (the thesis: 640x360; 320x180 trains 4x faster)", "320x180")
+    grid: str = _h("zoom grid ROWSxCOLS", "2x3")
+    overlap: float = _h("tile overlap fraction", 0.0)
+    model: str = _h("A (wide, no auxiliary heads), B (ResNet-18 style), C (the thesis's best)", "C")
+    reward: str = _h("model-c (skip +-1, zoom: new objects or -cost) or thesis-1 (zoom 2k-cost, skip 0)", "model-c")
+    zoom_cost: float = _h("cost of a zoom that catches nothing (default 2 for model-c, 1 for thesis-1; < 0: default)", -1.0)
+    containment: float = _h("share of a box a zoom must contain to catch it", 0.5)
+    categories: str = _h("dataset categories that count as objects, comma-separated (default: all)", "")
+    quadrants: bool = _h("augment: each frame's four quadrants are extra stages", True)
+    num_envs: int = _h("parallel environments (sub-processes)", 8)
+    num_steps: int = _h("steps per environment per update (rollout length)", 8)
+    updates: int = _h("number of A2C updates", 10000)
+    gamma: float = _h("discount", 0.99)
+    lr: float = _h("RMSProp learning rate", 7e-4)
+    alpha: float = _h("RMSProp smoothing", 0.99)
+    eps: float = _h("RMSProp epsilon", 1e-5)
+    entropy_coef: float = _h("entropy bonus", 0.01)
+    value_coef: float = _h("value loss weight", 0.5)
+    aux_coef: float = _h("weight of each count regression loss", 0.5)
+    max_grad_norm: float = _h("gradient clipping", 0.5)
+    normalize_advantages: bool = _h("scale advantages to unit variance per update, so the entropy bonus keeps its weight "
+                                    "against returns of +-100 (the thesis's A2C had none)", True)
+    imitation_updates: int = _h("warm start: for this many first updates, imitate the greedy oracle (cross-entropy "
+                                "on its action; the oracle acts with probability falling from 1 to 0) before A2C "
+                                "takes over; 0: pure A2C as in the thesis", 0)
+    checkpoint_every: int = _h("updates between checkpoints", 500)
+    seed: int = _h("random seed", 0)
+    threads: int = _h("torch threads for the learner (0: torch's default)", 0)
+    resume: str = _h("checkpoint to continue from", "")
