@@ -223,7 +223,7 @@ def plot(metrics: Path, target: Path) -> None:
     axes[1].set(ylabel="reward per step")
     for k in ("policy_loss", "value_loss", "entropy", "aux_loss"):
         axes[2].plot(steps, [float(r[k]) for r in rows], label=k)
-    axes[2].set(ylabel="loss", xlabel="environment steps")
+    axes[2].set(ylabel="loss (symmetric log)", xlabel="environment steps", yscale="symlog")  # value spikes dwarf the rest
     axes[2].legend(fontsize=7)
     for ax in axes:
         ax.grid(alpha=0.3)
