@@ -61,6 +61,9 @@ def train(cfg: TrainConfig, quiet: bool = False) -> Path:
     out = Path(cfg.output)
     (out / "checkpoints").mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
+    # RMSProp's running averages drift into subnormal floats over long runs (a third of them
+    # after 1000 updates here); CPUs compute on those far slower. Flushing them costs nothing.
+    torch.set_flush_denormal(True)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     obs_size, (rows, cols) = _size(cfg.obs_size), parse_grid(cfg.grid)
