@@ -18,7 +18,7 @@ from scopecli.errors import ScopeError
 from scopecli.motion import TRACKERS, make_motion
 from scopecli.policies import POLICY_NAMES, make_policy
 from scopecli.source import expand_inputs, open_source
-from scopecli.tiles import parse_grid
+from scopecli.tiles import parse_grid, parse_size
 from scopecli.tracker import Tracker
 from scopecli.writers import OUTPUT_SUFFIXES, open_writers, write_atomic
 
@@ -52,10 +52,9 @@ def _csv(value: str | None) -> list[str] | None:
 
 def _size(value: str, what: str) -> tuple[int, int]:
     try:
-        w, h = (int(v) for v in value.lower().split("x"))
-    except ValueError:
-        raise ScopeError(f"{what} {value!r} is not WIDTHxHEIGHT, e.g. 640x360") from None
-    return w, h
+        return parse_size(value)
+    except ValueError as exc:
+        raise ScopeError(f"{what}: {exc}") from None
 
 
 def _class_map(value: str | None) -> dict[str, str]:

@@ -26,9 +26,9 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from scopecli import boxes, observation
+from scopecli import observation
 from scopecli.datasets import FrameTruth, Sequence
-from scopecli.tiles import TileGrid
+from scopecli.tiles import TileGrid, busiest_tile
 
 REWARDS = {"model-c": 2.0, "thesis-1": 1.0}  # reward function -> its default zoom cost
 
@@ -42,14 +42,6 @@ class Stage:
     truth: list[FrameTruth]
     grid: TileGrid
     letterbox: observation.Letterbox
-
-
-def _crop_truth(t: FrameTruth, rect: tuple[int, int, int, int]) -> FrameTruth:
-    """Truth of a sub-image: boxes at least half inside it, clipped and shifted."""
-    x0, y0, x1, y1 = rect
-    keep = boxes.containment(t.xyxy, rect) >= 0.5 if len(t.xyxy) else np.zeros(0, bool)
-    xyxy = np.clip(t.xyxy[keep] - np.array([x0, y0, x0, y0], np.float32), 0, [x1 - x0, y1 - y0] * 2)
-    return FrameTruth(xyxy.astype(np.float32), t.ids[keep], t.category[keep])
 
 
 def build_stages(seqs: list[Sequence], obs_size: tuple[int, int], rows: int = 2, cols: int = 3, overlap: float = 0.0,
@@ -83,7 +75,7 @@ def build_stages(seqs: list[Sequence], obs_size: tuple[int, int], rows: int = 2,
             arrays = buffers
         for suffix, rect in views:
             vw, vh = rect[2] - rect[0], rect[3] - rect[1]
-            truth = seq.truth if suffix == "" else [_crop_truth(t, rect) for t in seq.truth]
+            truth = seq.truth if suffix == "" else [t.crop(rect) for t in seq.truth]
             stages.append(Stage(seq.name + suffix, arrays[suffix], truth, TileGrid(vw, vh, rows, cols, overlap),
                                 observation.Letterbox.fit(vw, vh, obs_size)))
     return stages
@@ -111,10 +103,8 @@ class ScopeEnv(gym.Env):
         self.tracked &= set(truth.ids.tolist())  # an object that leaves the view is no longer tracked
         held = np.isin(truth.ids, list(self.tracked))
         obs = observation.draw_marks(np.array(stage.frames[t]), truth.xyxy[held], stage.letterbox)
-        untracked = truth.xyxy[~held]
-        counts = [int((boxes.containment(untracked, r) >= self.containment - 1e-6).sum()) if len(untracked) else 0
-                  for r in stage.grid.tiles]
-        oracle = 1 + int(np.argmax(counts)) if max(counts, default=0) > 0 else 0
+        best = busiest_tile(truth.xyxy[~held], stage.grid.tiles, self.containment)
+        oracle = 0 if best is None else 1 + best
         return obs, {"objects": len(truth.ids), "tracked": int(held.sum()), "oracle": oracle, "stage": stage.name}
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -130,8 +120,7 @@ class ScopeEnv(gym.Env):
         if action == 0:
             reward = (1.0 if present <= self.tracked else -1.0) if self.reward_name == "model-c" else 0.0
         else:
-            inside = boxes.containment(truth.xyxy, stage.grid.tiles[action - 1]) >= self.containment - 1e-6
-            new = set(truth.ids[inside].tolist()) - self.tracked if len(truth.ids) else set()
+            new = truth.ids_inside(stage.grid.tiles[action - 1], self.containment) - self.tracked
             self.tracked |= new
             if self.reward_name == "model-c":
                 reward = float(len(new)) if new else -self.zoom_cost

@@ -25,13 +25,9 @@ from scopecli import boxes, observation
 from scopecli.datasets import FrameTruth, Sequence
 from scopecli.detections import Detections
 from scopecli.policies import SKIP, Plan, Policy
-from scopecli.tiles import Rect, TileGrid, region
+from scopecli.tiles import TileGrid, busiest_tile, region
 
 CONTAINMENT_THRESHOLDS = (0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
-
-
-def _contained(xyxy: np.ndarray, rect: Rect, threshold: float) -> np.ndarray:
-    return boxes.containment(xyxy, rect) >= threshold - 1e-6 if len(xyxy) else np.zeros(0, bool)
 
 
 class OraclePolicy(Policy):
@@ -50,11 +46,8 @@ class OraclePolicy(Policy):
         t = self.truth[frame_index].xyxy
         held = self.tracked()
         untracked = t if not len(held) else t[boxes.iou(t, held).max(1) < 0.5] if len(t) else t
-        if not len(untracked):
-            return SKIP
-        counts = [int(_contained(untracked, rect, self.containment).sum()) for rect in self.grid.tiles]
-        best = int(np.argmax(counts))
-        return (best,) if counts[best] else SKIP
+        best = busiest_tile(untracked, self.grid.tiles, self.containment)
+        return SKIP if best is None else (best,)
 
 
 class RandomPolicy(Policy):
@@ -99,8 +92,6 @@ class IdealDetector:
     that detector with a perfect answer, for speed measurements at a known object count.
     """
 
-    names = ["object"]
-
     def __init__(self, truth: list[FrameTruth], policy: Recording, cost: Callable | None = None) -> None:
         self.truth, self.policy, self.cost = truth, policy, cost
 
@@ -108,13 +99,8 @@ class IdealDetector:
         if self.cost is not None:
             self.cost(crops)
         t = self.truth[self.policy.index]
-        out = []
-        for k in self.policy.last:
-            x0, y0, x1, y1 = rect = region(self.policy.grid, k)
-            inside = t.xyxy[_contained(t.xyxy, rect, 0.5)]
-            xyxy = np.clip(inside - np.array([x0, y0, x0, y0], np.float32), 0, [x1 - x0, y1 - y0] * 2)
-            out.append(Detections(xyxy, np.ones(len(xyxy)), np.zeros(len(xyxy))))
-        return out
+        found = [t.crop(region(self.policy.grid, k)).xyxy for k in self.policy.last]
+        return [Detections(xyxy, np.ones(len(xyxy)), np.zeros(len(xyxy))) for xyxy in found]
 
 
 @dataclass
@@ -147,7 +133,7 @@ def ideal_recall(seq: Sequence, make: Callable[[Callable[[], np.ndarray]], Polic
             plan = policy(i, obs)
             keys += bool(plan)
             for k in plan:
-                tracked_ids |= {int(v) for v in t.ids[_contained(t.xyxy, region(grid, k), c)]}
+                tracked_ids |= t.ids_inside(region(grid, k), c)
             hit += len(tracked_ids & present)
             total += len(present)
         recall[c] = hit / total if total else 1.0
@@ -256,10 +242,7 @@ def run_policy(seqs: list[Sequence], spec: str, detector, make_tracker: Callable
         collect = _Collect()
         stats = pipeline.run(seq.frames, seq.name, policy, det, tracker, collect, grid_spec, obs_size)
         all_tracks.append(collect.tracks)
-        for key in ("frames", "keyframes", "detector_calls", "detector_pixels", "wall"):
-            setattr(total, key, getattr(total, key) + getattr(stats, key))
-        for stage, seconds in stats.seconds.items():
-            total.seconds[stage] += seconds
+        total.add(stats)
     return PolicyRun(name, all_tracks, total)
 
 

@@ -13,6 +13,7 @@ The tracker (`tracker.py`) owns track identity and lifecycle; a motion model onl
 
 from __future__ import annotations
 
+import functools
 from typing import Protocol
 
 import cv2
@@ -66,6 +67,7 @@ class FlowMotion:
         return pts.reshape(-1, 2)
 
     @staticmethod
+    @functools.lru_cache(maxsize=4)
     def _background_points(shape: tuple[int, int]) -> np.ndarray:
         h, w = shape
         ys, xs = np.mgrid[0:9, 0:16]

@@ -55,6 +55,13 @@ class RunStats:
     seconds: dict[str, float] = field(default_factory=lambda: dict.fromkeys(STAGES, 0.0))
     wall: float = 0.0
 
+    def add(self, other: RunStats) -> None:
+        """Accumulate another run's counts (several sequences scored as one)."""
+        for key in ("frames", "keyframes", "detector_calls", "detector_pixels", "wall"):
+            setattr(self, key, getattr(self, key) + getattr(other, key))
+        for stage, seconds in other.seconds.items():
+            self.seconds[stage] += seconds
+
     def summary(self) -> dict[str, object]:
         n = max(self.frames, 1)
         return {

@@ -10,14 +10,9 @@ import onnxruntime as ort
 from scopecli.detector import execution_providers
 from scopecli.errors import ScopeError
 from scopecli.policies import SKIP, Plan, Policy
-from scopecli.tiles import TileGrid, parse_grid
+from scopecli.tiles import TileGrid, parse_grid, parse_size
 
 INTERFACE = "scopenet/1"
-
-
-def _size(text: str) -> tuple[int, int]:
-    w, h = (int(v) for v in text.lower().split("x"))
-    return w, h
 
 
 def decide(logits: np.ndarray) -> Plan:
@@ -57,7 +52,7 @@ class ScopeNetPolicy(Policy):
         try:
             self.rows, self.cols = parse_grid(meta.get("scope.grid", "2x3"))
             self.overlap = float(meta.get("scope.overlap", "0"))
-            self.obs_size = _size(meta.get("scope.observation", "640x360"))
+            self.obs_size = parse_size(meta.get("scope.observation", "640x360"))
         except ValueError as exc:
             raise ScopeError(f"{path}: bad ScopeNet metadata ({exc})") from None
         self.state_shape = [1, 1, int(names["h0"].shape[2])]

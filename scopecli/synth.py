@@ -26,7 +26,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from scopecli.writers import VISDRONE_CATEGORIES, VISDRONE_OTHERS
+from scopecli.writers import VISDRONE_CATEGORIES, VISDRONE_OTHERS, temporary_name
 
 
 def ground_texture(width: int, height: int, rng: np.random.Generator) -> np.ndarray:
@@ -335,8 +335,7 @@ def write_visdrone(root: Path, name: str, scene: ProceduralScene | FlyOver, coun
     for d in (seq_dir.parent, ann.parent):
         d.mkdir(parents=True, exist_ok=True)
     tmp_dir = seq_dir.with_name(f".{name}.partial-{os.getpid()}")
-    tmp_ann = ann.with_name(f".{name}.partial-{os.getpid()}.txt")
-    tmp_video = root / f".{name}.partial-{os.getpid()}.mp4"
+    tmp_ann, tmp_video = temporary_name(ann), temporary_name(root / f"{name}.mp4")
     shutil.rmtree(tmp_dir, ignore_errors=True)
     tmp_dir.mkdir()
     writer = cv2.VideoWriter(str(tmp_video), cv2.VideoWriter_fourcc(*"mp4v"), fps, (scene.width, scene.height)) if video else None

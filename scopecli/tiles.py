@@ -9,6 +9,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from scopecli import boxes
+
 Rect = tuple[int, int, int, int]  # x0, y0, x1, y1 in frame pixels, x1/y1 exclusive
 
 
@@ -21,6 +23,25 @@ def parse_grid(text: str) -> tuple[int, int]:
     if rows < 1 or cols < 1:
         raise ValueError(f"grid {text!r} needs at least one row and one column")
     return rows, cols
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """'640x360' -> (width, height)."""
+    try:
+        width, height = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"size {text!r} is not WIDTHxHEIGHT, e.g. 640x360") from None
+    return width, height
+
+
+def busiest_tile(xyxy: np.ndarray, tiles: list[Rect], containment: float) -> int | None:
+    """The tile containing the most of these boxes (each at least `containment` inside), or
+    None when it contains none."""
+    if not len(xyxy):
+        return None
+    counts = [int((boxes.containment(xyxy, rect) >= containment - 1e-6).sum()) for rect in tiles]
+    best = int(np.argmax(counts))
+    return best if counts[best] else None
 
 
 def _starts(length: int, tile: int, count: int) -> list[int]:

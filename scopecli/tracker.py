@@ -67,8 +67,7 @@ class Tracker:
         if detections is not None:
             self._associate(detections, regions)
         h, w = self.frame.shape[:2]
-        out = self.tracks[np.arange(len(self.tracks))]
-        out.xyxy = out.xyxy.copy()
+        out = self.tracks[np.arange(len(self.tracks))]  # a copy: writers keep it after later updates
         out.xyxy[:, [0, 2]] = np.clip(out.xyxy[:, [0, 2]], 0, w)
         out.xyxy[:, [1, 3]] = np.clip(out.xyxy[:, [1, 3]], 0, h)
         return out

@@ -26,13 +26,8 @@ from scopecli.datasets import open_dataset
 from scopecli.env import ScopeEnv, build_stages
 from scopecli.errors import ScopeError
 from scopecli.model import ScopeNet
-from scopecli.tiles import parse_grid
+from scopecli.tiles import parse_grid, parse_size
 from scopecli.trainconfig import TrainConfig
-
-
-def _size(text: str) -> tuple[int, int]:
-    w, h = (int(v) for v in text.lower().split("x"))
-    return w, h
 
 
 def _make_env(cfg: TrainConfig):
@@ -49,7 +44,7 @@ def _stages(cfg: TrainConfig):
     cats = [c for c in cfg.categories.split(",") if c]
     seqs = [s.select(cats or None) for d in cfg.data for s in open_dataset(d)]
     rows, cols = parse_grid(cfg.grid)
-    return build_stages(seqs, _size(cfg.obs_size), rows, cols, cfg.overlap, cfg.quadrants, Path(cfg.output) / "cache")
+    return build_stages(seqs, parse_size(cfg.obs_size), rows, cols, cfg.overlap, cfg.quadrants, Path(cfg.output) / "cache")
 
 
 def _tensor(obs: np.ndarray) -> torch.Tensor:
@@ -66,7 +61,7 @@ def train(cfg: TrainConfig, quiet: bool = False) -> Path:
     torch.set_flush_denormal(True)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    obs_size, (rows, cols) = _size(cfg.obs_size), parse_grid(cfg.grid)
+    obs_size, (rows, cols) = parse_size(cfg.obs_size), parse_grid(cfg.grid)
     _stages(cfg)  # decode once here; the workers memory-map the cache
     envs = gym.vector.AsyncVectorEnv([_make_env(cfg) for _ in range(cfg.num_envs)],
                                      autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
