@@ -140,8 +140,14 @@ def touches_border(xyxy: np.ndarray, rect: tuple[int, int, int, int], frame_wh: 
 
 def clip(dets: Detections, width: int, height: int) -> Detections:
     """Clip boxes to the image and drop those left with no area."""
-    xyxy = dets.xyxy.copy()
-    xyxy[:, [0, 2]] = np.clip(xyxy[:, [0, 2]], 0, width)
-    xyxy[:, [1, 3]] = np.clip(xyxy[:, [1, 3]], 0, height)
+    xyxy = clip_xyxy(dets.xyxy, width, height)
     out = Detections(xyxy, dets.confidence, dets.class_id, dets.tracker_id)
     return out[area(xyxy) > 0]
+
+
+def clip_xyxy(xyxy: np.ndarray, width: float, height: float) -> np.ndarray:
+    """A clipped copy of (N, 4) boxes."""
+    out = xyxy.reshape(-1, 4).copy()
+    out[:, [0, 2]] = np.clip(out[:, [0, 2]], 0, width)
+    out[:, [1, 3]] = np.clip(out[:, [1, 3]], 0, height)
+    return out

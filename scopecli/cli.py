@@ -13,7 +13,7 @@ from tqdm import tqdm
 
 from scopecli import __version__, config, pipeline
 from scopecli.decoders import FAMILIES
-from scopecli.detector import OnnxDetector
+from scopecli.detector import OnnxDetector, shipped_model
 from scopecli.errors import ScopeError
 from scopecli.motion import TRACKERS, make_motion
 from scopecli.policies import POLICY_NAMES, make_policy
@@ -81,6 +81,7 @@ def _prepare_output(out: Path) -> None:
 EXAMPLES = """
 \b
 Examples:
+  scope detect flight.mp4 -o out/
   scope detect flight.mp4 -o out/ --detector yolox_nano.onnx --classes car,truck,bus
   scope detect sequences/uav0000086_00000_v/ -o out/ --policy tiles --detector model.onnx
   find footage -name '*.mp4' | scope detect - -o out/ --skip-existing --config detect.yaml
@@ -108,7 +109,8 @@ DETECTOR_OPTIONS = [
     click.option("--detector-format", type=click.Choice(["auto", *FAMILIES]), default="auto", show_default=True,
                  help="Output layout of the detector; auto reads it off the model."),
     click.option("--labels", type=click.Path(dir_okay=False), help="Class names, one per line (else from the model)."),
-    click.option("--conf", type=click.FloatRange(0, 1), default=0.25, show_default=True, help="Confidence threshold."),
+    click.option("--conf", type=click.FloatRange(0, 1),
+                 help="Confidence threshold [default: the model's own (scope.conf metadata), else 0.25]."),
     click.option("--nms-iou", type=click.FloatRange(0, 1), default=0.45, show_default=True, help="IoU of class-aware NMS."),
     click.option("--classes", help="Keep only these classes, by name: car,truck,bus."),
     click.option("--class-map", help="Rename classes, merging them: truck=vehicle,car=vehicle."),
@@ -116,7 +118,7 @@ DETECTOR_OPTIONS = [
     click.option("--threads", type=click.IntRange(0), default=0, help="Detector threads (0: onnxruntime's choice)."),
 ]
 VIEW_OPTIONS = [
-    click.option("--policy-model", type=click.Path(path_type=Path), help="ScopeNet ONNX model for --policy scopenet."),
+    click.option("--policy-model", type=click.Path(path_type=Path), help="ScopeNet ONNX model for --policy scopenet [default: the shipped one, if any]."),
     click.option("--grid", default="2x3", show_default=True, help="Zoom grid, ROWSxCOLS."),
     click.option("--overlap", type=click.FloatRange(0, 0.9), default=0.0, show_default=True, help="Tile overlap fraction."),
     click.option("--obs-size", default="640x360", show_default=True, help="Policy observation size, WIDTHxHEIGHT."),
@@ -159,7 +161,8 @@ def view_settings(ctx: click.Context, o: dict, policy: object) -> tuple[pipeline
 @click.argument("inputs", nargs=-1)
 @click.option("-o", "--output", type=click.Path(path_type=Path), required=True, help="Folder for the outputs.")
 @CONFIG
-@click.option("--detector", type=click.Path(path_type=Path), required=True, help="ONNX detector model.")
+@click.option("--detector", type=click.Path(path_type=Path),
+              help="ONNX detector model (YOLO family) [default: the shipped aerial-vehicle detector].")
 @_with(DETECTOR_OPTIONS)
 @click.option("--policy", default="round-robin:4", show_default=True, help=f"Where to look: {', '.join(POLICY_NAMES)}.")
 @_with(VIEW_OPTIONS)
@@ -209,6 +212,7 @@ class Job:
         self.output, self.quiet, self.o = output, quiet, o
         self.names: dict[str, Path] = {}
         self.enabled = [k for k in OUTPUT_SUFFIXES if o[k]]
+        o["detector"] = o["detector"] or shipped_model()
         self.detector = build_detector(o, o["detector"])
         policy = make_policy(o["policy"], o["policy_model"], _csv(o["providers"]))  # fails early if bad
         self.grid, self.obs_size = view_settings(ctx, o, policy)
@@ -313,9 +317,10 @@ Examples:
 @click.option("--labels", type=click.Path(dir_okay=False, path_type=Path), help="YOLO labels of the photo.")
 @click.option("--names", type=click.Path(dir_okay=False, path_type=Path), help="Class names of the labels.")
 @click.option("--video/--no-video", default=True, help="Also write <name>.mp4.")
+@click.option("--bitrate", type=click.IntRange(100), help="Bit rate of the mp4 in kbit/s (default: the encoder's).")
 def synth(output: Path, name: str | None, seed: int, frames: int, size: str, fps: float, objects: int, speed: float,
           altitude_change: float, roll: float, background: Path | None, labels: Path | None, names: Path | None,
-          video: bool) -> None:
+          video: bool, bitrate: int | None) -> None:
     """Render a synthetic aerial sequence with exact boxes, in VisDrone-VID layout.
 
     OUTPUT gets sequences/<name>/0000001.jpg..., annotations/<name>.txt and <name>.mp4;
@@ -338,7 +343,7 @@ def synth(output: Path, name: str | None, seed: int, frames: int, size: str, fps
                                               roll_degrees=roll, frames_hint=frames)
             name = name or f"procedural-{seed}"
         _prepare_output(output)
-        seq = synthetic.write_visdrone(output, name, scene, frames, fps, video)
+        seq = synthetic.write_visdrone(output, name, scene, frames, fps, video, bitrate=bitrate * 1000 if bitrate else None)
     except ScopeError as exc:
         click.echo(f"scope: {exc}", err=True)
         ctx.exit(EXIT_USAGE)
@@ -377,7 +382,8 @@ DEFAULT_EVAL_POLICIES = ("full-frame", "tiles", "interval:5", "round-robin:4", "
 @CONFIG
 @click.option("--data", "data", multiple=True, required=True, type=click.Path(path_type=Path),
               help="Annotated sequences (VisDrone, MOTChallenge or YOLO layout); repeatable.")
-@click.option("--detector", required=True, help="ONNX detector, or 'ideal' for ground truth inside each zoom.")
+@click.option("--detector", help="ONNX detector, or 'ideal' for ground truth inside each zoom "
+                                 "[default: the shipped aerial-vehicle detector].")
 @_with(DETECTOR_OPTIONS)
 @click.option("--policy", "policies", multiple=True, help=f"Policies to compare (repeatable; also oracle, random[:R]). "
               f"Default: {', '.join(DEFAULT_EVAL_POLICIES)}.")
@@ -407,6 +413,7 @@ def evaluate(ctx: click.Context, data: tuple[Path, ...], detector: str, policies
         _need("pycocotools", "motmetrics", "matplotlib", extra="eval")
         seqs = [s.select(_csv(categories)) for d in data for s in open_dataset(d)]
         specs = list(policies or DEFAULT_EVAL_POLICIES)
+        detector = detector or str(shipped_model())
         det = None if detector == "ideal" else build_detector(o, Path(detector))
         probe = next((s for s in specs if s.startswith("scopenet")), None)
         view_policy = make_policy(probe, o["policy_model"], _csv(o["providers"])) if probe else None
@@ -472,20 +479,39 @@ def _save_eval(output: Path, rows: list[dict], recall: list[dict], thresholds: l
         ev.plot_pr(r, output / f"pr_{r['policy'].replace(':', '_').replace('+', '_')}.png")
 
 
-def _train_options(f: object) -> object:
-    """One option per TrainConfig field: the dataclass is the single source of hyperparameters."""
+TARGETS = {"scopenet": "TrainConfig", "detector": "DetectorConfig"}
+
+
+def _train_fields() -> dict[str, dict[str, object]]:
+    """Hyperparameter name -> {target: its field}: both dataclasses are the single source."""
     import dataclasses
 
-    from scopecli.trainconfig import TrainConfig
+    from scopecli import trainconfig
 
-    for fld in reversed(dataclasses.fields(TrainConfig)):
-        name, default, text = fld.name.replace("_", "-"), fld.default, fld.metadata["help"]
+    fields: dict[str, dict[str, object]] = {}
+    for target, cls in TARGETS.items():
+        for fld in dataclasses.fields(getattr(trainconfig, cls)):
+            fields.setdefault(fld.name, {})[target] = fld
+    return fields
+
+
+def _train_options(f: object) -> object:
+    """One option per hyperparameter of either target. Options default to None so that each
+    target's own dataclass default applies; the help says which target uses what."""
+    for name, per_target in reversed(list(_train_fields().items())):
+        fld = next(iter(per_target.values()))
+        default, text = fld.default, fld.metadata["help"]
+        if len(per_target) == 1:
+            text += f" [{next(iter(per_target))} only" + ("" if isinstance(default, tuple) else f"; default: {default}") + "]"
+        elif not isinstance(default, tuple):
+            text += " [default: " + "; ".join(f"{t} {v.default}" for t, v in per_target.items()) + "]"
+        flag = name.replace("_", "-")
         if isinstance(default, bool):
-            option = click.option(f"--{name}/--no-{name}", default=default, show_default=True, help=text)
+            option = click.option(f"--{flag}/--no-{flag}", default=None, help=text)
         elif isinstance(default, tuple):
-            option = click.option(f"--{name}", multiple=True, help=text)
+            option = click.option(f"--{flag}", multiple=True, help=text)
         else:
-            option = click.option(f"--{name}", type=type(default), default=default, show_default=True, help=text)
+            option = click.option(f"--{flag}", type=type(default), default=None, help=text)
         f = option(f)
     return f
 
@@ -497,28 +523,41 @@ Examples:
   scope train --data data/ --output runs/c320 --updates 20000
   scope train --config train.yaml --resume runs/c320/checkpoints/update-0005000.pt
   scope export-onnx runs/c320/checkpoints/update-0020000.pt -o policy.onnx --fp16
+  scope train --target detector --data data/ --data frames/ --output runs/det --epochs 30
 """
 
 
 @main.command(epilog=TRAIN_EXAMPLES)
 @CONFIG
+@click.option("--target", type=click.Choice(list(TARGETS)), default="scopenet", show_default=True,
+              help="What to train: the ScopeNet policy (A2C) or the aerial-vehicle detector.")
 @_train_options
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
 @click.pass_context
-def train(ctx: click.Context, quiet: bool, **options: object) -> None:
-    """Train ScopeNet with A2C on annotated sequences (needs the train extra: torch, gymnasium).
+def train(ctx: click.Context, target: str, quiet: bool, **options: object) -> None:
+    """Train ScopeNet with A2C, or the vehicle detector, on annotated sequences (needs the
+    train extra: torch, gymnasium).
 
     Prints the final checkpoint as JSON on stdout; metrics.csv and training.png go to --output.
     """
     _setup_logging(quiet)
     try:
         _need("torch", "gymnasium", extra="train")
-        from scopecli import train as trainer
-        from scopecli.trainconfig import TrainConfig
+        from scopecli import trainconfig
 
-        if not options["data"]:
+        fields = _train_fields()
+        given = {k: v for k, v in options.items() if v is not None and v != ()}
+        foreign = sorted(k for k in given if target not in fields[k])
+        if foreign:
+            names = ", ".join("--" + k.replace("_", "-") for k in foreign)
+            raise ScopeError(f"{names}: not a hyperparameter of --target {target}")
+        if not given.get("data"):
             raise ScopeError("no --data given (annotated sequences to train on)")
-        cfg = TrainConfig(**{k: tuple(v) if isinstance(v, tuple) else v for k, v in options.items()})
+        cfg = getattr(trainconfig, TARGETS[target])(**{k: tuple(v) if isinstance(v, tuple) else v for k, v in given.items()})
+        if target == "detector":
+            from scopecli import train_detector as trainer
+        else:
+            from scopecli import train as trainer
         checkpoint = trainer.train(cfg, quiet)
     except ScopeError as exc:
         click.echo(f"scope: {exc}", err=True)
@@ -544,8 +583,8 @@ def export_onnx(ctx: click.Context, checkpoint: Path, output: Path, fp16: bool) 
     except ScopeError as exc:
         click.echo(f"scope: {exc}", err=True)
         ctx.exit(EXIT_USAGE)
-    click.echo(json.dumps({"model": str(output), "same_actions": parity.same_actions, "checked": parity.total,
-                           "max_abs_logit_diff": parity.max_abs_diff}))
+    click.echo(json.dumps({"model": str(output), "agree": parity.agree, "checked": parity.total,
+                           "max_abs_diff": parity.max_abs_diff}))
 
 
 def _need(*modules: str, extra: str) -> None:

@@ -24,6 +24,18 @@ from scopecli.detections import Detections
 from scopecli.errors import ScopeError
 
 DEFAULT_INPUT = 640  # for models whose spatial input size is dynamic and not in metadata
+DEFAULT_CONF = 0.25  # for models that do not name their own threshold
+SHIPPED = "vehicles.onnx"  # the aerial-vehicle detector in weights_export/, installed as scopecli.weights
+
+
+def shipped_model(name: str = SHIPPED) -> Path:
+    """A model shipped with scope: installed beside the code (scopecli/weights/), or in the
+    weights_export/ folder of a source checkout."""
+    here = Path(__file__).resolve().parent
+    for folder in (here / "weights", here.parent / "weights_export"):
+        if (folder / name).is_file():
+            return folder / name
+    raise ScopeError(f"{name}: the shipped model is missing from this installation; reinstall scope or pass --detector")
 
 
 @dataclass(frozen=True)
@@ -112,7 +124,7 @@ class OnnxDetector:
         self,
         path: str | Path,
         fmt: str = "auto",
-        conf: float = 0.25,
+        conf: float | None = None,
         nms_iou: float = 0.45,
         classes: list[str] | None = None,
         class_map: dict[str, str] | None = None,
@@ -122,12 +134,14 @@ class OnnxDetector:
         max_det: int = 300,
     ) -> None:
         path = Path(path)
-        self.path, self.conf, self.nms_iou, self.max_det = path, conf, nms_iou, max_det
+        self.path, self.nms_iou, self.max_det = path, nms_iou, max_det
         self.session = _open_session(path, providers, threads)
         inp = self.session.get_inputs()[0]
         if len(inp.shape) != 4:
             raise ScopeError(f"{path}: not an image detector ({_describe(self.session)})")
         meta = self.session.get_modelmeta().custom_metadata_map
+        # a model may carry the threshold its scores were calibrated for (scope.conf)
+        self.conf = conf if conf is not None else float(meta.get("scope.conf", DEFAULT_CONF))
         self.input_name = inp.name
         self.batched = _static(inp.shape[0]) is None
         self.size = _input_size(inp.shape, meta)

@@ -13,8 +13,9 @@ Rewards (`reward`):
 The zoom cost is the knob between compute and recall.
 
 `info` holds the true number of objects and of tracked objects in the returned observation
-(the targets of ScopeNet's auxiliary heads) and `oracle`: the action of the greedy oracle
-(the tile holding the most untracked objects, or skip when none), for imitation warm starts.
+(the targets of ScopeNet's auxiliary heads), `untracked_tiles`: per tile, the untracked
+objects a zoom there would catch, and `oracle`: the action of the greedy oracle (the tile
+holding the most untracked objects, or skip when none), for imitation.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from gymnasium import spaces
 
 from scopecli import observation
 from scopecli.datasets import FrameTruth, Sequence
-from scopecli.tiles import TileGrid, busiest_tile
+from scopecli.tiles import TileGrid, tile_counts
 
 REWARDS = {"model-c": 2.0, "thesis-1": 1.0}  # reward function -> its default zoom cost
 
@@ -103,9 +104,10 @@ class ScopeEnv(gym.Env):
         self.tracked &= set(truth.ids.tolist())  # an object that leaves the view is no longer tracked
         held = np.isin(truth.ids, list(self.tracked))
         obs = observation.draw_marks(np.array(stage.frames[t]), truth.xyxy[held], stage.letterbox)
-        best = busiest_tile(truth.xyxy[~held], stage.grid.tiles, self.containment)
-        oracle = 0 if best is None else 1 + best
-        return obs, {"objects": len(truth.ids), "tracked": int(held.sum()), "oracle": oracle, "stage": stage.name}
+        untracked = tile_counts(truth.xyxy[~held], stage.grid.tiles, self.containment)
+        oracle = 1 + int(np.argmax(untracked)) if untracked.any() else 0
+        return obs, {"objects": len(truth.ids), "tracked": int(held.sum()), "oracle": oracle, "stage": stage.name,
+                     "untracked_tiles": untracked.astype(np.float32)}
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
@@ -133,6 +135,7 @@ class ScopeEnv(gym.Env):
             terminated = self.stage == len(self.stages)
         if terminated:
             obs = np.zeros(self.observation_space.shape, np.uint8)
-            return obs, reward, True, False, {"objects": 0, "tracked": 0, "oracle": 0, "stage": ""}
+            return obs, reward, True, False, {"objects": 0, "tracked": 0, "oracle": 0, "stage": "",
+                                              "untracked_tiles": np.zeros(len(stage.grid), np.float32)}
         obs, info = self._observe()
         return obs, reward, False, False, info

@@ -1,10 +1,12 @@
-"""`scope export-onnx`: a training checkpoint -> the ScopeNet ONNX model `scope detect` runs.
+"""`scope export-onnx`: a training checkpoint -> the ONNX model `scope detect` runs.
 
-The graph follows docs/scopenet-onnx.md (observation, h0, c0 -> logits, value, h1, c1,
-counts) with a dynamic batch axis; metadata records grid, observation size and how the
-policy was trained. After export, onnxruntime and torch must pick the same action on a set
-of observations; the largest logit difference is reported. `--fp16` halves the file (weights
-stored in half precision, computed in float32) if parity still holds.
+A ScopeNet checkpoint becomes the graph of docs/scopenet-onnx.md (observation, h0, c0 ->
+logits, value, h1, c1, counts); a detector checkpoint becomes an ultralytics-layout detector
+(images -> [batch, 4 + classes, cells]) with its class names in the metadata. Both have a
+dynamic batch axis and metadata on how they were trained. After export, onnxruntime and
+torch must agree on a set of inputs (same action; same detections), and the largest output
+difference is reported. `--fp16` halves the file (weights stored in half precision, computed
+in float32) if parity still holds.
 """
 
 from __future__ import annotations
@@ -19,16 +21,16 @@ import onnxruntime as ort
 import torch
 from onnx import numpy_helper
 
+from scopecli.detnet import VehicleNet
 from scopecli.errors import ScopeError
 from scopecli.model import ScopeNet
 from scopecli.scopenet import INTERFACE
 
-
 @dataclass
 class Parity:
-    same_actions: int
+    agree: int  # inputs on which onnxruntime and torch agree
     total: int
-    max_abs_diff: float
+    max_abs_diff: float  # largest difference of any output value
 
 
 class _Interface(torch.nn.Module):
@@ -40,16 +42,26 @@ class _Interface(torch.nn.Module):
         return self.model(observation, h0, c0)
 
 
-def load_checkpoint(path: Path) -> tuple[ScopeNet, dict]:
+def read_checkpoint(path: Path) -> dict:
     if not path.is_file():
         raise ScopeError(f"{path}: no such checkpoint")
     try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
-        model = ScopeNet(ckpt["actions"], tuple(ckpt["obs_size"]), ckpt["variant"])
-        model.load_state_dict(ckpt["model"])
-    except (KeyError, RuntimeError, ValueError, OSError) as exc:
+        return torch.load(path, map_location="cpu", weights_only=False)
+    except (RuntimeError, ValueError, OSError, EOFError) as exc:
         raise ScopeError(f"{path}: not a scope train checkpoint ({str(exc).splitlines()[0][:120]})") from None
-    return model.eval(), ckpt
+
+
+def build_model(ckpt: dict, path: Path) -> ScopeNet | VehicleNet:
+    """The trained network a checkpoint holds, in eval mode."""
+    try:
+        if ckpt.get("kind") == "detector":
+            model = VehicleNet(tuple(ckpt["classes"]), ckpt["width"])
+        else:
+            model = ScopeNet(ckpt["actions"], tuple(ckpt["obs_size"]), ckpt["variant"])
+        model.load_state_dict(ckpt["model"])
+    except (KeyError, RuntimeError, ValueError, TypeError, AttributeError) as exc:
+        raise ScopeError(f"{path}: not a scope train checkpoint ({str(exc).splitlines()[0][:120]})") from None
+    return model.eval()
 
 
 def _fp16_weights(model: onnx.ModelProto) -> None:
@@ -68,36 +80,79 @@ def _fp16_weights(model: onnx.ModelProto) -> None:
 
 
 def export(checkpoint: Path, target: Path, fp16: bool = False, samples: int = 32) -> Parity:
-    model, ckpt = load_checkpoint(checkpoint)
-    w, h = ckpt["obs_size"]
-    cfg = ckpt["config"]
-    obs = torch.rand(2, 3, h, w)
-    h0, c0 = model.initial_state(2)
+    """Write `target` from `checkpoint` (policy or detector, told by the checkpoint), or nothing
+    if onnxruntime and torch disagree."""
+    ckpt = read_checkpoint(checkpoint)
+    model = build_model(ckpt, checkpoint)
+    is_detector = isinstance(model, VehicleNet)
     tmp = target.with_name(f".{target.stem}.partial.onnx")
-    torch.onnx.export(_Interface(model), (obs, h0, c0), str(tmp), dynamo=False, opset_version=17,
-                      input_names=["observation", "h0", "c0"], output_names=["logits", "value", "h1", "c1", "counts"],
-                      dynamic_axes={"observation": {0: "batch"}, "h0": {1: "batch"}, "c0": {1: "batch"},
-                                    "logits": {0: "batch"}, "value": {0: "batch"}, "h1": {1: "batch"},
-                                    "c1": {1: "batch"}, "counts": {0: "batch"}})
+    (_export_detector if is_detector else _export_policy)(model, ckpt, tmp)
     proto = onnx.load(str(tmp))
     if fp16:
         _fp16_weights(proto)
-    meta = {"scope.interface": INTERFACE, "scope.grid": cfg["grid"], "scope.overlap": str(cfg["overlap"]),
-            "scope.observation": f"{w}x{h}", "scope.model": ckpt["variant"], "scope.reward": cfg["reward"],
-            "scope.zoom_cost": str(cfg["zoom_cost"]), "scope.containment": str(cfg["containment"]),
-            "scope.training_data": json.dumps(list(cfg["data"])), "scope.steps": str(ckpt["env_steps"]),
-            "scope.updates": str(ckpt["update"]), "scope.date": ckpt["date"]}
+    meta = _detector_metadata(ckpt) if is_detector else _policy_metadata(ckpt)
     for key, value in meta.items():
         entry = proto.metadata_props.add()
         entry.key, entry.value = key, value
     onnx.save(proto, str(tmp))
-    parity = check_parity(model, tmp, (w, h), samples)
-    if parity.same_actions != parity.total:
+    if is_detector:
+        parity = check_detector_parity(model, tmp, ckpt["input_size"], max(4, samples // 4))
+    else:
+        parity = check_parity(model, tmp, tuple(ckpt["obs_size"]), samples)
+    if parity.agree != parity.total:
         tmp.unlink()
-        raise ScopeError(f"{checkpoint}: exported model disagrees with torch on {parity.total - parity.same_actions} "
-                         f"of {parity.total} actions (max logit diff {parity.max_abs_diff:.2e}); nothing written")
+        raise ScopeError(f"{checkpoint}: exported model disagrees with torch on {parity.total - parity.agree} "
+                         f"of {parity.total} inputs (max output diff {parity.max_abs_diff:.2e}); nothing written")
     tmp.replace(target)
     return parity
+
+
+def _export_policy(model: ScopeNet, ckpt: dict, tmp: Path) -> None:
+    w, h = ckpt["obs_size"]
+    h0, c0 = model.initial_state(2)
+    torch.onnx.export(_Interface(model).eval(), (torch.rand(2, 3, h, w), h0, c0), str(tmp), dynamo=False, opset_version=17,
+                      input_names=["observation", "h0", "c0"], output_names=["logits", "value", "h1", "c1", "counts"],
+                      dynamic_axes={"observation": {0: "batch"}, "h0": {1: "batch"}, "c0": {1: "batch"},
+                                    "logits": {0: "batch"}, "value": {0: "batch"}, "h1": {1: "batch"},
+                                    "c1": {1: "batch"}, "counts": {0: "batch"}})
+
+
+def _policy_metadata(ckpt: dict) -> dict[str, str]:
+    w, h = ckpt["obs_size"]
+    cfg = ckpt["config"]
+    return {"scope.interface": INTERFACE, "scope.grid": cfg["grid"], "scope.overlap": str(cfg["overlap"]),
+            "scope.observation": f"{w}x{h}", "scope.model": ckpt["variant"], "scope.reward": cfg["reward"],
+            "scope.zoom_cost": str(cfg["zoom_cost"]), "scope.containment": str(cfg["containment"]),
+            "scope.training_data": json.dumps(list(cfg["data"])), "scope.steps": str(ckpt["env_steps"]),
+            "scope.updates": str(ckpt["update"]), "scope.date": ckpt["date"]}
+
+
+class _Predict(torch.nn.Module):
+    def __init__(self, model: VehicleNet) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        return self.model.predict(images)
+
+
+def _export_detector(model: VehicleNet, ckpt: dict, tmp: Path) -> None:
+    size = ckpt["input_size"]
+    torch.onnx.export(_Predict(model).eval(), (torch.rand(1, 3, size, size),), str(tmp), dynamo=False, opset_version=17,
+                      input_names=["images"], output_names=["output0"],
+                      dynamic_axes={"images": {0: "batch"}, "output0": {0: "batch"}})
+
+
+def _detector_metadata(ckpt: dict) -> dict[str, str]:
+    """Ultralytics' keys (names, imgsz, stride, task), so other tools read it too, plus ours."""
+    size, cfg = ckpt["input_size"], ckpt["config"]
+    return {"names": repr(dict(enumerate(ckpt["classes"]))), "imgsz": repr([size, size]), "stride": "8", "task": "detect",
+            "description": "scope aerial-vehicle detector: RGB/255, letterboxed at the centre on grey 114",
+            # the scores are trained towards the IoU of their box, so 0.5 keeps the boxes
+            # expected to count as hits at IoU 0.5
+            "scope.conf": "0.5",
+            "scope.training_data": json.dumps(list(cfg["data"])), "scope.epochs": str(ckpt["epoch"]),
+            "scope.views": str(ckpt["epoch"] * cfg["steps_per_epoch"] * cfg["batch"]), "scope.date": ckpt["date"]}
 
 
 def check_parity(model: ScopeNet, onnx_path: Path, obs_size: tuple[int, int], samples: int = 32) -> Parity:
@@ -115,3 +170,24 @@ def check_parity(model: ScopeNet, onnx_path: Path, obs_size: tuple[int, int], sa
         same += int(np.argmax(o_logits) == int(t_logits.argmax()))
         worst = max(worst, float(np.abs(o_logits - t_logits.numpy()).max()))
     return Parity(same, samples, worst)
+
+
+def check_detector_parity(model: VehicleNet, onnx_path: Path, size: int, samples: int = 8,
+                          conf: float = 0.25) -> Parity:
+    """Both on the same smooth random images: the same cells above `conf`, boxes within 1 px."""
+    session = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+    rng = np.random.default_rng(0)
+    agree, worst = 0, 0.0
+    for _ in range(samples):
+        coarse = rng.random((1, 3, size // 16, size // 16), dtype=np.float32)
+        x = torch.nn.functional.interpolate(torch.from_numpy(coarse), size=(size, size), mode="bilinear").numpy()
+        with torch.no_grad():
+            t = model.predict(torch.from_numpy(x)).numpy()[0]
+        o = session.run(None, {"images": x})[0][0]
+        worst = max(worst, float(np.abs(o[4:] - t[4:]).max()))
+        t_hit, o_hit = t[4:].max(0) >= conf, o[4:].max(0) >= conf
+        both = t_hit & o_hit
+        same_cells = (t_hit ^ o_hit).sum() <= 0.01 * max(both.sum(), 1)  # a rare cell exactly at the threshold may flip
+        close = not both.any() or np.abs(o[:4, both] - t[:4, both]).max() <= 1.0
+        agree += int(same_cells and close)
+    return Parity(agree, samples, worst)

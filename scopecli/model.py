@@ -59,16 +59,24 @@ class ScopeNet(nn.Module):
         self.value = nn.Linear(hidden, 1)
         self.n_aux = {"A": 0, "B": 1, "C": 2}[variant]
         self.aux = nn.Linear(hidden, self.n_aux) if self.n_aux else None
+        # Training only (not exported): per tile, does it hold an object not yet tracked? A
+        # dense, per-frame target that teaches the convolutions to find unmarked vehicles, which
+        # the sparse reward (or a 90%-skip imitation label) alone teaches slowly.
+        self.tiles = nn.Linear(512, actions - 1)
         nn.init.orthogonal_(self.policy.weight, 0.01)
         nn.init.zeros_(self.policy.bias)
 
     def forward(self, obs: torch.Tensor, h: torch.Tensor, c: torch.Tensor):
         """One step: obs (B, 3, H, W) in 0..1, state (1, B, hidden) -> logits, value, h, c, counts."""
+        return self.forward_train(obs, h, c)[:5]
+
+    def forward_train(self, obs: torch.Tensor, h: torch.Tensor, c: torch.Tensor):
+        """`forward` plus the per-tile "untracked object here" logits (B, tiles)."""
         x = self.fc(self.features(obs))
         out, (h, c) = self.lstm(x[None], (h, c))
         out = out[0]
         counts = self.aux(out) if self.aux is not None else out[:, :0]
-        return self.policy(out), self.value(out), h, c, counts
+        return self.policy(out), self.value(out), h, c, counts, self.tiles(x)
 
     def initial_state(self, batch: int) -> tuple[torch.Tensor, torch.Tensor]:
         z = torch.zeros(1, batch, self.hidden)

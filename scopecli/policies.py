@@ -91,10 +91,11 @@ def make_policy(spec: str, model: str | Path | None = None, providers: list[str]
     name, _, arg = spec.partition(":")
     arg = arg or None
     if name == "scopenet":
-        from scopecli.scopenet import ScopeNetPolicy
+        from scopecli.scopenet import ScopeNetPolicy, shipped_policy
 
+        model = model or shipped_policy()
         if model is None:
-            raise ScopeError("policy 'scopenet' needs a model: pass --policy-model policy.onnx")
+            raise ScopeError("policy 'scopenet' needs a model: pass --policy-model policy.onnx (none ships with this installation)")
         return ScopeNetPolicy(model, providers)
     if name == "full-frame" and arg is None:
         return FullFrame()

@@ -7,12 +7,20 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-from scopecli.detector import execution_providers
+from scopecli.detector import execution_providers, shipped_model
 from scopecli.errors import ScopeError
 from scopecli.policies import SKIP, Plan, Policy
 from scopecli.tiles import TileGrid, parse_grid, parse_size
 
 INTERFACE = "scopenet/1"
+SHIPPED = "scopenet.onnx"  # the trained policy in weights_export/, when one ships
+
+
+def shipped_policy() -> Path | None:
+    try:
+        return shipped_model(SHIPPED)
+    except ScopeError:
+        return None
 
 
 def decide(logits: np.ndarray) -> Plan:

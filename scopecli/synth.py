@@ -26,7 +26,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from scopecli.writers import VISDRONE_CATEGORIES, VISDRONE_OTHERS, temporary_name
+from scopecli.writers import VISDRONE_CATEGORIES, VISDRONE_OTHERS, mp4_encoder, temporary_name
 
 
 def ground_texture(width: int, height: int, rng: np.random.Generator) -> np.ndarray:
@@ -317,7 +317,7 @@ class FlyOver:
 
 def write_video(path: str, scene: ProceduralScene | FlyOver, count: int, fps: float = 30.0) -> list[Frame]:
     """Render `count` frames to an mp4 and return their ground truth (images dropped)."""
-    writer = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"mp4v"), fps, (scene.width, scene.height))
+    writer = mp4_encoder(Path(path), fps, scene.width, scene.height)
     truth = []
     for frame in scene.frames(count):
         writer.write(frame.image)
@@ -327,10 +327,10 @@ def write_video(path: str, scene: ProceduralScene | FlyOver, count: int, fps: fl
 
 
 def write_visdrone(root: Path, name: str, scene: ProceduralScene | FlyOver, count: int, fps: float = 30.0,
-                   video: bool = True, quality: int = 95) -> Path:
+                   video: bool = True, quality: int = 95, bitrate: int | None = None) -> Path:
     """Save `count` frames as VisDrone-VID `sequences/<name>/0000001.jpg` plus
-    `annotations/<name>.txt` (and `<name>.mp4`). Written under temporary names and renamed
-    when complete."""
+    `annotations/<name>.txt` (and `<name>.mp4`, at `bitrate` bit/s if given). Written under
+    temporary names and renamed when complete."""
     seq_dir, ann = root / "sequences" / name, root / "annotations" / f"{name}.txt"
     for d in (seq_dir.parent, ann.parent):
         d.mkdir(parents=True, exist_ok=True)
@@ -338,7 +338,7 @@ def write_visdrone(root: Path, name: str, scene: ProceduralScene | FlyOver, coun
     tmp_ann, tmp_video = temporary_name(ann), temporary_name(root / f"{name}.mp4")
     shutil.rmtree(tmp_dir, ignore_errors=True)
     tmp_dir.mkdir()
-    writer = cv2.VideoWriter(str(tmp_video), cv2.VideoWriter_fourcc(*"mp4v"), fps, (scene.width, scene.height)) if video else None
+    writer = mp4_encoder(tmp_video, fps, scene.width, scene.height, bitrate) if video else None
     try:
         with open(tmp_ann, "w") as out:
             for i, frame in enumerate(scene.frames(count), 1):

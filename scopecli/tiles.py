@@ -34,12 +34,16 @@ def parse_size(text: str) -> tuple[int, int]:
     return width, height
 
 
-def busiest_tile(xyxy: np.ndarray, tiles: list[Rect], containment: float) -> int | None:
-    """The tile containing the most of these boxes (each at least `containment` inside), or
-    None when it contains none."""
+def tile_counts(xyxy: np.ndarray, tiles: list[Rect], containment: float) -> np.ndarray:
+    """Per tile, how many of these boxes it contains (each at least `containment` inside)."""
     if not len(xyxy):
-        return None
-    counts = [int((boxes.containment(xyxy, rect) >= containment - 1e-6).sum()) for rect in tiles]
+        return np.zeros(len(tiles), np.int64)
+    return np.array([int((boxes.containment(xyxy, rect) >= containment - 1e-6).sum()) for rect in tiles])
+
+
+def busiest_tile(xyxy: np.ndarray, tiles: list[Rect], containment: float) -> int | None:
+    """The tile containing the most of these boxes, or None when it contains none."""
+    counts = tile_counts(xyxy, tiles, containment)
     best = int(np.argmax(counts))
     return best if counts[best] else None
 

@@ -3,7 +3,8 @@
 Environments (`env.ScopeEnv`, ground-truth tracking) run in gymnasium's sub-process vector
 env; every update collects `num_steps` steps from each of `num_envs` environments, then takes
 one RMSProp step on policy loss + value_coef * value loss - entropy_coef * entropy +
-aux_coef * (count regression losses). The LSTM state carries across rollouts and is reset
+aux_coef * (count regression losses) + tile_coef * (per-tile "untracked object here" loss).
+The LSTM state carries across rollouts and is reset
 where an episode ends. Writes `metrics.csv`, `training.png`, and checkpoints.
 """
 
@@ -13,6 +14,7 @@ import contextlib
 import csv
 import dataclasses
 import json
+import os
 import time
 from pathlib import Path
 
@@ -59,8 +61,10 @@ def train(cfg: TrainConfig, quiet: bool = False) -> Path:
     # RMSProp's running averages drift into subnormal floats over long runs (a third of them
     # after 1000 updates here); CPUs compute on those far slower. Flushing them costs nothing.
     torch.set_flush_denormal(True)
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
+    # The environments' processes step while the learner computes; a learner with a thread per
+    # core then waits at every OpenMP barrier for a thread the scheduler gave to an environment
+    # (3-5x slower updates on 2 cores). One core stays free for the environments by default.
+    torch.set_num_threads(cfg.threads or max(1, (os.cpu_count() or 2) - 1))
     obs_size, (rows, cols) = parse_size(cfg.obs_size), parse_grid(cfg.grid)
     _stages(cfg)  # decode once here; the workers memory-map the cache
     envs = gym.vector.AsyncVectorEnv([_make_env(cfg) for _ in range(cfg.num_envs)],
@@ -78,6 +82,7 @@ def train(cfg: TrainConfig, quiet: bool = False) -> Path:
     N, T = cfg.num_envs, cfg.num_steps
     obs, info = envs.reset(seed=cfg.seed)  # sub-environment i is seeded cfg.seed + i
     counts = np.stack([info["objects"], info["tracked"]], 1).astype(np.float32)
+    untracked = _untracked(info)
     oracle = np.asarray(info["oracle"], np.int64)
     done = np.zeros(N, np.float32)
     rng = np.random.default_rng(cfg.seed)
@@ -95,11 +100,13 @@ def train(cfg: TrainConfig, quiet: bool = False) -> Path:
             act_buf, rew_buf = torch.zeros(T, N, dtype=torch.long), torch.zeros(T, N)
             start_buf, term_buf = torch.zeros(T, N), torch.zeros(T, N)
             count_buf = torch.zeros(T, N, 2)
+            tile_buf = torch.zeros(T, N, actions - 1)
             oracle_buf = torch.zeros(T, N, dtype=torch.long)
             imitating = update < cfg.imitation_updates
             with torch.no_grad():
                 for t in range(T):
                     obs_buf[t], start_buf[t], count_buf[t] = obs, torch.from_numpy(done), torch.from_numpy(counts)
+                    tile_buf[t] = torch.from_numpy(untracked)
                     oracle_buf[t] = torch.from_numpy(oracle)
                     keep = 1.0 - torch.from_numpy(done)[None, :, None]
                     logits, _, h, c, _ = model(_tensor(obs), h * keep, c * keep)
@@ -113,6 +120,7 @@ def train(cfg: TrainConfig, quiet: bool = False) -> Path:
                     oracle = np.asarray(info["oracle"], np.int64)
                     done = (terminated | truncated).astype(np.float32)
                     counts = np.stack([info["objects"], info["tracked"]], 1).astype(np.float32)
+                    untracked = _untracked(info)
                     act_buf[t], rew_buf[t], term_buf[t] = action, torch.from_numpy(reward.astype(np.float32)), torch.from_numpy(done)
                     episode_reward += reward
                     for i in np.flatnonzero(done):
@@ -128,11 +136,11 @@ def train(cfg: TrainConfig, quiet: bool = False) -> Path:
 
             # --- update (gradients through the rollout, from the state it started in) ---
             hh, cc = state0
-            logits_all, values_all, counts_all = [], [], []
+            logits_all, values_all, counts_all, tiles_all = [], [], [], []
             for t in range(T):
                 keep = (1.0 - start_buf[t])[None, :, None]
-                logits, value, hh, cc, pred = model(_tensor(obs_buf[t]), hh * keep, cc * keep)
-                logits_all.append(logits), values_all.append(value[:, 0]), counts_all.append(pred)
+                logits, value, hh, cc, pred, tiles = model.forward_train(_tensor(obs_buf[t]), hh * keep, cc * keep)
+                logits_all.append(logits), values_all.append(value[:, 0]), counts_all.append(pred), tiles_all.append(tiles)
             logits, values = torch.stack(logits_all), torch.stack(values_all)
             dist = Categorical(logits=logits)
             advantage = returns - values
@@ -147,7 +155,9 @@ def train(cfg: TrainConfig, quiet: bool = False) -> Path:
             pred = torch.stack(counts_all)
             targets = torch.log1p(count_buf[..., : pred.shape[-1]])  # counts span 0..hundreds: regress log(1+n)
             aux_loss = (pred - targets).pow(2).mean() if pred.shape[-1] else torch.zeros(())
-            loss = policy_loss + cfg.value_coef * value_loss - cfg.entropy_coef * entropy + cfg.aux_coef * aux_loss
+            tile_loss = torch.nn.functional.binary_cross_entropy_with_logits(torch.stack(tiles_all), (tile_buf > 0).float())
+            loss = (policy_loss + cfg.value_coef * value_loss - cfg.entropy_coef * entropy + cfg.aux_coef * aux_loss
+                    + cfg.tile_coef * tile_loss)
             if not torch.isfinite(loss):
                 raise _diverged(update, f"loss {loss.item()}", out)
             optimizer.zero_grad()
@@ -163,6 +173,7 @@ def train(cfg: TrainConfig, quiet: bool = False) -> Path:
                    "episode_reward": round(float(np.mean(finished[-10:])), 2) if finished else "",
                    "policy_loss": round(policy_loss.item(), 5), "value_loss": round(value_loss.item(), 5),
                    "entropy": round(entropy.item(), 5), "aux_loss": round(aux_loss.item(), 5),
+                   "tile_loss": round(tile_loss.item(), 5),
                    "count_mae": round(float((pred.detach() - targets).abs().mean()) if pred.shape[-1] else 0.0, 4),
                    **{f"p_a{k}": round(float(p), 4) for k, p in enumerate(probs)}}
             if writer is None:
@@ -178,6 +189,12 @@ def train(cfg: TrainConfig, quiet: bool = False) -> Path:
                 path = _save(out, model, optimizer, cfg, update + 1, env_steps, elapsed, obs_size)
     plot(metrics_file, out / "training.png")
     return path if cfg.updates > start else Path(cfg.resume)
+
+
+def _untracked(info: dict) -> np.ndarray:
+    """Per environment and tile, whether untracked objects are there (vector envs stack the
+    per-env arrays into an object array)."""
+    return np.stack(list(info["untracked_tiles"])).astype(np.float32)
 
 
 def _diverged(update: int, what: str, out: Path) -> ScopeError:
@@ -219,7 +236,7 @@ def plot(metrics: Path, target: Path) -> None:
     axes[0].legend(fontsize=7, ncol=4)
     axes[1].plot(steps, [float(r["reward_per_step"]) for r in rows])
     axes[1].set(ylabel="reward per step")
-    for k in ("policy_loss", "value_loss", "entropy", "aux_loss"):
+    for k in ("policy_loss", "value_loss", "entropy", "aux_loss", "tile_loss"):
         axes[2].plot(steps, [float(r[k]) for r in rows], label=k)
     axes[2].set(ylabel="loss (symmetric log)", xlabel="environment steps", yscale="symlog")  # value spikes dwarf the rest
     axes[2].legend(fontsize=7)

@@ -35,6 +35,8 @@ class TrainConfig:
     entropy_coef: float = _h("entropy bonus", 0.01)
     value_coef: float = _h("value loss weight", 0.5)
     aux_coef: float = _h("weight of each count regression loss", 0.5)
+    tile_coef: float = _h("weight of the training-only per-tile loss: does this tile hold an untracked object? "
+                          "(a dense target that teaches the convolutions to find unmarked vehicles; 0: off)", 1.0)
     max_grad_norm: float = _h("gradient clipping", 0.5)
     normalize_advantages: bool = _h("scale advantages to unit variance per update, so the entropy bonus keeps its weight "
                                     "against returns of +-100 (the thesis's A2C had none)", True)
@@ -43,5 +45,28 @@ class TrainConfig:
                                 "takes over; 0: pure A2C as in the thesis", 0)
     checkpoint_every: int = _h("updates between checkpoints", 500)
     seed: int = _h("random seed", 0)
-    threads: int = _h("torch threads for the learner (0: torch's default)", 0)
+    threads: int = _h("torch threads for the learner (0: all cores but one, which the environments get)", 0)
+    resume: str = _h("checkpoint to continue from", "")
+
+
+@dataclass
+class DetectorConfig:
+    """Hyperparameters of `scope train --target detector`; each is an option and a YAML key."""
+
+    data: tuple[str, ...] = _h("annotated images or sequences: VisDrone, MOTChallenge or YOLO layout (repeatable)", ())
+    output: str = _h("run folder: checkpoints, metrics.csv, training.png", "runs/detector")
+    view: int = _h("side of the square training views, px (the model is fully convolutional)", 320)
+    input_size: int = _h("side of the exported model's input, px: the pipeline's tile on 1080p is 640", 640)
+    width: int = _h("channels of the stride-8 features (the model's size knob)", 48)
+    batch: int = _h("views per optimiser step", 32)
+    epochs: int = _h("number of epochs", 30)
+    steps_per_epoch: int = _h("optimiser steps per epoch (views are drawn at random, so an epoch is a budget)", 100)
+    lr: float = _h("AdamW peak learning rate (cosine decay after a short warm-up)", 3e-3)
+    weight_decay: float = _h("AdamW weight decay", 5e-4)
+    scale_min: float = _h("smallest zoom of a view (1080p letterboxed whole into 640 px is 1/3)", 0.25)
+    scale_max: float = _h("largest zoom of a view (1 = native resolution, as on a tile)", 1.6)
+    focus: float = _h("share of views centred near a vehicle (the rest anywhere)", 0.7)
+    frames_per_sequence: int = _h("frames read from each sequence, evenly spaced (video frames are redundant)", 40)
+    seed: int = _h("random seed", 0)
+    threads: int = _h("torch threads (0: torch's default)", 0)
     resume: str = _h("checkpoint to continue from", "")

@@ -216,15 +216,22 @@ def annotate(result: FrameResult, names: list[str]) -> np.ndarray:
     return image
 
 
+def mp4_encoder(path: Path, fps: float, width: int, height: int, bitrate: int | None = None) -> cv2.VideoWriter:
+    """An MPEG-4 part 2 encoder (every OpenCV build has one); `bitrate` in bit/s caps the size."""
+    params = [cv2.VIDEOWRITER_PROP_BITRATE, int(bitrate)] if bitrate else []
+    writer = cv2.VideoWriter(str(path), cv2.CAP_FFMPEG, cv2.VideoWriter_fourcc(*"mp4v"), fps, (width, height), params)
+    if not writer.isOpened():
+        raise OSError(f"{path}: cannot open a video encoder")
+    return writer
+
+
 class VideoWriter:
-    """Annotated mp4 (MPEG-4 part 2, which every OpenCV build can encode)."""
+    """Annotated mp4."""
 
     def __init__(self, target: Path, names: list[str], width: int, height: int, fps: float) -> None:
         self.target, self.names = target, names
         self.temp = temporary_name(target)
-        self.writer = cv2.VideoWriter(str(self.temp), cv2.VideoWriter_fourcc(*"mp4v"), fps, (width, height))
-        if not self.writer.isOpened():
-            raise OSError(f"{target}: cannot open a video encoder")
+        self.writer = mp4_encoder(self.temp, fps, width, height)
 
     def write(self, result: FrameResult) -> None:
         self.writer.write(annotate(result, self.names))

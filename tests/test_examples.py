@@ -1,12 +1,16 @@
 """The shipped examples run as written."""
 
+import hashlib
 import json
 import subprocess
 from pathlib import Path
 
+import numpy as np
+
 import pytest
 
-from scopecli import cli, config
+from scopecli import boxes, cli, config
+from scopecli.datasets import open_dataset
 from scopecli.synth import ProceduralScene, write_video
 
 from test_cli import detector  # noqa: F401  (fixture)
@@ -27,8 +31,31 @@ def test_folder_example_processes_every_video_and_resumes(tmp_path, detector):  
         write_video(str(footage / f"flight{seed}.mp4"), ProceduralScene(320, 240, 5, seed=seed), 8)
     out = tmp_path / "out"
     for _ in range(2):
-        subprocess.run(["bash", str(EXAMPLES / "detect_folder.sh"), str(tmp_path / "footage"), str(out), str(detector),
-                        "--classes", "car", "-q"], check=True)
+        subprocess.run(["bash", str(EXAMPLES / "detect_folder.sh"), str(tmp_path / "footage"), str(out),
+                        "--detector", str(detector), "--classes", "car", "-q"], check=True)
     lines = [json.loads(l) for l in Path(f"{out}.jsonl").read_text().splitlines()]
     assert sorted(r["status"] for r in lines) == ["skipped", "skipped"]  # second run resumed
     assert len(list(out.glob("*.mot.txt"))) == 2
+
+
+def test_quick_start_tracks_the_vehicles_of_the_example_clip(tmp_path):
+    """The README's first command: the documented `scope synth` command remakes the clip
+    exactly (and so gives its true boxes), and `scope detect` with every default tracks them."""
+    made = subprocess.run(["scope", "synth", str(tmp_path / "truth"), "--seed", "11", "--frames", "288", "--fps", "24",
+                           "--objects", "70", "--bitrate", "2800"], check=True, capture_output=True, text=True)
+    assert json.loads(made.stdout)["frames"] == 288
+    clip = EXAMPLES / "flyover.mp4"
+    assert hashlib.sha256((tmp_path / "truth" / "procedural-11.mp4").read_bytes()).digest() == hashlib.sha256(clip.read_bytes()).digest()
+    assert clip.stat().st_size <= 5e6
+    subprocess.run(["scope", "detect", str(clip), "-o", str(tmp_path / "out"), "-q"], check=True, capture_output=True)
+    truth = open_dataset(tmp_path / "truth")[0].truth
+    rows = np.loadtxt(tmp_path / "out" / "flyover.mot.txt", delimiter=",", ndmin=2)
+    recall, precision = [], []
+    for i, t in enumerate(truth[24:], 25):  # after the first second, once the policy has looked everywhere
+        mine = rows[rows[:, 0] == i, 2:6].copy()
+        mine[:, 2:] += mine[:, :2]
+        if len(mine) and len(t.xyxy):
+            overlap = boxes.iou(t.xyxy, mine)
+            recall.append((overlap.max(1) >= 0.5).mean())
+            precision.append((overlap.max(0) >= 0.5).mean())
+    assert np.mean(recall) >= 0.7 and np.mean(precision) >= 0.8

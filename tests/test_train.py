@@ -70,7 +70,7 @@ def test_export_parity_and_detect_runs_the_exported_policy(run, tmp_path):
     result = CliRunner().invoke(main, ["export-onnx", record["checkpoint"], "-o", str(policy), "--fp16"])
     assert result.exit_code == 0, result.output
     parity = json.loads(result.stdout)
-    assert parity["same_actions"] == parity["checked"] and parity["max_abs_logit_diff"] < 1e-2
+    assert parity["agree"] == parity["checked"] and parity["max_abs_diff"] < 1e-2
     out = np.zeros((1, 6, 84), np.float32)
     out[0, :, 40] = [32, 32, 12, 8, 0.9, 0.1]
     det = constant_model(tmp_path / "d.onnx", {"output0": out}, metadata={"names": "{0: 'car', 1: 'truck'}"})

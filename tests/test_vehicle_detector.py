@@ -1,0 +1,131 @@
+"""The shipped aerial-vehicle detector: its file and manifest, what it finds, and the code that
+trains and exports it (augmentation, a smoke run through the real CLI)."""
+
+import hashlib
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from scopecli import boxes
+from scopecli.augment import random_view, view_matrix, warp_boxes
+from scopecli.cli import main
+from scopecli.datasets import open_dataset
+from scopecli.detector import OnnxDetector, shipped_model
+from scopecli.synth import ProceduralScene
+from scopecli.tiles import TileGrid
+
+from conftest import SHARED, need
+
+WEIGHTS = Path(__file__).resolve().parents[1] / "weights_export"
+MANIFEST = WEIGHTS / "vehicles.manifest.json"
+
+
+def recall(found: np.ndarray, truth: np.ndarray, threshold: float = 0.5) -> float:
+    if not len(truth):
+        return 1.0
+    if not len(found):
+        return 0.0
+    return float((boxes.iou(truth, found).max(1) >= threshold).mean())
+
+
+def test_installed_model_is_the_one_in_weights_export_and_matches_its_manifest():
+    manifest = json.loads(MANIFEST.read_text())
+    path = shipped_model()
+    assert hashlib.sha256(path.read_bytes()).hexdigest() == manifest["sha256"]
+    assert hashlib.sha256((WEIGHTS / manifest["file"]).read_bytes()).hexdigest() == manifest["sha256"]
+    assert path.stat().st_size <= 10e6 and manifest["classes"] == ["car", "van", "truck", "bus"]
+    for part in ("KIT AIS", "CC-BY 3.0", "CC-BY-SA", "Yauhen Kharuzhy", "Minsk OSM"):
+        assert part in manifest["data"]["attribution"]
+
+
+def test_shipped_detector_decodes_through_the_normal_path():
+    det = OnnxDetector(shipped_model())
+    assert det.format == "ultralytics" and det.names == ["car", "van", "truck", "bus"]
+    assert det.size == (640, 640) and det.batched and det.conf == 0.5  # its own calibrated threshold
+
+
+@pytest.mark.parametrize("seed", [101, 202])
+def test_finds_the_vehicles_of_a_rendered_frame_on_tiles_and_whole(seed):
+    scene = ProceduralScene(1920, 1080, 60, seed=seed, size_range=(24, 56), roads=True, trees=0.0, frames_hint=30)
+    frame = next(iter(scene.frames(1)))
+    det = OnnxDetector(shipped_model(), conf=0.3)
+    grid = TileGrid(1920, 1080)
+    hits = []
+    for i, rect in enumerate(grid.tiles):  # the vehicles wholly inside each tile (merging cut ones is the pipeline's job)
+        inside = frame.xyxy[boxes.containment(frame.xyxy, rect) >= 1.0] - np.array(rect[:2] * 2, np.float32)
+        hits += [recall(det([grid.crop(frame.image, i)])[0].xyxy, inside)] * len(inside)
+    assert np.mean(hits) >= 0.8
+    whole = det([frame.image])[0]
+    assert recall(whole.xyxy, frame.xyxy) >= 0.55  # vehicles of 8-19 px once the frame is letterboxed to 640
+
+
+def test_beats_yolox_on_tiles_of_held_out_real_frames():
+    """KIT AIS MunichStreet02 was held out of training; per tile, vehicles found at IoU 0.5."""
+    folder = need(SHARED / "data" / "aerial-cars" / "kit-ais" / "MunichStreet02")
+    yolox = need(SHARED / "models" / "yolox_nano" / "yolox_nano.onnx")
+    seq = open_dataset(folder)[0]
+    ours, theirs = OnnxDetector(shipped_model(), conf=0.3), OnnxDetector(yolox, conf=0.3, classes=["car", "truck", "bus"])
+    got = {"ours": [], "yolox": []}
+    for file, truth in list(zip(seq.frames.files, seq.truth))[::4]:
+        image = cv2.imread(str(file))
+        grid = TileGrid(image.shape[1], image.shape[0])
+        for rect in grid.tiles:
+            crop, t = image[rect[1]:rect[3], rect[0]:rect[2]], truth.crop(rect)
+            for name, det in (("ours", ours), ("yolox", theirs)):
+                got[name].append(recall(det([crop])[0].xyxy, t.xyxy))
+    assert np.mean(got["ours"]) >= 0.6 and np.mean(got["ours"]) > np.mean(got["yolox"]) + 0.1
+
+
+@pytest.mark.parametrize("turns,mirror", [(0, False), (1, False), (2, True), (3, True)])
+def test_view_boxes_follow_the_pixels(turns, mirror):
+    image = np.zeros((300, 400, 3), np.uint8)
+    box = np.array([[120, 80, 180, 110]], np.float32)
+    image[80:110, 120:180] = 255
+    m = view_matrix((150, 100), 1.5, turns, mirror, 200)
+    warped = cv2.warpAffine(image, m, (200, 200), flags=cv2.INTER_NEAREST)
+    ys, xs = np.nonzero(warped[..., 0] > 127)
+    moved = warp_boxes(box, m)[0]
+    assert np.allclose(moved, [xs.min(), ys.min(), xs.max() + 1, ys.max() + 1], atol=1.5)
+
+
+def test_random_view_keeps_visible_boxes_and_ignores_cut_ones():
+    rng = np.random.default_rng(0)
+    image = np.full((600, 800, 3), 90, np.uint8)
+    xyxy = np.array([[100, 100, 140, 120], [500, 300, 560, 330]], np.float32)
+    for _ in range(50):
+        v = random_view(image, xyxy, np.array([0, 2]), np.zeros((0, 4), np.float32), 160, rng)
+        assert v.image.shape == (160, 160, 3) and v.image.dtype == np.uint8
+        assert ((v.xyxy >= 0) & (v.xyxy <= 160)).all() and set(v.labels) <= {0, 2}
+        assert len(v.xyxy) + len(v.ignore) <= 2
+
+
+def test_training_smoke_run_writes_a_model_that_loads(tmp_path):
+    pytest.importorskip("torch")
+    from scopecli.synth import write_visdrone
+
+    data = tmp_path / "data"
+    write_visdrone(data, "a", ProceduralScene(320, 240, 12, seed=3, size_range=(16, 30), roads=True, frames_hint=4), 4,
+                   video=False)
+    out = tmp_path / "run"
+    result = CliRunner().invoke(main, ["train", "--target", "detector", "--data", str(data), "--output", str(out),
+                                       "--epochs", "2", "--steps-per-epoch", "3", "--batch", "4", "--view", "128",
+                                       "--input-size", "320", "-q"])
+    assert result.exit_code == 0, result.output
+    record = json.loads(result.stdout.strip().splitlines()[-1])
+    assert record["checkpoint"].endswith("epoch-0002.pt") and (out / "training.png").is_file()
+    model = tmp_path / "det.onnx"
+    exported = CliRunner().invoke(main, ["export-onnx", record["checkpoint"], "-o", str(model)])
+    assert exported.exit_code == 0, exported.output
+    assert json.loads(exported.stdout)["agree"] == json.loads(exported.stdout)["checked"]
+    det = OnnxDetector(model, conf=0.0)
+    assert det.format == "ultralytics" and det.names == ["car", "van", "truck", "bus"] and det.size == (320, 320)
+    assert len(det([np.zeros((100, 200, 3), np.uint8)])[0]) > 0
+
+
+def test_policy_only_options_are_refused_for_the_detector(tmp_path):
+    result = CliRunner().invoke(main, ["train", "--target", "detector", "--data", str(tmp_path), "--updates", "5"])
+    assert result.exit_code == 2 and "--updates: not a hyperparameter of --target detector" in result.stderr
