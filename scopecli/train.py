@@ -24,11 +24,12 @@ import torch
 from torch.distributions import Categorical
 from tqdm import tqdm
 
+from scopecli import observation
 from scopecli.datasets import open_dataset
 from scopecli.env import ScopeEnv, build_stages
 from scopecli.errors import ScopeError
 from scopecli.model import ScopeNet
-from scopecli.tiles import parse_grid, parse_size
+from scopecli.tiles import parse_grid, parse_size, tile_counts
 from scopecli.trainconfig import TrainConfig
 
 
@@ -66,9 +67,7 @@ def train(cfg: TrainConfig, quiet: bool = False) -> Path:
     # (3-5x slower updates on 2 cores). One core stays free for the environments by default.
     torch.set_num_threads(cfg.threads or max(1, (os.cpu_count() or 2) - 1))
     obs_size, (rows, cols) = parse_size(cfg.obs_size), parse_grid(cfg.grid)
-    _stages(cfg)  # decode once here; the workers memory-map the cache
-    envs = gym.vector.AsyncVectorEnv([_make_env(cfg) for _ in range(cfg.num_envs)],
-                                     autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+    stages = _stages(cfg)  # decode once here; the workers memory-map the cache
     actions = 1 + rows * cols
     model = ScopeNet(actions, obs_size, cfg.model)
     optimizer = torch.optim.RMSprop(model.parameters(), lr=cfg.lr, alpha=cfg.alpha, eps=cfg.eps)
@@ -78,6 +77,10 @@ def train(cfg: TrainConfig, quiet: bool = False) -> Path:
         model.load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])
         start, env_steps, wall = ckpt["update"], ckpt["env_steps"], ckpt["wall"]
+    elif cfg.perception_steps:
+        wall = perception_warm_start(model, stages, cfg, np.random.default_rng(cfg.seed), quiet)
+    envs = gym.vector.AsyncVectorEnv([_make_env(cfg) for _ in range(cfg.num_envs)],
+                                     autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
 
     N, T = cfg.num_envs, cfg.num_steps
     obs, info = envs.reset(seed=cfg.seed)  # sub-environment i is seeded cfg.seed + i
@@ -189,6 +192,36 @@ def train(cfg: TrainConfig, quiet: bool = False) -> Path:
                 path = _save(out, model, optimizer, cfg, update + 1, env_steps, elapsed, obs_size)
     plot(metrics_file, out / "training.png")
     return path if cfg.updates > start else Path(cfg.resume)
+
+
+def perception_warm_start(model: ScopeNet, stages: list, cfg: TrainConfig, rng: np.random.Generator,
+                          quiet: bool = False) -> float:
+    """Supervised warm start of the convolutions, before any rollout: random frames with a
+    random share of their objects marked as tracked; the tile head learns which tiles hold
+    unmarked objects. Independent frames teach this far faster than rollouts, whose batches
+    are a few runs of near-identical consecutive frames. Returns the seconds it took."""
+    t0, threads = time.perf_counter(), torch.get_num_threads()
+    torch.set_num_threads(os.cpu_count() or 1)  # no environment runs yet
+    optimizer = torch.optim.Adam([p for n, p in model.named_parameters() if n.split(".")[0] in ("features", "fc", "tiles")],
+                                 lr=cfg.perception_lr)
+    batch = cfg.num_envs * cfg.num_steps
+    for _ in tqdm(range(cfg.perception_steps), unit="step", desc="perception", disable=quiet):
+        obs, targets = [], []
+        for _ in range(batch):
+            stage = stages[rng.integers(len(stages))]
+            t = int(rng.integers(len(stage.truth)))
+            truth = stage.truth[t]
+            share = 1.0 if rng.random() < 0.3 else rng.uniform(0.3, 1.0)  # often all tracked but a few
+            held = rng.random(len(truth.ids)) < share
+            obs.append(observation.draw_marks(np.array(stage.frames[t]), truth.xyxy[held], stage.letterbox))
+            targets.append(tile_counts(truth.xyxy[~held], stage.grid.tiles, cfg.containment) > 0)
+        logits = model.tiles(model.fc(model.features(_tensor(np.stack(obs)))))
+        loss = torch.nn.functional.binary_cross_entropy_with_logits(logits, torch.from_numpy(np.stack(targets)).float())
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    torch.set_num_threads(threads)
+    return time.perf_counter() - t0
 
 
 def _untracked(info: dict) -> np.ndarray:

@@ -43,6 +43,10 @@ class TrainConfig:
     imitation_updates: int = _h("warm start: for this many first updates, imitate the greedy oracle (cross-entropy "
                                 "on its action; the oracle acts with probability falling from 1 to 0) before A2C "
                                 "takes over; 0: pure A2C as in the thesis", 0)
+    perception_steps: int = _h("warm start before any rollout: this many supervised steps (Adam) teaching the "
+                               "convolutions and the tile head where unmarked objects are, on random frames with "
+                               "random objects marked; 0: none", 0)
+    perception_lr: float = _h("Adam learning rate of the perception warm start", 3e-4)
     checkpoint_every: int = _h("updates between checkpoints", 500)
     seed: int = _h("random seed", 0)
     threads: int = _h("torch threads for the learner (0: all cores but one, which the environments get)", 0)

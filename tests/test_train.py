@@ -12,9 +12,11 @@ from click.testing import CliRunner
 torch = pytest.importorskip("torch")
 pytest.importorskip("gymnasium")
 
+from scopecli import observation  # noqa: E402
 from scopecli.cli import main  # noqa: E402
 from scopecli.model import ScopeNet  # noqa: E402
 from scopecli.synth import ProceduralScene, write_visdrone  # noqa: E402
+from scopecli.tiles import tile_counts  # noqa: E402
 
 TINY = ["--obs-size", "96x54", "--num-envs", "2", "--num-steps", "4", "-q"]
 
@@ -105,3 +107,32 @@ def test_oracle_imitation_warm_start_runs_then_hands_over_to_a2c(data, tmp_path)
     assert len(rows) == 10 and all(math.isfinite(float(r["policy_loss"])) for r in rows)
     # cross-entropy on the oracle's action is positive; the A2C loss after it need not be
     assert all(float(r["policy_loss"]) > 0 for r in rows[:6])
+
+
+def test_perception_warm_start_teaches_the_tile_head_where_unmarked_objects_are(data, tmp_path):
+    from scopecli import train as trainer
+    from scopecli.trainconfig import TrainConfig
+
+    cfg = TrainConfig(data=(str(data),), output=str(tmp_path), obs_size="96x54", num_envs=4, num_steps=4,
+                      perception_steps=60, perception_lr=1e-3)
+    stages = trainer._stages(cfg)
+    model = ScopeNet(7, (96, 54), "C")
+
+    def tile_loss(seed: int) -> float:  # the same random batch of marked frames each time
+        rng = np.random.default_rng(seed)
+        losses = []
+        for _ in range(4):
+            stage = stages[rng.integers(len(stages))]
+            t = int(rng.integers(len(stage.truth)))
+            truth = stage.truth[t]
+            held = rng.random(len(truth.ids)) < 0.5
+            obs = observation.draw_marks(np.array(stage.frames[t]), truth.xyxy[held], stage.letterbox)
+            target = torch.from_numpy(tile_counts(truth.xyxy[~held], stage.grid.tiles, 0.5) > 0).float()[None]
+            with torch.no_grad():
+                logits = model.tiles(model.fc(model.features(trainer._tensor(obs[None]))))
+            losses.append(torch.nn.functional.binary_cross_entropy_with_logits(logits, target).item())
+        return float(np.mean(losses))
+
+    before = tile_loss(7)
+    seconds = trainer.perception_warm_start(model, stages, cfg, np.random.default_rng(0), quiet=True)
+    assert seconds > 0 and tile_loss(7) < 0.8 * before

@@ -1,3 +1,4 @@
 # SAHI + tracker: all tiles every 5th frame, the tracker carries objects in between.
 policy: interval:5
-classes: [car, truck, bus]
+# With a COCO detector (--detector yolox_nano.onnx), keep its vehicle classes:
+# classes: [car, truck, bus]

@@ -2,5 +2,5 @@
 policy: round-robin:4
 grid: 2x3
 tracker: flow
-classes: [car, truck, bus]
-conf: 0.25
+# With a COCO detector (--detector yolox_nano.onnx), keep its vehicle classes:
+# classes: [car, truck, bus]

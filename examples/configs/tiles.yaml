@@ -2,5 +2,5 @@
 policy: tiles
 grid: 2x3
 overlap: 0.1
-classes: [car, truck, bus]
-conf: 0.25
+# With a COCO detector (--detector yolox_nano.onnx), keep its vehicle classes:
+# classes: [car, truck, bus]
