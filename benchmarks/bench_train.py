@@ -1,4 +1,4 @@
-"""Training throughput and policy latency on this machine (issue targets in brackets).
+"""Training throughput and policy latency on this machine (targets in brackets).
 
 1. Environment steps per second of `scope train` (8 sub-process environments + the A2C
    learner together) at 320x180 [>= 100] and 640x360 [>= 25], and each part alone, to show

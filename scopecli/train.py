@@ -64,7 +64,7 @@ def train(cfg: TrainConfig, quiet: bool = False) -> Path:
     torch.set_flush_denormal(True)
     # The environments' processes step while the learner computes; a learner with a thread per
     # core then waits at every OpenMP barrier for a thread the scheduler gave to an environment
-    # (3-5x slower updates on 2 cores). One core stays free for the environments by default.
+    # (about 3x slower updates on 2 cores in a long run). By default one core stays free for them.
     torch.set_num_threads(cfg.threads or max(1, (os.cpu_count() or 2) - 1))
     obs_size, (rows, cols) = parse_size(cfg.obs_size), parse_grid(cfg.grid)
     stages = _stages(cfg)  # decode once here; the workers memory-map the cache
