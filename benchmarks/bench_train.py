@@ -5,7 +5,7 @@
    what dominates.
 2. ONNX ScopeNet (model C) latency at 640x360 on one core [<= 10 ms], fp32 and fp16 weights.
 
-    python benchmarks/bench_train.py [--updates 30]
+    python benchmarks/bench_train.py [--updates 30] [--learner-threads 1,2]
 """
 
 from __future__ import annotations
@@ -88,21 +88,23 @@ def onnx_latency(size: tuple[int, int], tmp: Path, fp16: bool) -> tuple[float, f
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--updates", type=int, default=30)
+    parser.add_argument("--learner-threads", default="0", help="learner thread counts to compare (0: the default)")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         write_visdrone(tmp / "data", "bench", ProceduralScene(1920, 1080, 80, seed=1, roads=True, trees=4, frames_hint=60), 60,
                        video=False)
-        print("| observation | train steps/s (8 envs + learner) | envs alone steps/s | learner alone steps/s |")
-        print("|---|---|---|---|")
+        print("| observation | learner threads | train steps/s (8 envs + learner) | envs alone steps/s | learner alone steps/s |")
+        print("|---|---|---|---|---|")
         for size in ((320, 180), (640, 360)):
             name = f"{size[0]}x{size[1]}"
-            out = tmp / f"run-{name}"
-            train(TrainConfig(data=(str(tmp / "data"),), output=str(out), obs_size=name, updates=args.updates,
-                              checkpoint_every=10**9), quiet=True)
-            rows = list(csv.DictReader(open(out / "metrics.csv")))
-            print(f"| {name} | {float(rows[-1]['steps_per_s']):.0f} | {env_only(tmp / 'data', size):.0f} | "
-                  f"{learner_only(size):.0f} |")
+            for threads in (int(t) for t in args.learner_threads.split(",")):
+                out = tmp / f"run-{name}-{threads}"
+                train(TrainConfig(data=(str(tmp / "data"),), output=str(out), obs_size=name, updates=args.updates,
+                                  checkpoint_every=10**9, threads=threads), quiet=True)
+                rows = list(csv.DictReader(open(out / "metrics.csv")))
+                print(f"| {name} | {threads or 'default'} | {float(rows[-1]['steps_per_s']):.0f} | "
+                      f"{env_only(tmp / 'data', size):.0f} | {learner_only(size):.0f} |")
         print("\n| ONNX policy, 640x360, one core | median ms | file MB | max logit diff vs torch |")
         print("|---|---|---|---|")
         for fp16 in (False, True):

@@ -14,7 +14,6 @@ import contextlib
 import csv
 import dataclasses
 import json
-import os
 import time
 from pathlib import Path
 
@@ -62,10 +61,10 @@ def train(cfg: TrainConfig, quiet: bool = False) -> Path:
     # RMSProp's running averages drift into subnormal floats over long runs (a third of them
     # after 1000 updates here); CPUs compute on those far slower. Flushing them costs nothing.
     torch.set_flush_denormal(True)
-    # The environments' processes step while the learner computes; a learner with a thread per
-    # core then waits at every OpenMP barrier for a thread the scheduler gave to an environment
-    # (about 3x slower updates on 2 cores in a long run). By default one core stays free for them.
-    torch.set_num_threads(cfg.threads or max(1, (os.cpu_count() or 2) - 1))
+    if cfg.threads:
+        # On a quiet machine torch's default (a thread per core) is fastest; where other jobs
+        # hold cores, its OpenMP barriers stall and --threads 1 keeps updates steady.
+        torch.set_num_threads(cfg.threads)
     obs_size, (rows, cols) = parse_size(cfg.obs_size), parse_grid(cfg.grid)
     stages = _stages(cfg)  # decode once here; the workers memory-map the cache
     actions = 1 + rows * cols
@@ -200,8 +199,7 @@ def perception_warm_start(model: ScopeNet, stages: list, cfg: TrainConfig, rng: 
     random share of their objects marked as tracked; the tile head learns which tiles hold
     unmarked objects. Independent frames teach this far faster than rollouts, whose batches
     are a few runs of near-identical consecutive frames. Returns the seconds it took."""
-    t0, threads = time.perf_counter(), torch.get_num_threads()
-    torch.set_num_threads(os.cpu_count() or 1)  # no environment runs yet
+    t0 = time.perf_counter()
     optimizer = torch.optim.Adam([p for n, p in model.named_parameters() if n.split(".")[0] in ("features", "fc", "tiles")],
                                  lr=cfg.perception_lr)
     batch = cfg.num_envs * cfg.num_steps
@@ -220,7 +218,6 @@ def perception_warm_start(model: ScopeNet, stages: list, cfg: TrainConfig, rng: 
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
-    torch.set_num_threads(threads)
     return time.perf_counter() - t0
 
 

@@ -49,7 +49,8 @@ class TrainConfig:
     perception_lr: float = _h("Adam learning rate of the perception warm start", 3e-4)
     checkpoint_every: int = _h("updates between checkpoints", 500)
     seed: int = _h("random seed", 0)
-    threads: int = _h("torch threads for the learner (0: all cores but one, which the environments get)", 0)
+    threads: int = _h("torch threads for the learner (0: torch's default, fastest on a quiet machine; 1 where other "
+                      "jobs share the cores)", 0)
     resume: str = _h("checkpoint to continue from", "")
 
 
