@@ -12,6 +12,7 @@ in float32) if parity still holds.
 from __future__ import annotations
 
 import json
+import pickle
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -47,7 +48,7 @@ def read_checkpoint(path: Path) -> dict:
         raise ScopeError(f"{path}: no such checkpoint")
     try:
         return torch.load(path, map_location="cpu", weights_only=False)
-    except (RuntimeError, ValueError, OSError, EOFError) as exc:
+    except (RuntimeError, ValueError, OSError, EOFError, pickle.UnpicklingError) as exc:
         raise ScopeError(f"{path}: not a scope train checkpoint ({str(exc).splitlines()[0][:120]})") from None
 
 

@@ -136,3 +136,12 @@ def test_perception_warm_start_teaches_the_tile_head_where_unmarked_objects_are(
     before = tile_loss(7)
     seconds = trainer.perception_warm_start(model, stages, cfg, np.random.default_rng(0), quiet=True)
     assert seconds > 0 and tile_loss(7) < 0.8 * before
+
+
+@pytest.mark.parametrize("content", [b"# not a checkpoint\n", b""])
+def test_export_of_a_file_that_is_no_checkpoint_is_a_one_line_error(tmp_path, content):
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(content)
+    result = CliRunner().invoke(main, ["export-onnx", str(bad), "-o", str(tmp_path / "x.onnx")])
+    assert result.exit_code == 2 and "not a scope train checkpoint" in result.stderr
+    assert not (tmp_path / "x.onnx").exists()
