@@ -13,7 +13,6 @@ from __future__ import annotations
 import contextlib
 import csv
 import dataclasses
-import json
 import time
 from pathlib import Path
 
@@ -28,6 +27,7 @@ from scopecli.datasets import open_dataset
 from scopecli.env import ScopeEnv, build_stages
 from scopecli.errors import ScopeError
 from scopecli.model import ScopeNet
+from scopecli.runs import metrics_and_pyplot, save_checkpoint
 from scopecli.tiles import parse_grid, parse_size, tile_counts
 from scopecli.trainconfig import TrainConfig
 
@@ -238,24 +238,12 @@ def _save(out: Path, model: ScopeNet, optimizer, cfg: TrainConfig, update: int, 
     ckpt = {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "update": update, "env_steps": env_steps,
             "wall": wall, "config": dataclasses.asdict(cfg), "obs_size": obs_size, "variant": cfg.model,
             "actions": model.policy.out_features, "date": time.strftime("%Y-%m-%d")}
-    path = out / "checkpoints" / f"update-{update:07d}.pt"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".partial")
-    torch.save(ckpt, tmp)
-    tmp.replace(path)
-    (out / "last.json").write_text(json.dumps({"checkpoint": str(path), "update": update}) + "\n")
-    return path
+    return save_checkpoint(out, f"update-{update:07d}", ckpt, {"update": update})
 
 
 def plot(metrics: Path, target: Path) -> None:
     """Action probabilities, reward and losses over training, as in the thesis's figures."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    with open(metrics) as f:
-        rows = list(csv.DictReader(f))
+    rows, plt = metrics_and_pyplot(metrics)
     if not rows:
         return
     steps = [int(r["env_steps"]) for r in rows]

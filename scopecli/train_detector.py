@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import json
 import math
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -28,6 +27,7 @@ from scopecli.augment import View, random_view
 from scopecli.datasets import open_dataset
 from scopecli.detnet import CLASSES, STRIDE, VehicleNet, centres
 from scopecli.errors import ScopeError
+from scopecli.runs import metrics_and_pyplot, save_checkpoint
 from scopecli.trainconfig import DetectorConfig
 
 ALIASES = {"minibus": "van", "vehicle": "car"}  # dataset names -> our classes; other categories are ignored
@@ -213,23 +213,12 @@ def _save(out: Path, model: VehicleNet, optimizer, schedule, cfg: DetectorConfig
             "schedule": schedule.state_dict(), "epoch": epoch, "wall": wall, "config": dataclasses.asdict(cfg),
             "classes": list(model.classes), "width": cfg.width, "input_size": cfg.input_size,
             "date": time.strftime("%Y-%m-%d")}
-    path = out / "checkpoints" / f"epoch-{epoch:04d}.pt"
-    tmp = path.with_suffix(".partial")
-    torch.save(ckpt, tmp)
-    tmp.replace(path)
-    (out / "last.json").write_text(json.dumps({"checkpoint": str(path), "epoch": epoch}) + "\n")
-    return path
+    return save_checkpoint(out, f"epoch-{epoch:04d}", ckpt, {"epoch": epoch})
 
 
 def plot(metrics: Path, target: Path) -> None:
     """Losses per epoch."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    with open(metrics) as f:
-        rows = list(csv.DictReader(f))
+    rows, plt = metrics_and_pyplot(metrics)
     if not rows:
         return
     epochs = [int(r["epoch"]) for r in rows]
