@@ -135,8 +135,9 @@ TRACKER_OPTIONS = [
 ]
 
 
-def build_detector(o: dict, path: Path) -> OnnxDetector:
-    return OnnxDetector(path, fmt=o["detector_format"], conf=o["conf"], nms_iou=o["nms_iou"],
+def build_detector(o: dict, path: Path | None) -> OnnxDetector:
+    """The --detector model, or the shipped one when none is named."""
+    return OnnxDetector(path or shipped_model(), fmt=o["detector_format"], conf=o["conf"], nms_iou=o["nms_iou"],
                         classes=_csv(o["classes"]), class_map=_class_map(o["class_map"]), labels=o["labels"],
                         providers=_csv(o["providers"]), threads=o["threads"])
 
@@ -212,7 +213,6 @@ class Job:
         self.output, self.quiet, self.o = output, quiet, o
         self.names: dict[str, Path] = {}
         self.enabled = [k for k in OUTPUT_SUFFIXES if o[k]]
-        o["detector"] = o["detector"] or shipped_model()
         self.detector = build_detector(o, o["detector"])
         policy = make_policy(o["policy"], o["policy_model"], _csv(o["providers"]))  # fails early if bad
         self.grid, self.obs_size = view_settings(ctx, o, policy)
@@ -252,7 +252,7 @@ class Job:
         if self.o["skip_existing"] and self._complete(targets):
             log.info(f"{path}: outputs complete, skipped")
             return {**record, "status": "skipped"}
-        record.update(policy=self.o["policy"], detector=str(self.o["detector"]), tracker=self.o["tracker"])
+        record.update(policy=self.o["policy"], detector=str(self.detector.path), tracker=self.o["tracker"])
         writers = None
         stats = pipeline.RunStats()
         bar = tqdm(total=source.count, desc=source.name, unit="frame", file=sys.stderr, disable=self.quiet, leave=False)
@@ -413,8 +413,7 @@ def evaluate(ctx: click.Context, data: tuple[Path, ...], detector: str, policies
         _need("pycocotools", "motmetrics", "matplotlib", extra="eval")
         seqs = [s.select(_csv(categories)) for d in data for s in open_dataset(d)]
         specs = list(policies or DEFAULT_EVAL_POLICIES)
-        detector = detector or str(shipped_model())
-        det = None if detector == "ideal" else build_detector(o, Path(detector))
+        det = None if detector == "ideal" else build_detector(o, Path(detector) if detector else None)
         probe = next((s for s in specs if s.startswith("scopenet")), None)
         view_policy = make_policy(probe, o["policy_model"], _csv(o["providers"])) if probe else None
         for spec in specs:  # fail early on a bad name
@@ -443,7 +442,7 @@ def evaluate(ctx: click.Context, data: tuple[Path, ...], detector: str, policies
     except ScopeError as exc:
         click.echo(f"scope: {exc}", err=True)
         ctx.exit(EXIT_INPUT_FAILED)
-    detector_name = "ideal detector" if det is None else Path(detector).name
+    detector_name = "ideal detector" if det is None else det.path.name
     text = [f"Pipeline ({detector_name}, {o['tracker']} tracker, {frames} frames in {len(seqs)} sequences):", "",
             ev.markdown(rows, ev.PIPELINE_COLUMNS)]
     if recall:
