@@ -5,5 +5,5 @@ set -euo pipefail
 footage=${1:?footage folder} out=${2:?output folder}
 shift 2
 find "$footage" -name '*.mp4' | scope detect - -o "$out" --skip-existing \
-  --config "$(dirname "$0")/configs/round-robin.yaml" "$@" > "$out.jsonl"
+  --config "$(dirname "$0")/configs/scopenet.yaml" "$@" > "$out.jsonl"
 echo "per-input results: $out.jsonl" >&2

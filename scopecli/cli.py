@@ -17,10 +17,15 @@ from scopecli.detector import OnnxDetector, shipped_model
 from scopecli.errors import ScopeError
 from scopecli.motion import TRACKERS, make_motion
 from scopecli.policies import POLICY_NAMES, make_policy
+from scopecli.scopenet import shipped_policy
 from scopecli.source import expand_inputs, open_source
 from scopecli.tiles import parse_grid, parse_size
 from scopecli.tracker import Tracker
 from scopecli.writers import OUTPUT_SUFFIXES, open_writers, write_atomic
+
+# The shipped learned policy where this installation has it (it ships with the package); the
+# fixed schedule it beats at the same compute otherwise.
+DEFAULT_POLICY = "scopenet" if shipped_policy() else "round-robin:4"
 
 log = logging.getLogger("scope")
 
@@ -165,7 +170,9 @@ def view_settings(ctx: click.Context, o: dict, policy: object) -> tuple[pipeline
 @click.option("--detector", type=click.Path(path_type=Path),
               help="ONNX detector model (YOLO family) [default: the shipped aerial-vehicle detector].")
 @_with(DETECTOR_OPTIONS)
-@click.option("--policy", default="round-robin:4", show_default=True, help=f"Where to look: {', '.join(POLICY_NAMES)}.")
+@click.option("--policy", default=DEFAULT_POLICY, show_default=True,
+              help=f"Where to look: {', '.join(POLICY_NAMES)} "
+                   "(default: scopenet where a trained policy ships, else round-robin:4).")
 @_with(VIEW_OPTIONS)
 @_with(TRACKER_OPTIONS)
 @click.option("--fps", type=click.FloatRange(min=0, min_open=True), help="Frame rate of image folders (default 30).")
@@ -375,7 +382,8 @@ Examples:
   scope eval --data visdrone/ --detector ideal --policy scopenet --policy-model policy.onnx --policy oracle
   scope eval --data data/ --detector model.onnx -o results/ --policy tiles --policy interval:5
 """
-DEFAULT_EVAL_POLICIES = ("full-frame", "tiles", "interval:5", "round-robin:4", "oracle")
+DEFAULT_EVAL_POLICIES = ("full-frame", "tiles", "interval:5", "round-robin:4", *(["scopenet"] if shipped_policy() else []),
+                         "oracle")
 
 
 @main.command(name="eval", epilog=EVAL_EXAMPLES)

@@ -61,14 +61,19 @@ class VehicleNet(nn.Module):
         nn.init.zeros_(self.box.weight)
         nn.init.constant_(self.box.bias, 1.0)  # start at ~2.7 cells to each side
 
-    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """x (B, 3, H, W) RGB in 0..1 -> class logits (B, C, H/8, W/8), side distances in
-        pixels (B, 4, H/8, W/8): left, top, right, bottom of the box from the cell centre."""
+    def features(self, x: torch.Tensor) -> torch.Tensor:
+        """x (B, 3, H, W) RGB in 0..1 -> the stride-8 map (B, width, H/8, W/8) the heads read
+        (ScopeNet's model D starts from it too)."""
         f8 = self.s8(self.s4(self.stem(x)))
         f16 = self.s16(f8)
         f32 = self.s32(f16)
         p16 = self.lat16(f16) + nn.functional.interpolate(self.lat32(f32), size=f16.shape[2:], mode="nearest")
-        p8 = self.neck(self.lat8(f8) + nn.functional.interpolate(p16, size=f8.shape[2:], mode="nearest"))
+        return self.neck(self.lat8(f8) + nn.functional.interpolate(p16, size=f8.shape[2:], mode="nearest"))
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """x (B, 3, H, W) RGB in 0..1 -> class logits (B, C, H/8, W/8), side distances in
+        pixels (B, 4, H/8, W/8): left, top, right, bottom of the box from the cell centre."""
+        p8 = self.features(x)
         return self.cls(p8), torch.exp(self.box(p8).clamp(max=6.0)) * STRIDE
 
     def predict(self, x: torch.Tensor) -> torch.Tensor:

@@ -277,9 +277,11 @@ PIPELINE_COLUMNS = [("policy", "policy", ""), ("AP50", "AP@0.5", ".3f"), ("AP", 
 
 def recall_rows(seqs: list[Sequence], specs: list[str], grid_spec, obs_size, thresholds=CONTAINMENT_THRESHOLDS,
                 policy_model=None, providers=None) -> list[dict[str, object]]:
-    """Ideal-detector, ideal-tracker recall per policy: the learned ones given, then round-robin
-    and random at the learned policy's key-frame ratio (25% without one), then the oracle."""
+    """Ideal-detector, ideal-tracker recall per policy: the learned ones given, then the fixed
+    tile schedules given (round-robin, interval), round-robin and random at the learned policy's
+    key-frame ratio (25% without one), then the oracle."""
     learned = [s for s in specs if s.startswith("scopenet")]
+    schedules = [s for s in specs if s.partition(":")[0] in ("round-robin", "interval")]
     rows: list[dict[str, object]] = []
 
     def add(spec: str, ratio: float) -> float:
@@ -300,7 +302,11 @@ def recall_rows(seqs: list[Sequence], specs: list[str], grid_spec, obs_size, thr
     reference = 0.25
     for spec in learned:
         reference = max(add(spec, reference), 0.01)  # a policy that never zooms has no ratio to match
-    add(f"round-robin:{max(1, round(1 / max(reference, 1e-6)))}", reference)
+    matched = f"round-robin:{max(1, round(1 / max(reference, 1e-6)))}"
+    for spec in schedules:
+        if spec != matched:
+            add(spec, reference)
+    add(matched, reference)
     add("random", reference)
     add("oracle", reference)
     return rows

@@ -23,9 +23,11 @@ import torch
 from onnx import numpy_helper
 
 from scopecli.detnet import VehicleNet
+from scopecli.env import REWARDS
 from scopecli.errors import ScopeError
 from scopecli.model import ScopeNet
 from scopecli.scopenet import INTERFACE
+from scopecli.tiles import parse_grid
 
 @dataclass
 class Parity:
@@ -58,7 +60,9 @@ def build_model(ckpt: dict, path: Path) -> ScopeNet | VehicleNet:
         if ckpt.get("kind") == "detector":
             model = VehicleNet(tuple(ckpt["classes"]), ckpt["width"])
         else:
-            model = ScopeNet(ckpt["actions"], tuple(ckpt["obs_size"]), ckpt["variant"])
+            cfg = ckpt["config"]
+            model = ScopeNet(ckpt["actions"], tuple(ckpt["obs_size"]), ckpt["variant"],
+                             grid=(*parse_grid(cfg["grid"]), cfg["overlap"]))
         model.load_state_dict(ckpt["model"])
     except (KeyError, RuntimeError, ValueError, TypeError, AttributeError) as exc:
         raise ScopeError(f"{path}: not a scope train checkpoint ({str(exc).splitlines()[0][:120]})") from None
@@ -123,8 +127,9 @@ def _policy_metadata(ckpt: dict) -> dict[str, str]:
     cfg = ckpt["config"]
     return {"scope.interface": INTERFACE, "scope.grid": cfg["grid"], "scope.overlap": str(cfg["overlap"]),
             "scope.observation": f"{w}x{h}", "scope.model": ckpt["variant"], "scope.reward": cfg["reward"],
-            "scope.zoom_cost": str(cfg["zoom_cost"]), "scope.containment": str(cfg["containment"]),
-            "scope.training_data": json.dumps(list(cfg["data"])), "scope.steps": str(ckpt["env_steps"]),
+            "scope.zoom_cost": str(cfg["zoom_cost"] if cfg["zoom_cost"] >= 0 else REWARDS[cfg["reward"]]),
+            "scope.containment": str(cfg["containment"]),
+            "scope.training_data": json.dumps(ckpt.get("sequences") or list(cfg["data"])), "scope.steps": str(ckpt["env_steps"]),
             "scope.updates": str(ckpt["update"]), "scope.date": ckpt["date"]}
 
 

@@ -4,8 +4,12 @@ Environments (`env.ScopeEnv`, ground-truth tracking) run in gymnasium's sub-proc
 env; every update collects `num_steps` steps from each of `num_envs` environments, then takes
 one RMSProp step on policy loss + value_coef * value loss - entropy_coef * entropy +
 aux_coef * (count regression losses) + tile_coef * (per-tile "untracked object here" loss).
-The LSTM state carries across rollouts and is reset
-where an episode ends. Writes `metrics.csv`, `training.png`, and checkpoints.
+The LSTM state carries across rollouts and is reset where an episode ends. Optional warm
+starts, in this order: the perception warm start (supervised tile logits on random frames),
+then oracle imitation for the first updates. With --freeze-perception the convolutions stay
+as the warm start left them and the update reuses the rollout's features: no backward pass
+through the convolutions, several times faster updates. Writes `metrics.csv`,
+`training.png`, and checkpoints.
 """
 
 from __future__ import annotations
@@ -13,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import dataclasses
+import pickle
 import time
 from pathlib import Path
 
@@ -26,7 +31,7 @@ from scopecli import observation
 from scopecli.datasets import open_dataset
 from scopecli.env import ScopeEnv, build_stages
 from scopecli.errors import ScopeError
-from scopecli.model import ScopeNet
+from scopecli.model import ScopeNet, centre_cells, focal_loss
 from scopecli.runs import metrics_and_pyplot, save_checkpoint
 from scopecli.tiles import parse_grid, parse_size, tile_counts
 from scopecli.trainconfig import TrainConfig
@@ -67,9 +72,14 @@ def train(cfg: TrainConfig, quiet: bool = False) -> Path:
         torch.set_num_threads(cfg.threads)
     obs_size, (rows, cols) = parse_size(cfg.obs_size), parse_grid(cfg.grid)
     stages = _stages(cfg)  # decode once here; the workers memory-map the cache
+    sequences = tuple(st.name for st in stages[:: 5 if cfg.quadrants else 1])  # each sequence, then its quadrants
     actions = 1 + rows * cols
-    model = ScopeNet(actions, obs_size, cfg.model)
-    optimizer = torch.optim.RMSprop(model.parameters(), lr=cfg.lr, alpha=cfg.alpha, eps=cfg.eps)
+    model = ScopeNet(actions, obs_size, cfg.model, grid=(rows, cols, cfg.overlap))
+    if cfg.trunk or model.variant == "D":
+        _load_trunk(model, Path(cfg.trunk) if cfg.trunk else None)
+    frozen = {id(p) for p in model.perception_parameters()} if cfg.freeze_perception else set()
+    trained = [p for p in model.parameters() if id(p) not in frozen]
+    optimizer = torch.optim.RMSprop(trained, lr=cfg.lr, alpha=cfg.alpha, eps=cfg.eps)
     start, env_steps, wall = 0, 0, 0.0
     if cfg.resume:
         ckpt = torch.load(cfg.resume, weights_only=False)
@@ -78,6 +88,10 @@ def train(cfg: TrainConfig, quiet: bool = False) -> Path:
         start, env_steps, wall = ckpt["update"], ckpt["env_steps"], ckpt["wall"]
     elif cfg.perception_steps:
         wall = perception_warm_start(model, stages, cfg, np.random.default_rng(cfg.seed), quiet)
+    if cfg.freeze_perception:
+        for part in model.perception_modules():
+            part.eval()  # batch norm keeps the statistics the warm start gathered
+            part.requires_grad_(False)
     envs = gym.vector.AsyncVectorEnv([_make_env(cfg) for _ in range(cfg.num_envs)],
                                      autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
 
@@ -103,6 +117,7 @@ def train(cfg: TrainConfig, quiet: bool = False) -> Path:
             start_buf, term_buf = torch.zeros(T, N), torch.zeros(T, N)
             count_buf = torch.zeros(T, N, 2)
             tile_buf = torch.zeros(T, N, actions - 1)
+            seen = []  # the rollout's perception outputs, reused by the update when frozen
             oracle_buf = torch.zeros(T, N, dtype=torch.long)
             imitating = update < cfg.imitation_updates
             with torch.no_grad():
@@ -111,7 +126,8 @@ def train(cfg: TrainConfig, quiet: bool = False) -> Path:
                     tile_buf[t] = torch.from_numpy(untracked)
                     oracle_buf[t] = torch.from_numpy(oracle)
                     keep = 1.0 - torch.from_numpy(done)[None, :, None]
-                    logits, _, h, c, _ = model(_tensor(obs), h * keep, c * keep)
+                    seen.append(model.perceive(_tensor(obs)))
+                    logits, _, h, c, _ = model.act(*seen[-1], h * keep, c * keep)
                     if not torch.isfinite(logits).all():
                         raise _diverged(update, "policy output", out)
                     action = Categorical(logits=logits).sample()
@@ -141,7 +157,8 @@ def train(cfg: TrainConfig, quiet: bool = False) -> Path:
             logits_all, values_all, counts_all, tiles_all = [], [], [], []
             for t in range(T):
                 keep = (1.0 - start_buf[t])[None, :, None]
-                logits, value, hh, cc, pred, tiles = model.forward_train(_tensor(obs_buf[t]), hh * keep, cc * keep)
+                x, tiles = seen[t] if cfg.freeze_perception else model.perceive(_tensor(obs_buf[t]))
+                logits, value, hh, cc, pred = model.act(x, tiles, hh * keep, cc * keep)
                 logits_all.append(logits), values_all.append(value[:, 0]), counts_all.append(pred), tiles_all.append(tiles)
             logits, values = torch.stack(logits_all), torch.stack(values_all)
             dist = Categorical(logits=logits)
@@ -164,7 +181,7 @@ def train(cfg: TrainConfig, quiet: bool = False) -> Path:
                 raise _diverged(update, f"loss {loss.item()}", out)
             optimizer.zero_grad()
             loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.max_grad_norm)
+            torch.nn.utils.clip_grad_norm_(trained, cfg.max_grad_norm)
             optimizer.step()
 
             env_steps += T * N
@@ -188,7 +205,7 @@ def train(cfg: TrainConfig, quiet: bool = False) -> Path:
             bar.set_postfix(sps=row["steps_per_s"], r=row["reward_per_step"], skip=f"{probs[0]:.2f}")
             if (update + 1) % cfg.checkpoint_every == 0 or update + 1 == cfg.updates:
                 log.flush()
-                path = _save(out, model, optimizer, cfg, update + 1, env_steps, elapsed, obs_size)
+                path = _save(out, model, optimizer, cfg, update + 1, env_steps, elapsed, obs_size, sequences)
     plot(metrics_file, out / "training.png")
     return path if cfg.updates > start else Path(cfg.resume)
 
@@ -197,28 +214,64 @@ def perception_warm_start(model: ScopeNet, stages: list, cfg: TrainConfig, rng: 
                           quiet: bool = False) -> float:
     """Supervised warm start of the convolutions, before any rollout: random frames with a
     random share of their objects marked as tracked; the tile head learns which tiles hold
-    unmarked objects. Independent frames teach this far faster than rollouts, whose batches
-    are a few runs of near-identical consecutive frames. Returns the seconds it took."""
+    unmarked objects (model D also, per cell, where their centres are). Independent frames
+    teach this far faster than rollouts, whose batches are a few runs of near-identical
+    consecutive frames. Logs `perception.csv`; returns the seconds it took."""
     t0 = time.perf_counter()
-    optimizer = torch.optim.Adam([p for n, p in model.named_parameters() if n.split(".")[0] in ("features", "fc", "tiles")],
-                                 lr=cfg.perception_lr)
-    batch = cfg.num_envs * cfg.num_steps
-    for _ in tqdm(range(cfg.perception_steps), unit="step", desc="perception", disable=quiet):
-        obs, targets = [], []
-        for _ in range(batch):
-            stage = stages[rng.integers(len(stages))]
-            t = int(rng.integers(len(stage.truth)))
-            truth = stage.truth[t]
-            share = 1.0 if rng.random() < 0.3 else rng.uniform(0.3, 1.0)  # often all tracked but a few
-            held = rng.random(len(truth.ids)) < share
-            obs.append(observation.draw_marks(np.array(stage.frames[t]), truth.xyxy[held], stage.letterbox))
-            targets.append(tile_counts(truth.xyxy[~held], stage.grid.tiles, cfg.containment) > 0)
-        logits = model.tiles(model.fc(model.features(_tensor(np.stack(obs)))))
-        loss = torch.nn.functional.binary_cross_entropy_with_logits(logits, torch.from_numpy(np.stack(targets)).float())
+    optimizer = torch.optim.Adam(model.perception_parameters(), lr=cfg.perception_lr)
+    model.train()
+    with open(Path(cfg.output) / "perception.csv", "w", newline="") as log:
+        writer = csv.writer(log)
+        writer.writerow(["step", "loss"])
+        for step in tqdm(range(cfg.perception_steps), unit="step", desc="perception", disable=quiet):
+            loss = _perception_step(model, optimizer, stages, cfg, rng)
+            if not torch.isfinite(loss):
+                raise _diverged(step, "perception loss", Path(cfg.output))
+            writer.writerow([step + 1, round(loss.item(), 5)])
+            if (step + 1) % 50 == 0:
+                log.flush()  # readable while training runs
+    return time.perf_counter() - t0
+
+
+def _perception_step(model: ScopeNet, optimizer: torch.optim.Optimizer, stages: list, cfg: TrainConfig,
+                     rng: np.random.Generator) -> torch.Tensor:
+    """One batch: the tile loss (does tile k hold an untracked object?), plus for model D the
+    focal loss of its cells against the untracked objects' centres."""
+    obs, targets, centres = [], [], []
+    for _ in range(cfg.perception_batch):
+        stage = stages[rng.integers(len(stages))]
+        t = int(rng.integers(len(stage.truth)))
+        truth = stage.truth[t]
+        share = 1.0 if rng.random() < 0.3 else rng.uniform(0.3, 1.0)  # often all tracked but a few
+        held = rng.random(len(truth.ids)) < share
+        obs.append(observation.draw_marks(np.array(stage.frames[t]), truth.xyxy[held], stage.letterbox))
+        targets.append(tile_counts(truth.xyxy[~held], stage.grid.tiles, cfg.containment) > 0)
+        untracked = truth.xyxy[~held]
+        centres.append(centre_cells(stage.letterbox.points((untracked[:, :2] + untracked[:, 2:]) / 2), obs[-1].shape[1::-1]))
+    _, logits, cells = model.perceive_cells(_tensor(np.stack(obs)))
+    loss = torch.nn.functional.binary_cross_entropy_with_logits(logits, torch.from_numpy(np.stack(targets)).float())
+    if cells is not None:  # model D: also where, to the cell
+        loss = loss + focal_loss(cells, torch.from_numpy(np.stack(centres)))
+    if torch.isfinite(loss):
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
-    return time.perf_counter() - t0
+    return loss.detach()
+
+
+def _load_trunk(model: ScopeNet, path: Path | None) -> None:
+    if path is None:
+        raise ScopeError("model D needs --trunk: a `scope train --target detector` checkpoint (its frozen trunk finds "
+                         "the vehicles)")
+    if model.variant != "D":
+        raise ScopeError(f"--trunk {path}: only model D has a detector trunk (this run trains model {model.variant})")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+        assert ckpt.get("kind") == "detector", "not a detector checkpoint"
+        model.load_trunk(ckpt["model"])
+    except (OSError, RuntimeError, KeyError, AssertionError, pickle.UnpicklingError, EOFError) as exc:
+        raise ScopeError(f"--trunk {path}: not a `scope train --target detector` checkpoint "
+                         f"({str(exc).splitlines()[0][:120]})") from None
 
 
 def _untracked(info: dict) -> np.ndarray:
@@ -234,10 +287,10 @@ def _diverged(update: int, what: str, out: Path) -> ScopeError:
 
 
 def _save(out: Path, model: ScopeNet, optimizer, cfg: TrainConfig, update: int, env_steps: int, wall: float,
-          obs_size: tuple[int, int]) -> Path:
+          obs_size: tuple[int, int], sequences: tuple[str, ...] = ()) -> Path:
     ckpt = {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "update": update, "env_steps": env_steps,
             "wall": wall, "config": dataclasses.asdict(cfg), "obs_size": obs_size, "variant": cfg.model,
-            "actions": model.policy.out_features, "date": time.strftime("%Y-%m-%d")}
+            "actions": model.policy.out_features, "date": time.strftime("%Y-%m-%d"), "sequences": list(sequences)}
     return save_checkpoint(out, f"update-{update:07d}", ckpt, {"update": update})
 
 

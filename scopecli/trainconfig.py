@@ -19,7 +19,10 @@ class TrainConfig:
     obs_size: str = _h("observation WIDTHxHEIGHT (the thesis: 640x360; 320x180 trains 4x faster)", "320x180")
     grid: str = _h("zoom grid ROWSxCOLS", "2x3")
     overlap: float = _h("tile overlap fraction", 0.0)
-    model: str = _h("A (wide, no auxiliary heads), B (ResNet-18 style), C (the thesis's best)", "C")
+    model: str = _h("A (wide, no auxiliary heads), B (ResNet-18 style), C (the thesis's best), D (the vehicle "
+                    "detector's frozen trunk, a mark branch, per-cell scores: the shipped policy's)", "C")
+    trunk: str = _h("model D (required): the `scope train --target detector` checkpoint whose trunk, frozen, finds "
+                    "the vehicles", "")
     reward: str = _h("model-c (skip +-1, zoom: new objects or -cost) or thesis-1 (zoom 2k-cost, skip 0)", "model-c")
     zoom_cost: float = _h("cost of a zoom that catches nothing (default 2 for model-c, 1 for thesis-1; < 0: default)", -1.0)
     containment: float = _h("share of a box a zoom must contain to catch it", 0.5)
@@ -47,6 +50,9 @@ class TrainConfig:
                                "convolutions and the tile head where unmarked objects are, on random frames with "
                                "random objects marked; 0: none", 0)
     perception_lr: float = _h("Adam learning rate of the perception warm start", 3e-4)
+    perception_batch: int = _h("frames per step of the perception warm start", 16)
+    freeze_perception: bool = _h("after the warm start, train only the recurrent core and heads; the update reuses "
+                                 "the rollout's features (no backward pass through the convolutions)", False)
     checkpoint_every: int = _h("updates between checkpoints", 500)
     seed: int = _h("random seed", 0)
     threads: int = _h("torch threads for the learner (0: torch's default, fastest on a quiet machine; 1 where other "

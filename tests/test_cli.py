@@ -36,7 +36,11 @@ def write_video(path: Path, frames: int = 12, size=(320, 240), fourcc="mp4v", gr
 
 
 def run(args, detector, input=None):
-    result = CliRunner().invoke(main, ["detect", *map(str, args), "--detector", str(detector), "-q"], input=input)
+    """`scope detect` with a fixed schedule unless args name a policy or a config: these tests
+    are about inputs and outputs, and the learned default finds nothing to zoom into in noise."""
+    args = list(map(str, args))
+    fixed = [] if {"--policy", "--config"} & set(args) else ["--policy", "round-robin:4"]
+    result = CliRunner().invoke(main, ["detect", *args, *fixed, "--detector", str(detector), "-q"], input=input)
     assert "Traceback" not in result.output
     return result
 
@@ -56,7 +60,7 @@ def test_stdin_list_writes_every_output_and_one_json_line_each(tmp_path, detecto
     assert result.exit_code == 0, result.stderr
     lines = records(result)
     assert [r["status"] for r in lines] == ["ok", "ok"] and lines[0]["frames"] == 12
-    assert lines[0]["keyframe_ratio"] == pytest.approx(3 / 12)  # round-robin:4 by default
+    assert lines[0]["keyframe_ratio"] == pytest.approx(3 / 12)  # round-robin:4
     names = sorted(p.name for p in out.iterdir())
     assert names == sorted(f"{n}{s}" for n in "ab" for s in (".mot.txt", ".visdrone.txt", ".coco.json", ".mp4", ".summary.json"))
     assert json.loads((out / "a.summary.json").read_text())["status"] == "ok"

@@ -97,14 +97,17 @@ def test_scope_synth_writes_a_visdrone_sequence(tmp_path):
 def test_scope_eval_end_to_end_with_the_ideal_detector(tiny, tmp_path):
     out = tmp_path / "results"
     result = CliRunner().invoke(main, ["eval", "--data", str(tiny), "--detector", "ideal", "-o", str(out), "-q",
-                                       "--policy", "tiles", "--policy", "round-robin:4", "--policy", "oracle"])
+                                       "--policy", "tiles", "--policy", "interval:2", "--policy", "round-robin:4",
+                                       "--policy", "oracle"])
     assert result.exit_code == 0, result.output
     assert "| tiles |" in result.stdout and "| oracle |" in result.stdout and "recall @1.0" in result.stdout
     report = json.loads((out / "eval.json").read_text())
     rows = {r["policy"]: r for r in report["pipeline"]}
     assert rows["tiles"]["AP50"] > 0.9 and rows["tiles"]["detector_calls_per_frame"] == 6
     assert rows["round-robin:4"]["keyframe_ratio"] == pytest.approx(0.25)
-    assert [r["policy"] for r in report["ideal_recall"]] == ["round-robin:4", "random:0.25", "oracle"]
+    # the schedules given, then round-robin and random at the matched ratio (no learned policy: 25%), the oracle
+    assert [r["policy"] for r in report["ideal_recall"]] == ["interval:2", "round-robin:4", "random:0.25", "oracle"]
+    assert {r["policy"]: r for r in report["ideal_recall"]}["interval:2"]["keyframe_ratio"] == pytest.approx(0.5, abs=0.1)
     for name in ("pipeline.csv", "ideal_recall.csv", "ideal_recall.png", "pr_tiles.png", "pr_oracle.png"):
         assert (out / name).stat().st_size > 0
 

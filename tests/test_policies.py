@@ -40,7 +40,7 @@ def test_fixed_schedules():
     assert make_policy("full-frame")(5, None) == (FULL_FRAME,)
 
 
-@pytest.mark.parametrize("spec", ["tile", "interval", "interval:0", "round-robin:x", "scopenet"])
+@pytest.mark.parametrize("spec", ["tile", "interval", "interval:0", "round-robin:x"])
 def test_bad_policy_specs_are_one_line_errors(spec):
     with pytest.raises(ScopeError):
         make_policy(spec)

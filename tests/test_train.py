@@ -84,12 +84,12 @@ def test_export_parity_and_detect_runs_the_exported_policy(run, tmp_path):
     assert cv2 is not None
 
 
-@pytest.mark.parametrize("variant,aux", [("A", 0), ("B", 1), ("C", 2)])
-def test_model_variants_have_the_interface_shapes(variant, aux):
+@pytest.mark.parametrize("variant,aux,hidden", [("A", 0, 512), ("B", 1, 512), ("C", 2, 512), ("D", 2, 256)])
+def test_model_variants_have_the_interface_shapes(variant, aux, hidden):
     model = ScopeNet(7, (96, 54), variant)
     h, c = model.initial_state(3)
     logits, value, h1, c1, counts = model(torch.rand(3, 3, 54, 96), h, c)
-    assert logits.shape == (3, 7) and value.shape == (3, 1) and h1.shape == (1, 3, 512) and counts.shape == (3, aux)
+    assert logits.shape == (3, 7) and value.shape == (3, 1) and h1.shape == (1, 3, hidden) and counts.shape == (3, aux)
 
 
 def test_nan_guard_stops_with_a_message_and_saves_nothing_broken(data, tmp_path):
@@ -109,14 +109,15 @@ def test_oracle_imitation_warm_start_runs_then_hands_over_to_a2c(data, tmp_path)
     assert all(float(r["policy_loss"]) > 0 for r in rows[:6])
 
 
-def test_perception_warm_start_teaches_the_tile_head_where_unmarked_objects_are(data, tmp_path):
+@pytest.mark.parametrize("variant", ["C", "D"])
+def test_perception_warm_start_teaches_the_tile_head_where_unmarked_objects_are(data, tmp_path, variant):
     from scopecli import train as trainer
     from scopecli.trainconfig import TrainConfig
 
     cfg = TrainConfig(data=(str(data),), output=str(tmp_path), obs_size="96x54", num_envs=4, num_steps=4,
                       perception_steps=60, perception_lr=1e-3)
     stages = trainer._stages(cfg)
-    model = ScopeNet(7, (96, 54), "C")
+    model = ScopeNet(7, (96, 54), variant)
 
     def tile_loss(seed: int) -> float:  # the same random batch of marked frames each time
         rng = np.random.default_rng(seed)
@@ -129,7 +130,7 @@ def test_perception_warm_start_teaches_the_tile_head_where_unmarked_objects_are(
             obs = observation.draw_marks(np.array(stage.frames[t]), truth.xyxy[held], stage.letterbox)
             target = torch.from_numpy(tile_counts(truth.xyxy[~held], stage.grid.tiles, 0.5) > 0).float()[None]
             with torch.no_grad():
-                logits = model.tiles(model.fc(model.features(trainer._tensor(obs[None]))))
+                logits = model.perceive(trainer._tensor(obs[None]))[1]
             losses.append(torch.nn.functional.binary_cross_entropy_with_logits(logits, target).item())
         return float(np.mean(losses))
 
@@ -145,3 +146,75 @@ def test_export_of_a_file_that_is_no_checkpoint_is_a_one_line_error(tmp_path, co
     result = CliRunner().invoke(main, ["export-onnx", str(bad), "-o", str(tmp_path / "x.onnx")])
     assert result.exit_code == 2 and "not a scope train checkpoint" in result.stderr
     assert not (tmp_path / "x.onnx").exists()
+
+
+def test_model_d_pools_each_tile_over_the_cells_under_it():
+    from scopecli.tiles import TileGrid
+
+    model = ScopeNet(7, (640, 360), "D")
+    tiles = TileGrid(640, 360, 2, 3).tiles
+    assert len(model.regions) == len(tiles)
+    covered = np.zeros((45, 80), bool)
+    for (y0, y1, x0, x1), (tx0, ty0, tx1, ty1) in zip(model.regions, tiles):
+        assert abs(x0 * 8 - tx0) <= 8 and abs(x1 * 8 - tx1) <= 8 and abs(y0 * 8 - ty0) <= 8 and abs(y1 * 8 - ty1) <= 8
+        covered[y0:y1, x0:x1] = True
+    assert covered.all()
+
+
+def test_model_d_keeps_the_detector_trunk_it_starts_from(data, tmp_path):
+    from test_cli import write_video
+    from conftest import constant_model
+
+    runner = CliRunner()
+    det = runner.invoke(main, ["train", "--target", "detector", "--data", str(data), "--output", str(tmp_path / "det"),
+                               "--epochs", "1", "--steps-per-epoch", "2", "--batch", "2", "--view", "64", "-q"])
+    assert det.exit_code == 0, det.output
+    trunk = json.loads(det.stdout.strip().splitlines()[-1])["checkpoint"]
+    result = runner.invoke(main, ["train", "--data", str(data), "--output", str(tmp_path / "d"), "--model", "D",
+                                  "--trunk", trunk, "--perception-steps", "3", "--perception-batch", "2",
+                                  "--freeze-perception", "--imitation-updates", "3", "--updates", "6",
+                                  "--checkpoint-every", "3", *TINY])
+    assert result.exit_code == 0, result.output
+    ckpt = json.loads(result.stdout.strip().splitlines()[-1])["checkpoint"]
+    detector, policy = torch.load(trunk, weights_only=False)["model"], torch.load(ckpt, weights_only=False)["model"]
+    for name, weight in detector.items():  # weights and batch-norm statistics alike
+        assert torch.equal(policy[f"trunk.{name}"], weight), name
+    # --freeze-perception: A2C (updates 4-6) moved the recurrent core, not the cell head
+    earlier = torch.load(tmp_path / "d" / "checkpoints" / "update-0000003.pt", weights_only=False)["model"]
+    assert all(torch.equal(earlier[k], v) for k, v in policy.items() if k.startswith("cells."))
+    assert not torch.equal(earlier["lstm.weight_hh_l0"], policy["lstm.weight_hh_l0"])
+    onnx_path = tmp_path / "d.onnx"
+    exported = runner.invoke(main, ["export-onnx", ckpt, "-o", str(onnx_path)])
+    assert exported.exit_code == 0, exported.output
+    assert json.loads(exported.stdout)["agree"] == json.loads(exported.stdout)["checked"]
+    out = np.zeros((1, 6, 84), np.float32)
+    clip = write_video(tmp_path / "c.mp4", frames=4)
+    ran = runner.invoke(main, ["detect", str(clip), "-o", str(tmp_path / "o"), "--no-video", "-q", "--detector",
+                               str(constant_model(tmp_path / "m.onnx", {"output0": out})), "--policy", "scopenet",
+                               "--policy-model", str(onnx_path)])
+    assert ran.exit_code == 0, ran.output
+
+
+def test_trunk_is_refused_for_models_without_one(data, tmp_path):
+    result = CliRunner().invoke(main, ["train", "--data", str(data), "--output", str(tmp_path), "--trunk", "x.pt",
+                                       "--updates", "2", *TINY])
+    assert result.exit_code == 2 and "--trunk x.pt: only model D has a detector trunk" in result.stderr
+    result = CliRunner().invoke(main, ["train", "--data", str(data), "--output", str(tmp_path), "--model", "D",
+                                       "--updates", "2", *TINY])
+    assert result.exit_code == 2 and "model D needs --trunk" in result.stderr
+
+
+def test_mark_cells_see_the_marks_the_observation_draws_and_nothing_else():
+    from scopecli.model import mark_cells
+    from scopecli.synth import ProceduralScene
+
+    frame = next(ProceduralScene(1920, 1080, 60, seed=5, roads=True, frames_hint=1).frames(1)).image
+    obs, box = observation.downsample(frame, (640, 360))
+    plain = mark_cells(torch.from_numpy(obs).permute(2, 0, 1)[None].float() / 255)
+    assert plain.shape == (1, 3, 45, 80) and plain.sum() == 0  # vehicles of every colour, no mark
+    tracked = np.array([[300, 300, 340, 330], [1500, 900, 1560, 960]], np.float32)
+    marked = observation.draw_marks(obs.copy(), tracked, box)
+    here = mark_cells(torch.from_numpy(marked).permute(2, 0, 1)[None].float() / 255)[0, 0].numpy()
+    centres = box.points((tracked[:, :2] + tracked[:, 2:]) / 2) // 8
+    assert {tuple(c) for c in np.argwhere(here > 0.5)[:, ::-1]} >= {tuple(c) for c in centres.astype(int)}
+    assert (here > 0.5).sum() <= 8  # a 4x4 px mark touches at most 4 cells

@@ -1,6 +1,10 @@
-"""Write the manifest of a shipped detector: what it is, how it was made, how well it does.
+"""Write the manifest of a shipped model: what it is, how it was made, how well it does.
 
-    python weights_export/manifest.py CHECKPOINT MODEL --bench bench.json --script weights_export/vehicles.sh
+    python weights_export/manifest.py CHECKPOINT MODEL --script weights_export/vehicles.sh --bench bench.json
+    python weights_export/manifest.py CHECKPOINT MODEL --script weights_export/scopenet.sh --eval ideal=eval.json ...
+
+The checkpoint says which kind it is (detector or ScopeNet policy); `--bench` takes the JSON of
+benchmarks/bench_detector.py, `--eval NAME=FILE` the eval.json that `scope eval -o` writes.
 """
 
 from __future__ import annotations
@@ -12,43 +16,66 @@ from pathlib import Path
 
 import torch
 
-TRAIN = ["scope synth procedural scenes, seeds 1, 2, 3, 150 frames each, 1920x1080",
-         "scope synth fly-overs over dji/stills/DJI_0010.JPG and DJI_0012.JPG, 150 frames each, 1920x1080",
-         "kit-ais/MOS (20 frames)", "dji/DJI_0005 (26 frames)"]
+PROCEDURAL = "scope synth procedural scenes, seeds 1, 2, 3, 150 frames each, 1920x1080"
+DETECTOR_TRAIN = [PROCEDURAL, "scope synth fly-overs over dji/stills/DJI_0010.JPG and DJI_0012.JPG, 150 frames each, "
+                  "1920x1080", "kit-ais/MOS (20 frames)", "dji/DJI_0005 (26 frames)"]
+POLICY_TRAIN = [PROCEDURAL, "scope synth fly-overs over the dji/DJI_0005 frames 0018, 0090, 0147 and 0202, 150 frames "
+                "each, 1920x1080", "trunk: the vehicle detector's training checkpoint (data of vehicles.manifest.json), "
+                "frozen"]
+HELD_OUT = ["kit-ais/MunichStreet02", "dji/DJI-00760", "dji/stills/DJI_0019.JPG", "dji/stills/DJI_0020.JPG",
+            "scope synth procedural scenes, seeds 7 and 8"]
 ATTRIBUTION = ("KIT AIS Data Set, CC-BY 3.0 (boxes by Yauhen Kharuzhy, jekhor/aerial-cars-dataset); "
                "DJI images and boxes by Yauhen Kharuzhy and the Minsk OSM community, CC-BY-SA")
+
+
+def detector_fields(ckpt: dict, args: argparse.Namespace) -> dict:
+    cfg = ckpt["config"]
+    return {"classes": ckpt["classes"],
+            "input": f"images [batch, 3, {ckpt['input_size']}, {ckpt['input_size']}]: RGB / 255, letterboxed at the centre on grey 114",
+            "output": "output0 [batch, 4 + classes, cells]: cx, cy, w, h in input pixels, then per-class scores (ultralytics layout)",
+            "train_data": DETECTOR_TRAIN, "epochs": ckpt["epoch"], "views": ckpt["epoch"] * cfg["steps_per_epoch"] * cfg["batch"],
+            "metrics": json.loads(args.bench.read_text())}
+
+
+def policy_fields(ckpt: dict, args: argparse.Namespace) -> dict:
+    cfg = ckpt["config"]
+    w, h = ckpt["obs_size"]
+    return {"model": cfg["model"], "grid": cfg["grid"],
+            "input": f"observation [batch, 3, {h}, {w}]: BGR / 255, the frame downsampled with a 4x4 px mark at the "
+                     "centre of each tracked box; h0, c0 [1, batch, hidden]: LSTM state",
+            "output": "logits [batch, 1 + tiles] (skip, then each tile), value, h1, c1, counts (objects, tracked)",
+            "train_data": POLICY_TRAIN, "sequences": ckpt.get("sequences", []), "checkpoint": args.checkpoint.name,
+            "perception_steps": cfg["perception_steps"], "imitation_updates": cfg["imitation_updates"],
+            "updates": ckpt["update"], "env_steps": ckpt["env_steps"],
+            "metrics": {name: json.loads(Path(path).read_text()) for name, path in (e.split("=", 1) for e in args.eval)}}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("checkpoint", type=Path)
     parser.add_argument("model", type=Path)
-    parser.add_argument("--bench", type=Path, required=True, help="JSON written by benchmarks/bench_detector.py --json")
     parser.add_argument("--script", type=Path, required=True, help="the script that made the model")
+    parser.add_argument("--bench", type=Path, help="detector: JSON written by benchmarks/bench_detector.py --json")
+    parser.add_argument("--eval", action="append", default=[], metavar="NAME=FILE", help="policy: eval.json of scope eval -o")
     args = parser.parse_args()
     ckpt = torch.load(args.checkpoint, map_location="cpu", weights_only=False)
     cfg = ckpt["config"]
+    detector = ckpt.get("kind") == "detector"
     manifest = {
         "file": args.model.name,
         "sha256": hashlib.sha256(args.model.read_bytes()).hexdigest(),
         "bytes": args.model.stat().st_size,
-        "classes": ckpt["classes"],
-        "input": f"images [batch, 3, {ckpt['input_size']}, {ckpt['input_size']}]: RGB / 255, letterboxed at the centre on grey 114",
-        "output": "output0 [batch, 4 + classes, cells]: cx, cy, w, h in input pixels, then per-class scores (ultralytics layout)",
         "made_by": [line.strip() for line in args.script.read_text().splitlines() if line.strip().startswith("scope ")],
         "script": args.script.name,
-        "data": {"train": TRAIN,
-                 "held_out": ["kit-ais/MunichStreet02", "dji/DJI-00760", "dji/stills/DJI_0019.JPG", "dji/stills/DJI_0020.JPG"],
-                 "split": "by sequence: no frame of a held-out sequence or still was seen in training",
-                 "attribution": ATTRIBUTION},
-        "epochs": ckpt["epoch"],
-        "views": ckpt["epoch"] * cfg["steps_per_epoch"] * cfg["batch"],
+        **(detector_fields if detector else policy_fields)(ckpt, args),
         "wall_time_s": round(ckpt["wall"]),
         "hardware": "2 CPU cores, torch CPU build",
         "date": ckpt["date"],
-        "hyperparameters": {k: v for k, v in cfg.items() if k not in ("data", "output", "resume")},
-        "metrics": json.loads(args.bench.read_text()),
+        "hyperparameters": {k: v for k, v in cfg.items() if k not in ("data", "output", "resume", "trunk")},
     }
+    manifest["data"] = {"train": manifest.pop("train_data"), "held_out": HELD_OUT,
+                        "split": "by sequence: no frame of a held-out sequence or still was seen in training",
+                        "attribution": ATTRIBUTION}
     target = args.model.with_name(args.model.stem + ".manifest.json")
     target.write_text(json.dumps(manifest, indent=1) + "\n")
     print(target)

@@ -1,5 +1,6 @@
-# The learned policy: on each frame, skip or zoom into one tile.
-# policy-model names a ScopeNet ONNX file (see docs/scopenet-onnx.md), or pass --policy-model.
+# The learned policy (the default): on each frame, skip or zoom into one tile.
+# Without policy-model, the shipped one; policy-model names your own ScopeNet ONNX file
+# (see docs/scopenet-onnx.md).
 policy: scopenet
 # With a COCO detector (--detector yolox_nano.onnx), keep its vehicle classes:
 # classes: [car, truck, bus]
