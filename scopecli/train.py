@@ -47,11 +47,15 @@ def _make_env(cfg: TrainConfig):
     return thunk
 
 
-def _stages(cfg: TrainConfig):
+def _sequences(cfg: TrainConfig) -> list:
     cats = [c for c in cfg.categories.split(",") if c]
-    seqs = [s.select(cats or None) for d in cfg.data for s in open_dataset(d)]
+    return [s.select(cats or None) for d in cfg.data for s in open_dataset(d)]
+
+
+def _stages(cfg: TrainConfig, seqs: list | None = None):
     rows, cols = parse_grid(cfg.grid)
-    return build_stages(seqs, parse_size(cfg.obs_size), rows, cols, cfg.overlap, cfg.quadrants, Path(cfg.output) / "cache")
+    return build_stages(seqs if seqs is not None else _sequences(cfg), parse_size(cfg.obs_size), rows, cols, cfg.overlap,
+                        cfg.quadrants, Path(cfg.output) / "cache")
 
 
 def _tensor(obs: np.ndarray) -> torch.Tensor:
@@ -71,8 +75,9 @@ def train(cfg: TrainConfig, quiet: bool = False) -> Path:
         # hold cores, its OpenMP barriers stall and --threads 1 keeps updates steady.
         torch.set_num_threads(cfg.threads)
     obs_size, (rows, cols) = parse_size(cfg.obs_size), parse_grid(cfg.grid)
-    stages = _stages(cfg)  # decode once here; the workers memory-map the cache
-    sequences = tuple(st.name for st in stages[:: 5 if cfg.quadrants else 1])  # each sequence, then its quadrants
+    seqs = _sequences(cfg)
+    stages = _stages(cfg, seqs)  # decode once here; the workers memory-map the cache
+    sequences = tuple(s.name for s in seqs)  # recorded in checkpoints and the exported model's metadata
     actions = 1 + rows * cols
     model = ScopeNet(actions, obs_size, cfg.model, grid=(rows, cols, cfg.overlap))
     if cfg.trunk or model.variant == "D":
