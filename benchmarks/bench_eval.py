@@ -4,7 +4,7 @@
 2. fly-overs over the drone stills DJI_0019 and DJI_0020, 1080p;
 3. the real consecutive KIT AIS MunichStreet02 frames (short; real video, ids by association).
 
-Policies: full-frame, tiles, interval:5, round-robin:4 (the default), oracle, and the
+Policies: full-frame, tiles, interval:5, round-robin:4, oracle, and the
 shipped ScopeNet policy when there is one. Scores are class-agnostic over all labelled
 vehicles; the tracker is the real one. Each data set is run three times: with the shipped
 detector (at its own threshold), with YOLOX-Nano (classes car, truck, bus, threshold 0.05),
