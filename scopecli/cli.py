@@ -11,17 +11,17 @@ from pathlib import Path
 import click
 from tqdm import tqdm
 
-from scopecli import __version__, config, pipeline
+from scopecli import __version__, batch, config, pipeline
 from scopecli.decoders import FAMILIES
 from scopecli.detector import OnnxDetector, shipped_model
 from scopecli.errors import ScopeError
-from scopecli.motion import TRACKERS, make_motion
+from scopecli.motion import TRACKERS, check_opencv, make_motion
 from scopecli.policies import POLICY_NAMES, make_policy
 from scopecli.scopenet import shipped_policy
-from scopecli.source import expand_inputs, open_source
+from scopecli.source import expand_inputs
 from scopecli.tiles import parse_grid, parse_size
 from scopecli.tracker import Tracker
-from scopecli.writers import OUTPUT_SUFFIXES, open_writers, write_atomic
+from scopecli.writers import OUTPUT_SUFFIXES, write_atomic
 
 # The shipped learned policy where this installation has it (it ships with the package); the
 # fixed schedule it beats at the same compute otherwise.
@@ -32,12 +32,68 @@ log = logging.getLogger("scope")
 EXIT_OK, EXIT_INPUT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 
 
+class _BarSafeHandler(logging.Handler):
+    """Log lines through tqdm, which clears a progress bar's line first and redraws the bar
+    after: a message never ends up glued to the end of a bar."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            tqdm.write(self.format(record), file=sys.stderr)
+        except Exception:
+            self.handleError(record)
+
+
 def _setup_logging(quiet: bool) -> None:
-    handler = logging.StreamHandler(sys.stderr)
+    handler = _BarSafeHandler()
     handler.setFormatter(logging.Formatter("scope: %(message)s"))
     log.handlers[:] = [handler]
     log.setLevel(logging.WARNING if quiet else logging.INFO)
     log.propagate = False
+
+
+class ScopeGroup(click.Group):
+    """Click, with every usage error as one line (`scope: ...`, exit 2) like scope's own errors,
+    instead of Click's three-line usage block."""
+
+    def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):  # noqa: ANN001
+        try:
+            code = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        except click.UsageError as exc:
+            where = f" (see '{exc.ctx.command_path} --help')" if exc.ctx is not None else ""
+            click.echo(f"scope: {exc.format_message()}{where}", err=True)
+            code = EXIT_USAGE
+        except click.ClickException as exc:
+            click.echo(f"scope: {exc.format_message()}", err=True)
+            code = exc.exit_code
+        except click.Abort:
+            click.echo("scope: interrupted", err=True)
+            code = EXIT_INTERRUPTED
+        code = code if isinstance(code, int) else EXIT_OK
+        if standalone_mode:
+            sys.exit(code)
+        return code
+
+
+class _Size(click.ParamType):
+    """WIDTHxHEIGHT (or ROWSxCOLS for a grid), each at least `least`."""
+
+    def __init__(self, what: str, parse, least: int) -> None:
+        self.name, self.parse, self.least = what, parse, least
+
+    def convert(self, value, param, ctx):  # noqa: ANN001
+        if isinstance(value, tuple):
+            return value
+        try:
+            pair = self.parse(str(value))
+        except ValueError as exc:
+            self.fail(str(exc), param, ctx)
+        if min(pair) < self.least:
+            self.fail(f"{value!r}: each side must be at least {self.least}", param, ctx)
+        return pair
+
+
+SIZE = _Size("size", parse_size, 16)  # an observation or frame smaller than 16 px shows nothing
+GRID = _Size("grid", parse_grid, 1)
 
 
 def _load_config(ctx: click.Context, param: click.Parameter, value: str | None) -> str | None:
@@ -53,13 +109,6 @@ def _load_config(ctx: click.Context, param: click.Parameter, value: str | None) 
 def _csv(value: str | None) -> list[str] | None:
     items = [v.strip() for v in (value or "").split(",") if v.strip()]
     return items or None
-
-
-def _size(value: str, what: str) -> tuple[int, int]:
-    try:
-        return parse_size(value)
-    except ValueError as exc:
-        raise ScopeError(f"{what}: {exc}") from None
 
 
 def _class_map(value: str | None) -> dict[str, str]:
@@ -93,7 +142,7 @@ Examples:
 """
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.group(cls=ScopeGroup, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="scope")
 def main() -> None:
     """scope: a learned policy picks where the detector looks in high-resolution aerial video."""
@@ -113,7 +162,7 @@ CONFIG = click.option("--config", type=click.Path(dir_okay=False), callback=_loa
 DETECTOR_OPTIONS = [
     click.option("--detector-format", type=click.Choice(["auto", *FAMILIES]), default="auto", show_default=True,
                  help="Output layout of the detector; auto reads it off the model."),
-    click.option("--labels", type=click.Path(dir_okay=False), help="Class names, one per line (else from the model)."),
+    click.option("--labels", type=click.Path(exists=True, dir_okay=False), help="Class names, one per line (else from the model)."),
     click.option("--conf", type=click.FloatRange(0, 1),
                  help="Confidence threshold [default: the model's own (scope.conf metadata), else 0.25]."),
     click.option("--nms-iou", type=click.FloatRange(0, 1), default=0.45, show_default=True, help="IoU of class-aware NMS."),
@@ -123,10 +172,11 @@ DETECTOR_OPTIONS = [
     click.option("--threads", type=click.IntRange(0), default=0, help="Detector threads (0: onnxruntime's choice)."),
 ]
 VIEW_OPTIONS = [
-    click.option("--policy-model", type=click.Path(path_type=Path), help="ScopeNet ONNX model for --policy scopenet [default: the shipped one, if any]."),
-    click.option("--grid", default="2x3", show_default=True, help="Zoom grid, ROWSxCOLS."),
+    click.option("--policy-model", type=click.Path(exists=True, dir_okay=False, path_type=Path),
+                 help="ScopeNet ONNX model for --policy scopenet [default: the shipped one, if any]."),
+    click.option("--grid", type=GRID, default="2x3", show_default=True, help="Zoom grid, ROWSxCOLS."),
     click.option("--overlap", type=click.FloatRange(0, 0.9), default=0.0, show_default=True, help="Tile overlap fraction."),
-    click.option("--obs-size", default="640x360", show_default=True, help="Policy observation size, WIDTHxHEIGHT."),
+    click.option("--obs-size", type=SIZE, default="640x360", show_default=True, help="Policy observation size, WIDTHxHEIGHT."),
 ]
 TRACKER_OPTIONS = [
     click.option("--tracker", type=click.Choice(TRACKERS), default="flow", show_default=True,
@@ -148,19 +198,28 @@ def build_detector(o: dict, path: Path | None) -> OnnxDetector:
 
 
 def build_tracker(o: dict) -> Tracker:
+    """A fresh tracker (it holds one video's tracks); call `check_opencv` once before."""
     return Tracker(make_motion(o["tracker"]), o["match_iou"], o["max_misses"], o["max_lost"])
 
 
 def view_settings(ctx: click.Context, o: dict, policy: object) -> tuple[pipeline.GridSpec, tuple[int, int]]:
-    """Grid and observation size: a ScopeNet model's own, unless given on the command line."""
-    rows, cols = _grid(o["grid"])
-    grid, obs = pipeline.GridSpec(rows, cols, o["overlap"]), _size(o["obs_size"], "--obs-size")
+    """Grid and observation size: a ScopeNet model's own unless given, and then they must be
+    the ones it was trained for (its tiles are fixed regions of its fixed-size input)."""
+    (rows, cols), obs = o["grid"], o["obs_size"]
+    grid = pipeline.GridSpec(rows, cols, o["overlap"])
     if hasattr(policy, "obs_size"):
-        if ctx.get_parameter_source("grid").name == "DEFAULT":
-            grid = pipeline.GridSpec(policy.rows, policy.cols, policy.overlap)
-        if ctx.get_parameter_source("obs_size").name == "DEFAULT":
-            obs = policy.obs_size
-    return grid, obs
+        given = {k for k in ("grid", "obs_size") if ctx.get_parameter_source(k).name != "DEFAULT"}
+        if "grid" in given and (rows, cols) != (policy.rows, policy.cols):
+            raise ScopeError(f"--grid {rows}x{cols}: the policy {policy.path} was trained for a "
+                             f"{policy.rows}x{policy.cols} grid")
+        if "obs_size" in given and tuple(obs) != tuple(policy.obs_size):
+            raise ScopeError(f"--obs-size {obs[0]}x{obs[1]}: the policy {policy.path} takes "
+                             f"{policy.obs_size[0]}x{policy.obs_size[1]} observations")
+        grid = pipeline.GridSpec(policy.rows, policy.cols, policy.overlap if "grid" not in given else o["overlap"])
+        obs = policy.obs_size
+    elif o["policy_model"] is not None:
+        log.warning(f"--policy-model {o['policy_model']}: not used by this policy (only by scopenet)")
+    return grid, tuple(obs)
 
 
 @main.command(epilog=EXAMPLES)
@@ -184,119 +243,64 @@ def view_settings(ctx: click.Context, o: dict, policy: object) -> tuple[pipeline
 @click.option("--skip-existing", is_flag=True, help="Skip inputs whose outputs are complete in the output folder.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar or log lines; errors still go to stderr.")
 @click.pass_context
-def detect(ctx: click.Context, inputs: tuple[str, ...], output: Path, quiet: bool, **opts: object) -> None:
+def detect(ctx: click.Context, inputs: tuple[str, ...], output: Path, quiet: bool, **o: object) -> None:
     """Track objects in aerial videos or image-sequence folders.
 
     INPUTS are video files, image folders, globs, or - to read paths from stdin. Per input,
     OUTPUT gets MOT, VisDrone and COCO box files, an annotated video and a summary; stdout
-    gets one JSON line per input. Exit code 0: all inputs done; 1: some failed; 2: bad usage.
+    gets one JSON line per input. Exit code 0: all inputs done; 1: some failed; 2: bad usage;
+    130: interrupted (Ctrl-C or SIGTERM; unfinished files are removed).
     """
     _setup_logging(quiet)
-    try:
-        paths = expand_inputs(list(inputs))
-        if not paths:
-            raise ScopeError("no inputs given (pass files, folders, globs, or - for stdin)")
-        _prepare_output(output)
-        job = Job(ctx, output, quiet, opts)
-    except ScopeError as exc:
-        click.echo(f"scope: {exc}", err=True)
-        ctx.exit(EXIT_USAGE)
-    failed = 0
-    try:
-        for path in paths:
-            record = job.process(path)
-            click.echo(json.dumps(record))
-            failed += record["status"] == "failed"
-    except KeyboardInterrupt:
-        click.echo("scope: interrupted; unfinished outputs removed", err=True)
-        ctx.exit(EXIT_INTERRUPTED)
+    with batch.interruptible():
+        try:
+            runner, items = _detect_batch(ctx, list(inputs), output, quiet, o)
+        except ScopeError as exc:
+            click.echo(f"scope: {exc}", err=True)
+            ctx.exit(EXIT_USAGE)
+        except KeyboardInterrupt:
+            click.echo("scope: interrupted", err=True)
+            ctx.exit(EXIT_INTERRUPTED)
+        failed = 0
+        try:
+            for item in items:
+                record = runner.process(item)
+                click.echo(json.dumps(record))
+                failed += record["status"] in ("failed", "partial")
+        except KeyboardInterrupt:
+            click.echo("scope: interrupted; unfinished outputs removed", err=True)
+            ctx.exit(EXIT_INTERRUPTED)
     ctx.exit(EXIT_INPUT_FAILED if failed else EXIT_OK)
 
 
-class Job:
-    """One `detect` invocation: the stages built once, then applied input by input."""
+# Options that do not change what `detect` writes, left out of the settings a summary records.
+_NOT_SETTINGS = {"detector", "policy_model", "labels", "providers", "threads", "skip_existing", *OUTPUT_SUFFIXES}
 
-    def __init__(self, ctx: click.Context, output: Path, quiet: bool, o: dict) -> None:
-        self.output, self.quiet, self.o = output, quiet, o
-        self.names: dict[str, Path] = {}
-        self.enabled = [k for k in OUTPUT_SUFFIXES if o[k]]
-        self.detector = build_detector(o, o["detector"])
-        policy = make_policy(o["policy"], o["policy_model"], _csv(o["providers"]))  # fails early if bad
-        self.grid, self.obs_size = view_settings(ctx, o, policy)
 
-    def targets(self, name: str) -> dict[str, Path]:
-        return {k: self.output / f"{name}{OUTPUT_SUFFIXES[k]}" for k in self.enabled}
-
-    def output_name(self, source_path: Path, name: str) -> str:
-        """The input's name, or parent_name when another input of this batch took it: drone
-        cameras reuse file names (DJI_0001.mp4) in every folder. Same list, same names, so
-        --skip-existing still finds a resumed batch's outputs."""
-        taken = self.names.setdefault(name, source_path)
-        if taken == source_path:
-            return name
-        unique = f"{source_path.resolve().parent.name}_{name}"
-        log.warning(f"{source_path}: another input is also named {name!r}; writing {unique}.*")
-        self.names[unique] = source_path
-        return unique
-
-    def _complete(self, targets: dict[str, Path]) -> bool:
-        if "summary" in targets:
-            try:
-                return json.loads(targets["summary"].read_text()).get("status") == "ok"
-            except (OSError, ValueError):
-                return False
-        return all(p.exists() for p in targets.values())
-
-    def process(self, path: str) -> dict[str, object]:
-        record: dict[str, object] = {"input": path, "status": "ok"}
-        try:
-            source = open_source(path, self.o["fps"])
-        except ScopeError as exc:
-            log.error(str(exc))
-            return {**record, "status": "failed", "error": str(exc)}
-        targets = self.targets(self.output_name(source.path, source.name))
-        record["outputs"] = {k: str(p) for k, p in targets.items()}
-        if self.o["skip_existing"] and self._complete(targets):
-            log.info(f"{path}: outputs complete, skipped")
-            return {**record, "status": "skipped"}
-        record.update(policy=self.o["policy"], detector=str(self.detector.path), tracker=self.o["tracker"])
-        writers = None
-        stats = pipeline.RunStats()
-        bar = tqdm(total=source.count, desc=source.name, unit="frame", file=sys.stderr, disable=self.quiet, leave=False)
-        try:
-            writers = open_writers(targets, self.detector.names, source.name, source.width, source.height, source.fps)
-            tracker = build_tracker(self.o)
-            policy = make_policy(self.o["policy"], self.o["policy_model"], _csv(self.o["providers"]))
-
-            def progress(s: pipeline.RunStats) -> None:
-                bar.update(1)
-                if s.frames % 10 == 0:
-                    bar.set_postfix(fps=f"{s.frames / max(s.wall, 1e-9):.1f}", key=f"{s.keyframes / s.frames:.2f}")
-
-            try:
-                pipeline.run(source, source.name, policy, self.detector, tracker, writers, self.grid,
-                             self.obs_size, progress, stats)
-            except ScopeError as exc:
-                if stats.frames == 0:
-                    raise
-                record.update(status="failed", error=str(exc))  # decode broke midway: keep the frames done
-                log.error(f"{exc}; kept the {stats.frames} frames done")
-            writers.commit()
-        except BaseException as exc:
-            if writers is not None:
-                writers.abort()
-            if isinstance(exc, KeyboardInterrupt):
-                raise
-            message = str(exc) if isinstance(exc, ScopeError) else f"{path}: {type(exc).__name__}: {exc}"
-            log.error(message)
-            return {**record, "status": "failed", "error": message, **stats.summary(), "outputs": {}}
-        finally:
-            bar.close()
-        record.update(stats.summary())
-        if "summary" in targets:
-            write_atomic(targets["summary"], json.dumps(record, indent=2) + "\n")
-        log.info(f"{path}: {stats.frames} frames, {stats.summary()['fps']} fps, key-frames {stats.summary()['keyframe_ratio']:.0%}")
-        return record
+def _detect_batch(ctx: click.Context, inputs: list[str], output: Path, quiet: bool,
+                  o: dict) -> tuple[batch.Batch, list[batch.Item]]:
+    """Everything checked before the first frame: inputs, output folder, models, options,
+    output names."""
+    paths = expand_inputs(inputs)
+    if not paths:
+        raise ScopeError("no inputs given (pass files, folders, globs, or - for stdin)")
+    detector = build_detector(o, o["detector"])
+    providers = _csv(o["providers"])
+    policy = make_policy(o["policy"], o["policy_model"], providers)
+    grid, obs_size = view_settings(ctx, o, policy)
+    if (warning := check_opencv(o["tracker"])) is not None:
+        log.warning(warning)
+    models = {"detector": detector.path, "policy_model": getattr(policy, "path", None),
+              "labels": Path(o["labels"]) if o["labels"] else None}
+    settings = {k: ({"path": str(v), "sha256": batch.sha256(v)} if v is not None else None) for k, v in models.items()}
+    settings.update({k: v for k, v in sorted(o.items()) if k not in _NOT_SETTINGS},
+                    grid=f"{grid.rows}x{grid.cols}", overlap=grid.overlap, obs_size=f"{obs_size[0]}x{obs_size[1]}",
+                    conf=detector.conf)
+    stages = batch.Stages(detector, detector.names, lambda: make_policy(o["policy"], o["policy_model"], providers),
+                          lambda: build_tracker(o), grid, obs_size, o["fps"])
+    _prepare_output(output)
+    runner = batch.Batch(output, stages, [k for k in OUTPUT_SUFFIXES if o[k]], settings, o["skip_existing"], quiet)
+    return runner, runner.plan(paths)
 
 
 SYNTH_EXAMPLES = """
@@ -313,19 +317,19 @@ Examples:
 @click.option("--name", help="Sequence name (default: procedural-<seed> or flyover-<photo>-<seed>).")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--frames", type=click.IntRange(1), default=300, show_default=True)
-@click.option("--size", default="1920x1080", show_default=True, help="Frame size, WIDTHxHEIGHT.")
+@click.option("--size", type=SIZE, default="1920x1080", show_default=True, help="Frame size, WIDTHxHEIGHT.")
 @click.option("--fps", type=click.FloatRange(min=1), default=30.0, show_default=True)
 @click.option("--objects", type=click.IntRange(0), default=80, show_default=True, help="Vehicles (procedural).")
 @click.option("--speed", type=click.FloatRange(0), default=3.0, show_default=True, help="Top vehicle speed, px/frame.")
 @click.option("--altitude-change", type=click.FloatRange(0, 0.5), default=0.15, show_default=True,
               help="Zoom swing as the camera climbs and descends.")
 @click.option("--roll", type=click.FloatRange(0, 20), default=2.0, show_default=True, help="Camera roll, degrees.")
-@click.option("--background", type=click.Path(dir_okay=False, path_type=Path), help="Aerial photo to fly over.")
-@click.option("--labels", type=click.Path(dir_okay=False, path_type=Path), help="YOLO labels of the photo.")
-@click.option("--names", type=click.Path(dir_okay=False, path_type=Path), help="Class names of the labels.")
+@click.option("--background", type=click.Path(exists=True, dir_okay=False, path_type=Path), help="Aerial photo to fly over.")
+@click.option("--labels", type=click.Path(exists=True, dir_okay=False, path_type=Path), help="YOLO labels of the photo.")
+@click.option("--names", type=click.Path(exists=True, dir_okay=False, path_type=Path), help="Class names of the labels.")
 @click.option("--video/--no-video", default=True, help="Also write <name>.mp4.")
 @click.option("--bitrate", type=click.IntRange(100), help="Bit rate of the mp4 in kbit/s (default: the encoder's).")
-def synth(output: Path, name: str | None, seed: int, frames: int, size: str, fps: float, objects: int, speed: float,
+def synth(output: Path, name: str | None, seed: int, frames: int, size: tuple[int, int], fps: float, objects: int, speed: float,
           altitude_change: float, roll: float, background: Path | None, labels: Path | None, names: Path | None,
           video: bool, bitrate: int | None) -> None:
     """Render a synthetic aerial sequence with exact boxes, in VisDrone-VID layout.
@@ -338,7 +342,7 @@ def synth(output: Path, name: str | None, seed: int, frames: int, size: str, fps
     _setup_logging(False)
     ctx = click.get_current_context()
     try:
-        width, height = _size(size, "--size")
+        width, height = size
         if background is not None:
             scene = _flyover(background, labels, names, width, height, seed, frames, altitude_change, roll)
             name = name or f"flyover-{background.stem}-{seed}"
@@ -428,6 +432,8 @@ def evaluate(ctx: click.Context, data: tuple[Path, ...], detector: str, policies
             if spec.partition(":")[0] not in ("oracle", "random"):
                 make_policy(spec, o["policy_model"], _csv(o["providers"]))
         grid_spec, obs_size = view_settings(ctx, o, view_policy)
+        if (warning := check_opencv(o["tracker"])) is not None:
+            log.warning(warning)
         thresholds = [float(c) for c in _csv(containment) or []]
         if output is not None:
             _prepare_output(output)
@@ -481,7 +487,8 @@ def _save_eval(output: Path, rows: list[dict], recall: list[dict], thresholds: l
     if recall:
         write_atomic(output / "ideal_recall.csv", csv_text(recall))
         ev.plot_recall(recall, thresholds, output / "ideal_recall.png")
-    write_atomic(output / "eval.json", json.dumps({"pipeline": plain, "ideal_recall": recall, "notes": notes}, indent=2) + "\n")
+    report = ev.json_safe({"pipeline": plain, "ideal_recall": recall, "notes": notes})
+    write_atomic(output / "eval.json", json.dumps(report, indent=2, allow_nan=False) + "\n")
     for r in rows:
         ev.plot_pr(r, output / f"pr_{r['policy'].replace(':', '_').replace('+', '_')}.png")
 
@@ -600,13 +607,6 @@ def _need(*modules: str, extra: str) -> None:
     missing = [m for m in modules if importlib.util.find_spec(m) is None]
     if missing:
         raise ScopeError(f"this command needs {', '.join(missing)}: pip install 'scope[{extra}]'")
-
-
-def _grid(value: str) -> tuple[int, int]:
-    try:
-        return parse_grid(value)
-    except ValueError as exc:
-        raise ScopeError(f"--grid: {exc}") from None
 
 
 if __name__ == "__main__":

@@ -110,31 +110,39 @@ FAMILIES: dict[str, Family] = {
 }
 
 
+def _probabilities(values: np.ndarray) -> bool:
+    """Scores that went through a sigmoid or softmax, as every family's do."""
+    return bool(values.size == 0 or (np.isfinite(values).all() and values.min() >= 0 and values.max() <= 1))
+
+
 def sniff(outputs: list[np.ndarray], size: tuple[int, int], n_names: int | None) -> str | None:
     """Name the family whose layout these outputs (batch axis removed) have, or None.
 
     Multi-scale heads are told apart by their prediction count for this input size:
     one per grid point (YOLOX), three anchors per grid point (YOLOv5), or the same count on
-    the last axis (ultralytics, channels first).
+    the last axis (ultralytics, channels first). A single-scale map (FastestDet) must cover
+    the input at one stride. Whatever the shape says, the scores must be probabilities (the
+    outputs of a zero image, which every model is given once): a model that is no detector
+    (a classifier's feature map, a policy) is refused rather than read as boxes.
     """
     points = len(grid_points(size[1], size[0])[0])
     shapes = [o.shape for o in outputs]
     if len(outputs) > 1 and any(len(s) == 2 and s[1] == 4 for s in shapes):
         return "end2end"
-    first = shapes[0]
+    first, p = shapes[0], outputs[0]
     if len(first) == 3 and first[0] >= 6:
-        return "fastestdet"
+        c, gh, gw = first
+        strides = [s for s in (8, 16, 32) if -(-size[1] // s) == gh and -(-size[0] // s) == gw]
+        ok = strides and _probabilities(p[0]) and _probabilities(p[5:])
+        return "fastestdet" if ok else None
     if len(first) != 2:
         return None
     rows, cols = first
-    if rows == points and cols >= 6:
-        return "yolox"
-    if rows == 3 * points and cols >= 6:
-        return "yolov5"
-    if cols == points and rows >= 5:
-        return "ultralytics"
-    if n_names is not None and rows == 4 + n_names:
-        return "ultralytics"
+    if rows in (points, 3 * points) and cols >= 6:
+        return ("yolox" if rows == points else "yolov5") if _probabilities(p[:, 4:]) else None
+    if (cols == points and rows >= 5) or (n_names is not None and rows == 4 + n_names):
+        return "ultralytics" if _probabilities(p[4:]) else None
     if cols == 6:
-        return "end2end"
+        labels = p[:, 5]
+        return "end2end" if _probabilities(p[:, 4]) and np.all(labels == np.round(labels)) and np.all(labels >= 0) else None
     return None

@@ -86,7 +86,10 @@ def parse_names(raw: str) -> list[str] | None:
         except (ValueError, SyntaxError):
             return None
     if isinstance(value, dict):
-        return [str(value[k]) for k in sorted(value, key=int)]
+        try:
+            return [str(value[k]) for k in sorted(value, key=int)]
+        except (ValueError, TypeError):
+            return None
     if isinstance(value, list):
         return [str(v) for v in value]
     return None
@@ -136,18 +139,16 @@ class OnnxDetector:
         path = Path(path)
         self.path, self.nms_iou, self.max_det = path, nms_iou, max_det
         self.session = _open_session(path, providers, threads)
-        inp = self.session.get_inputs()[0]
-        if len(inp.shape) != 4:
-            raise ScopeError(f"{path}: not an image detector ({_describe(self.session)})")
+        inp = _image_input(self.session, path)
         meta = self.session.get_modelmeta().custom_metadata_map
         # a model may carry the threshold its scores were calibrated for (scope.conf)
-        self.conf = conf if conf is not None else float(meta.get("scope.conf", DEFAULT_CONF))
+        self.conf = conf if conf is not None else _metadata(meta, "scope.conf", path, _threshold, DEFAULT_CONF)
         self.input_name = inp.name
         self.batched = _static(inp.shape[0]) is None
-        self.size = _input_size(inp.shape, meta)
+        self.size = _input_size(inp.shape, meta, path)
         probe = self.session.run(None, {inp.name: np.zeros((1, 3, self.size[1], self.size[0]), np.float32)})
         outputs = [o[0] for o in probe]
-        model_names = parse_names(meta["names"]) if "names" in meta else None
+        model_names = _metadata(meta, "names", path, _names, None)
         name = sniff(outputs, self.size, len(model_names) if model_names else None) if fmt == "auto" else fmt
         if name not in FAMILIES:
             seen = _describe(self.session) + "; output values " + ", ".join(str(list(o.shape)) for o in probe)
@@ -156,11 +157,17 @@ class OnnxDetector:
                 f"pass --detector-format one of {', '.join(FAMILIES)}"
             )
         self.format, self.family = name, FAMILIES[name]
-        n_classes = self.family.decode(outputs, self.size)[1].shape[1]
+        try:
+            n_classes = self.family.decode(outputs, self.size)[1].shape[1]
+        except (ValueError, IndexError, StopIteration) as exc:
+            raise ScopeError(f"{path}: outputs do not decode as {name} ({_describe(self.session)}; {exc})") from None
         if labels is not None:
-            model_names = read_labels(Path(labels))
+            model_names = _read_names_file(Path(labels))
         elif model_names is None:
             model_names = _labels_beside(path, n_classes)
+        if model_names is not None and name != "end2end" and len(model_names) != n_classes:
+            given = f"--labels {labels}" if labels is not None else "its metadata"
+            raise ScopeError(f"{path}: the model scores {n_classes} classes but {given} names {len(model_names)}")
         self.model_names = model_names or [f"class{i}" for i in range(n_classes)]
         self.names, self._lookup = _label_space(self.model_names, classes, class_map or {}, path)
 
@@ -217,15 +224,65 @@ def _open_session(path: Path, providers: list[str] | None, threads: int) -> ort.
         raise ScopeError(f"{path}: not a loadable ONNX model ({str(exc).splitlines()[0][:200]})") from None
 
 
-def _input_size(shape: list[object], meta: dict[str, str]) -> tuple[int, int]:
+def _image_input(session: ort.InferenceSession, path: Path) -> ort.NodeArg:
+    """The one input a detector has: float32 images, batch x 3 x height x width."""
+    inputs = session.get_inputs()
+    inp = inputs[0]
+    fixed_channels = _static(inp.shape[1]) if len(inp.shape) == 4 else None
+    if len(inputs) != 1 or len(inp.shape) != 4 or fixed_channels not in (None, 3):
+        raise ScopeError(f"{path}: not an image detector: it takes {_describe(session)}, a detector takes one "
+                         "input of 3-channel images [batch, 3, height, width]")
+    if inp.type != "tensor(float)":
+        raise ScopeError(f"{path}: its input {inp.name} is {inp.type}; scope feeds detectors float32 images")
+    return inp
+
+
+def _metadata(meta: dict[str, str], key: str, path: Path, parse, default):
+    """A metadata entry parsed, or `default` when absent; unreadable entries are refused by name."""
+    if key not in meta:
+        return default
+    try:
+        return parse(meta[key])
+    except (ValueError, SyntaxError, TypeError, KeyError) as exc:
+        raise ScopeError(f"{path}: bad metadata {key}={meta[key][:60]!r} ({exc})") from None
+
+
+def _threshold(text: str) -> float:
+    value = float(text)
+    if not 0 <= value <= 1:
+        raise ValueError("a confidence threshold is between 0 and 1")
+    return value
+
+
+def _names(text: str) -> list[str]:
+    names = parse_names(text)
+    if not names:
+        raise ValueError("expected a list of class names or a dict {0: 'name', ...}")
+    return names
+
+
+def _imgsz(text: str) -> tuple[int, int]:
+    value = ast.literal_eval(text)
+    hw = list(value) if isinstance(value, (list, tuple)) else [value, value]
+    if len(hw) != 2 or not all(isinstance(v, int) and 16 <= v <= 8192 for v in hw):
+        raise ValueError("expected an input size, px: 640 or [height, width]")
+    return hw[1], hw[0]
+
+
+def _read_names_file(path: Path) -> list[str]:
+    try:
+        return read_labels(path)
+    except OSError as exc:
+        raise ScopeError(f"{path}: cannot read class names ({exc.strerror})") from None
+    except UnicodeDecodeError:
+        raise ScopeError(f"{path}: class names file is not UTF-8 text") from None
+
+
+def _input_size(shape: list[object], meta: dict[str, str], path: Path) -> tuple[int, int]:
     h, w = _static(shape[2]), _static(shape[3])
     if h and w:
         return w, h
-    if "imgsz" in meta:
-        value = ast.literal_eval(meta["imgsz"])
-        hw = value if isinstance(value, (list, tuple)) else (value, value)
-        return int(hw[1]), int(hw[0])
-    return DEFAULT_INPUT, DEFAULT_INPUT
+    return _metadata(meta, "imgsz", path, _imgsz, (DEFAULT_INPUT, DEFAULT_INPUT))
 
 
 def _find_class(name: str, names: list[str], path: Path) -> int:

@@ -259,6 +259,20 @@ def score(run: PolicyRun, seqs: list[Sequence]) -> dict[str, object]:
             **{f"ms_{k}": v for k, v in ms.items() if k != "observe"}, "pr": ap}
 
 
+def json_safe(value: object) -> object:
+    """`value` with every NaN or infinite number as None (null): JSON has no such numbers, and
+    a metric over nothing (MOTA of a sequence without objects: -inf) is undefined, not a value."""
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    if isinstance(value, (float, np.floating)):
+        return float(value) if np.isfinite(value) else None
+    if isinstance(value, np.integer):
+        return int(value)
+    return value
+
+
 def markdown(rows: list[dict[str, object]], columns: list[tuple[str, str, str]]) -> str:
     """A Markdown table; columns are (key, header, format)."""
     head = "| " + " | ".join(h for _, h, _ in columns) + " |"

@@ -19,6 +19,8 @@ from typing import Protocol
 import cv2
 import numpy as np
 
+from scopecli.errors import ScopeError
+
 
 class MotionModel(Protocol):
     def advance(self, frame: np.ndarray, ids: np.ndarray, xyxy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -154,6 +156,32 @@ class OpenCVMotion:
 
 
 TRACKERS = ("flow", "csrt", "kcf")
+OPENCV_WHEELS = ("opencv-python", "opencv-contrib-python", "opencv-python-headless", "opencv-contrib-python-headless")
+OPENCV_WHEEL = "opencv-contrib-python-headless"  # the one scope needs: contrib (CSRT, KCF), no GUI
+
+
+def opencv_wheels() -> list[str]:
+    """The OpenCV distributions installed. They all install the same `cv2` folder, so with
+    two of them `cv2` is whichever was installed last: often `opencv-python`, pulled in by
+    another package, which lacks the contrib trackers."""
+    from importlib import metadata
+
+    found = {(d.metadata["Name"] or "").lower() for d in metadata.distributions()}
+    return [w for w in OPENCV_WHEELS if w in found]
+
+
+def check_opencv(tracker: str) -> str | None:
+    """Refuse a tracker this cv2 cannot run (ScopeError, with the fix); a warning with the fix
+    where several OpenCV packages are installed; None when all is well."""
+    wheels = opencv_wheels()
+    fix = (f"pip uninstall -y {' '.join(wheels)} && pip install {OPENCV_WHEEL}" if wheels
+           else f"pip install --force-reinstall {OPENCV_WHEEL}")
+    if tracker in _OPENCV_TRACKERS and not hasattr(cv2, f"Tracker{tracker.upper()}_create"):
+        raise ScopeError(f"--tracker {tracker} needs OpenCV's contrib trackers, which this cv2 lacks "
+                         f"({', '.join(wheels) or 'no OpenCV package'} installed); {fix}")
+    if len(wheels) > 1:
+        return f"several OpenCV packages are installed ({', '.join(wheels)}) and overwrite each other's cv2; {fix}"
+    return None
 
 
 def make_motion(name: str) -> MotionModel:

@@ -108,26 +108,38 @@ def prefetch(frames: Iterable[np.ndarray], depth: int = 3) -> Iterator[np.ndarra
     """Decode on a thread, a few frames ahead (video decoders release the GIL).
 
     An error raised by the source is re-raised here after the frames before it, so a decode
-    failure midway still ends the run where it happened.
+    failure midway still ends the run where it happened. However the consumer stops (done,
+    an error, Ctrl-C), the thread closes the source itself and is joined before this returns:
+    a decoder still alive at interpreter exit aborts the process (SIGABRT, "terminate called
+    without an active exception").
     """
     q: queue.Queue = queue.Queue(maxsize=depth)
     stop = threading.Event()
     done = object()
 
+    def put(item: object) -> bool:
+        while not stop.is_set():
+            try:
+                q.put(item, timeout=0.05)
+                return True
+            except queue.Full:
+                continue
+        return False
+
     def read() -> None:
+        source = iter(frames)
         try:
-            for frame in frames:
-                while not stop.is_set():
-                    try:
-                        q.put(frame, timeout=0.1)
-                        break
-                    except queue.Full:
-                        continue
-                if stop.is_set():
+            for frame in source:
+                if not put(frame):
                     return
-            q.put(done)
+            put(done)
         except BaseException as exc:  # handed to the consumer
-            q.put(exc)
+            put(exc)
+        finally:
+            close = getattr(source, "close", None)
+            if close is not None:
+                with contextlib.suppress(Exception):  # the consumer has what it needs; the source goes
+                    close()
 
     thread = threading.Thread(target=read, daemon=True, name="scope-decode")
     thread.start()
@@ -138,6 +150,7 @@ def prefetch(frames: Iterable[np.ndarray], depth: int = 3) -> Iterator[np.ndarra
             yield item
     finally:
         stop.set()
+        thread.join()
 
 
 def run(

@@ -43,7 +43,9 @@ class FrameSource:
 
     @property
     def name(self) -> str:
-        return self.path.stem if self.path.is_file() else self.path.name
+        """What the outputs are named after: the file's stem, or the folder's own name (the
+        real one for `.` or `..`)."""
+        return source_name(self.path)
 
     def __iter__(self) -> Iterator[np.ndarray]:
         raise NotImplementedError
@@ -110,6 +112,12 @@ class ImageFolderSource(FrameSource):
                     f"{file}: frame is {w}x{h} but the sequence started at {self.width}x{self.height}"
                 )
             yield image
+
+
+def source_name(path: Path) -> str:
+    if path.is_dir():
+        return path.resolve().name or "frames"  # the root folder has no name
+    return path.stem
 
 
 def open_source(path: str | Path, fps: float | None = None) -> FrameSource:

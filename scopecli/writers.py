@@ -1,26 +1,32 @@
 """Writers: each turns the stream of per-frame tracks into one output file.
 
 Every writer appends as frames arrive (memory stays flat however long the video) into a
-hidden temporary file beside its target, and renames it into place only on `commit()`: an
-interrupted or failed run leaves no truncated file that looks finished. `abort()` removes the
-temporary file.
+hidden temporary file beside its target. Committing is two steps, so that one input's files
+appear together or not at all: `finish()` completes every temporary file (this is where a
+full disk shows), then `publish()` renames them all into place. `abort()` removes them.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
+import logging
 import os
 import queue
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
+from collections.abc import Iterator
 from typing import IO, Protocol
 
 import cv2
 import numpy as np
 
 from scopecli.detections import Detections
+from scopecli.errors import ScopeError
 from scopecli.tiles import Rect
+
+log = logging.getLogger("scope")
 
 # VisDrone-VID object categories, for writing results under the toolkit's ids.
 VISDRONE_CATEGORIES = {
@@ -46,17 +52,42 @@ class FrameResult:
 
 
 class Writer(Protocol):
+    target: Path
+
     def write(self, result: FrameResult) -> None: ...
 
-    def commit(self) -> None: ...
+    def finish(self) -> list[tuple[Path, Path]]:
+        """Complete the temporary file(s); (temporary, target) pairs ready to rename."""
 
     def abort(self) -> None: ...
 
 
+PARTIAL = ".partial-"  # marks a temporary file; the pid after it says whose
+
+
 def temporary_name(target: Path) -> Path:
     """Hidden, beside the target (so the final rename is atomic), same suffix (encoders pick
-    the container by it)."""
-    return target.with_name(f".{target.stem}.partial-{os.getpid()}{target.suffix}")
+    the container by it), with the writing process's id (so stale ones can be swept)."""
+    return target.with_name(f".{target.stem}{PARTIAL}{os.getpid()}{target.suffix}")
+
+
+def publish(pairs: list[tuple[Path, Path]]) -> None:
+    for temp, target in pairs:
+        os.replace(temp, target)
+
+
+def cannot_write(target: Path, exc: BaseException) -> ScopeError:
+    """A writer's OS error as the one line the user sees (the disk-full case among them)."""
+    cause = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+    return ScopeError(f"{target}: cannot write ({cause})")
+
+
+@contextlib.contextmanager
+def _naming(target: Path) -> Iterator[None]:
+    try:
+        yield
+    except OSError as exc:
+        raise cannot_write(target, exc) from None
 
 
 class AtomicFile:
@@ -67,12 +98,18 @@ class AtomicFile:
         self.temp = temporary_name(target)
         self.handle: IO = open(self.temp, mode)
 
+    def finish(self) -> list[tuple[Path, Path]]:
+        self.handle.close()  # flushes: a full disk raises here at the latest
+        return [(self.temp, self.target)]
+
     def commit(self) -> None:
-        self.handle.close()
-        os.replace(self.temp, self.target)
+        publish(self.finish())
 
     def abort(self) -> None:
-        self.handle.close()
+        try:
+            self.handle.close()
+        except OSError:
+            pass  # the flush of a file being thrown away may fail on a full disk
         self.temp.unlink(missing_ok=True)
 
 
@@ -80,20 +117,21 @@ def write_atomic(target: Path, text: str) -> None:
     f = AtomicFile(target)
     try:
         f.handle.write(text)
+        f.commit()
     except BaseException:
         f.abort()
         raise
-    f.commit()
 
 
 class _LineWriter:
     """Shared base of the text formats: one line per track per frame."""
 
     def __init__(self, target: Path) -> None:
+        self.target = target
         self.file = AtomicFile(target)
 
-    def commit(self) -> None:
-        self.file.commit()
+    def finish(self) -> list[tuple[Path, Path]]:
+        return self.file.finish()
 
     def abort(self) -> None:
         self.file.abort()
@@ -136,13 +174,14 @@ class CocoWriter:
     """A COCO dataset: one image per frame, the tracks as annotations in results form
     (`score`, `track_id`), so `COCO(path)` loads it and `loadRes(d["annotations"])` scores it.
 
-    Images and annotations stream into two temporary parts, joined on commit.
+    Images and annotations stream into two temporary parts, joined by `finish`.
     """
 
     def __init__(self, target: Path, names: list[str], width: int, height: int, video: str) -> None:
         self.target, self.names, self.size, self.video = target, names, (width, height), video
         self.images = AtomicFile(target.with_name(target.name + ".images"))
         self.annotations = AtomicFile(target.with_name(target.name + ".annotations"))
+        self.joined: AtomicFile | None = None
         self.next_id = 1
 
     def write(self, result: FrameResult) -> None:
@@ -161,11 +200,11 @@ class CocoWriter:
             }))
             self.next_id += 1
 
-    def commit(self) -> None:
-        for part in (self.images, self.annotations):
-            part.handle.close()
-        out = AtomicFile(self.target)
+    def finish(self) -> list[tuple[Path, Path]]:
+        self.joined = out = AtomicFile(self.target)
         try:
+            for part in (self.images, self.annotations):
+                part.handle.close()
             categories = [{"id": i + 1, "name": n} for i, n in enumerate(self.names)]
             out.handle.write('{"info": {"description": "scope detect results", "video": %s}, "images": ['
                              % json.dumps(self.video))
@@ -173,17 +212,16 @@ class CocoWriter:
             out.handle.write('], "annotations": [')
             _append(out.handle, self.annotations.temp)
             out.handle.write('], "categories": %s}\n' % json.dumps(categories))
-        except BaseException:
-            out.abort()
-            raise
+            pairs = out.finish()
         finally:
             self.images.abort()
             self.annotations.abort()
-        out.commit()
+        return pairs
 
     def abort(self) -> None:
-        self.images.abort()
-        self.annotations.abort()
+        for part in (self.images, self.annotations, self.joined):
+            if part is not None:
+                part.abort()
 
 
 def _append(dst: IO, src: Path) -> None:
@@ -216,29 +254,44 @@ def annotate(result: FrameResult, names: list[str]) -> np.ndarray:
     return image
 
 
+class VideoEncoderError(ScopeError):
+    """The encoder refused these frames (their size): a property of the input, not the disk."""
+
+
 def mp4_encoder(path: Path, fps: float, width: int, height: int, bitrate: int | None = None) -> cv2.VideoWriter:
     """An MPEG-4 part 2 encoder (every OpenCV build has one); `bitrate` in bit/s caps the size."""
     params = [cv2.VIDEOWRITER_PROP_BITRATE, int(bitrate)] if bitrate else []
     writer = cv2.VideoWriter(str(path), cv2.CAP_FFMPEG, cv2.VideoWriter_fourcc(*"mp4v"), fps, (width, height), params)
     if not writer.isOpened():
-        raise OSError(f"{path}: cannot open a video encoder")
+        path.unlink(missing_ok=True)
+        raise VideoEncoderError(f"the video encoder cannot take {width}x{height} frames "
+                                "(MPEG-4 part 2 takes at most 8191 px a side)")
     return writer
 
 
 class VideoWriter:
-    """Annotated mp4."""
+    """Annotated mp4. The encoder reports no write errors, so `finish` reads the file back:
+    a video cut short by a full disk has no index and does not open."""
 
     def __init__(self, target: Path, names: list[str], width: int, height: int, fps: float) -> None:
         self.target, self.names = target, names
         self.temp = temporary_name(target)
+        self.frames = 0
         self.writer = mp4_encoder(self.temp, fps, width, height)
 
     def write(self, result: FrameResult) -> None:
         self.writer.write(annotate(result, self.names))
+        self.frames += 1
 
-    def commit(self) -> None:
+    def finish(self) -> list[tuple[Path, Path]]:
         self.writer.release()
-        os.replace(self.temp, self.target)
+        cap = cv2.VideoCapture(str(self.temp))
+        count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) if cap.isOpened() else 0
+        cap.release()
+        if count != self.frames:
+            raise ScopeError(f"{self.target}: cannot write (the encoder stored {count} of {self.frames} frames; "
+                             "is the disk full?)")
+        return [(self.temp, self.target)]
 
     def abort(self) -> None:
         self.writer.release()
@@ -249,7 +302,11 @@ class BackgroundWriters:
     """Runs writers on one thread, so encoding and formatting overlap with detection and
     tracking (OpenCV and numpy release the GIL). The queue is short: a slow writer holds the
     pipeline back rather than filling memory. A writer's error surfaces on the next `write`
-    or on `commit`."""
+    or on `commit`, as one line naming its file.
+
+    `commit` is all or nothing: every writer finishes, then `extra` text files (the summary)
+    are written, then all are renamed into place, the files in `extra` last. A failure before
+    the renames removes every temporary file and leaves the folder as it was."""
 
     def __init__(self, writers: list[Writer], depth: int = 4) -> None:
         self.writers = writers
@@ -258,14 +315,22 @@ class BackgroundWriters:
         self.thread = threading.Thread(target=self._run, daemon=True, name="scope-writers")
         self.thread.start()
 
+    @property
+    def targets(self) -> list[Path]:
+        return [w.target for w in self.writers]
+
     def _run(self) -> None:
         while (item := self.queue.get()) is not None:
             if self.error is None:
-                try:
-                    for writer in self.writers:
+                for writer in self.writers:
+                    try:
                         writer.write(item)
-                except BaseException as exc:
-                    self.error = exc
+                    except OSError as exc:
+                        self.error = cannot_write(writer.target, exc)
+                        break
+                    except BaseException as exc:
+                        self.error = exc
+                        break
 
     def write(self, result: FrameResult) -> None:
         if self.error is not None:
@@ -277,13 +342,26 @@ class BackgroundWriters:
             self.queue.put(None)
             self.thread.join()
 
-    def commit(self) -> None:
+    def commit(self, extra: dict[Path, str] | None = None) -> None:
         self._drain()
-        if self.error is not None:
-            self.abort()
-            raise self.error
-        for writer in self.writers:
-            writer.commit()
+        files: list = list(self.writers)
+        pairs: list[tuple[Path, Path]] = []
+        try:
+            if self.error is not None:
+                raise self.error
+            for writer in self.writers:
+                with _naming(writer.target):
+                    pairs += writer.finish()
+            for target, text in (extra or {}).items():
+                with _naming(target):
+                    files.append(AtomicFile(target))
+                    files[-1].handle.write(text)
+                    pairs += files[-1].finish()
+        except BaseException:
+            for file in files:  # abort also removes what finish completed
+                file.abort()
+            raise
+        publish(pairs)
 
     def abort(self) -> None:
         self._drain()
@@ -298,7 +376,9 @@ OUTPUT_SUFFIXES = {"mot": ".mot.txt", "visdrone": ".visdrone.txt", "coco": ".coc
 def open_writers(targets: dict[str, Path], names: list[str], name: str, width: int, height: int,
                  fps: float) -> BackgroundWriters:
     """The per-frame writers for these targets, on a background thread (the summary is
-    written once, at the end, by the caller)."""
+    written once, at the end, by the caller). Where the video encoder cannot take these
+    frames (MPEG-4 part 2 stops below 8192 px a side), the video is left out with a warning
+    and the box files are still written; `targets` loses its "video" entry then."""
     makers = {
         "mot": lambda p: MotWriter(p),
         "visdrone": lambda p: VisDroneWriter(p, names),
@@ -307,9 +387,14 @@ def open_writers(targets: dict[str, Path], names: list[str], name: str, width: i
     }
     writers: list[Writer] = []
     try:
-        for key, path in targets.items():
-            if key in makers:
+        for key, path in list(targets.items()):
+            if key not in makers:
+                continue
+            try:
                 writers.append(makers[key](path))
+            except VideoEncoderError as exc:
+                log.warning(f"{name}: {exc}; writing no video, the box files still")
+                del targets[key]
     except BaseException:
         for writer in writers:
             writer.abort()

@@ -99,17 +99,17 @@ def test_a_failed_input_gives_exit_1_and_the_rest_still_run(tmp_path, detector):
     assert not list((tmp_path / "out").glob("notes*")) and not list((tmp_path / "out").glob(".*"))
 
 
-def test_truncated_video_keeps_the_frames_done_and_is_marked_failed(tmp_path, detector):
+def test_truncated_video_keeps_the_frames_done_and_is_marked_partial(tmp_path, detector):
     whole = write_video(tmp_path / "whole.avi", frames=30, fourcc="MJPG")
     cut = tmp_path / "cut.avi"
     cut.write_bytes(whole.read_bytes()[: whole.stat().st_size // 2])
     result = run([cut, "-o", tmp_path / "out"], detector)
     assert result.exit_code == 1
     (record,) = records(result)
-    assert record["status"] == "failed" and "decoding stopped at frame" in record["error"]
+    assert record["status"] == "partial" and "decoding stopped at frame" in record["error"]
     assert 5 < record["frames"] < 30
     summary = json.loads((tmp_path / "out" / "cut.summary.json").read_text())
-    assert summary["status"] == "failed" and summary["frames"] == record["frames"]
+    assert summary["status"] == "partial" and summary["frames"] == record["frames"]
     mot_frames = {int(l.split(",")[0]) for l in (tmp_path / "out" / "cut.mot.txt").read_text().splitlines()}
     assert max(mot_frames) == record["frames"]
 

@@ -90,6 +90,7 @@ def test_scope_synth_writes_a_visdrone_sequence(tmp_path):
     assert record["frames"] == 5
     assert len(list((tmp_path / "sequences" / "procedural-1").glob("*.jpg"))) == 5
     assert (tmp_path / "procedural-1.mp4").exists() and (tmp_path / "annotations" / "procedural-1.txt").exists()
+    (tmp_path / "x.txt").write_text("0 0.5 0.5 0.1 0.1\n")
     bad = CliRunner().invoke(main, ["synth", str(tmp_path), "--labels", str(tmp_path / "x.txt")])
     assert bad.exit_code == 2 and "--labels needs --background" in bad.stderr
 

@@ -7,7 +7,8 @@ import pytest
 
 from scopecli.boxes import iou
 from scopecli.detections import Detections
-from scopecli.writers import CocoWriter, FrameResult, MotWriter, VideoWriter, VisDroneWriter
+from scopecli.errors import ScopeError
+from scopecli.writers import CocoWriter, FrameResult, MotWriter, VideoWriter, VisDroneWriter, publish
 
 NAMES = ["car", "truck", "cell phone"]
 
@@ -22,7 +23,7 @@ def results():
 def write_all(writer):
     for r in results():
         writer.write(r)
-    writer.commit()
+    publish(writer.finish())
 
 
 def test_mot_lines_are_one_based_and_load_in_motmetrics(tmp_path):
@@ -106,12 +107,12 @@ def test_a_failing_writer_surfaces_its_error_and_leaves_no_files(tmp_path):
             raise OSError("disk full")
 
     writers = BackgroundWriters([MotWriter(tmp_path / "a.mot.txt"), Broken(tmp_path / "b.mot.txt")])
-    with pytest.raises(OSError, match="disk full"):
+    with pytest.raises(ScopeError, match=r"b.mot.txt: cannot write \(disk full\)"):
         try:  # the caller's contract: abort on any error from write or commit
             for r in results() * 4:
                 writers.write(r)
             writers.commit()
-        except OSError:
+        except ScopeError:
             writers.abort()
             raise
     assert list(tmp_path.iterdir()) == []

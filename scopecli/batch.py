@@ -1,0 +1,253 @@
+"""The batch runner of `scope detect`: inputs -> output names -> one pipeline run each -> the
+outputs of each input committed together. Every rule about the user's files lives here.
+
+- **Names.** An input's outputs are `<name><suffix>` in the output folder. The name is the
+  input's own (file stem, folder name) or, where that is taken, the first of
+  `<parent>_<name>`, `<name>-2`, `<name>-3`, ... that no other input of the batch holds and
+  whose files in the folder are either absent or were written by scope for this same input
+  (its summary records the input's path). So nothing scope did not write for this input is
+  ever replaced, and the same batch run again gets the same names. An output that would
+  replace an input of the batch stops the batch before any frame is read.
+- **Skipping** (`--skip-existing`): only when every requested output exists and the summary
+  says ok for this input, unchanged (path, size, modification time), run with the same
+  models (sha256) and the same options. Anything else is run again.
+- **Commit.** Each input's files are written under temporary names and renamed into place
+  together once all are complete, the summary last: a failed input (a full disk, a crash)
+  leaves the folder as it was, and its JSON line on stdout says why. A decode error midway
+  keeps the frames done (status "partial"). Temporary files of processes that died are
+  swept when a batch starts; SIGTERM is handled as Ctrl-C.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import itertools
+import json
+import logging
+import os
+import re
+import signal
+import sys
+import threading
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+from tqdm import tqdm
+
+from scopecli import pipeline
+from scopecli.errors import ScopeError
+from scopecli.policies import Policy
+from scopecli.source import open_source, source_name
+from scopecli.tracker import Tracker
+from scopecli.writers import OUTPUT_SUFFIXES, PARTIAL, open_writers
+
+log = logging.getLogger("scope")
+
+SUMMARY = "summary"
+
+
+@dataclass
+class Stages:
+    """What every input of a batch runs through. Policies and trackers hold per-video state,
+    so each input gets fresh ones from the factories."""
+
+    detector: Callable
+    names: list[str]  # the detector's output classes
+    make_policy: Callable[[], Policy]
+    make_tracker: Callable[[], Tracker]
+    grid: pipeline.GridSpec
+    obs_size: tuple[int, int]
+    fps: float | None = None
+
+
+@dataclass
+class Item:
+    """One input of the batch and the files it will write."""
+
+    path: str  # as given
+    name: str | None  # None: the input does not exist (it fails in its turn)
+    targets: dict[str, Path]
+
+
+def sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(1 << 20):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def identity(path: Path) -> dict[str, object]:
+    """What says an input is the same one: its real path and, for a file, size and mtime."""
+    real = path.resolve()
+    if real.is_file():
+        st = real.stat()
+        return {"path": str(real), "size": st.st_size, "mtime_ns": st.st_mtime_ns}
+    return {"path": str(real)}
+
+
+def _read_summary(path: Path) -> dict | None:
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return data if isinstance(data, dict) else None
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # someone else's process
+    return True
+
+
+def sweep_partials(folder: Path) -> int:
+    """Remove temporary files that processes which no longer run left in `folder`."""
+    removed = 0
+    for file in folder.glob(f".*{PARTIAL}*"):
+        found = re.search(re.escape(PARTIAL) + r"(\d+)", file.name)
+        if found and int(found.group(1)) != os.getpid() and not _alive(int(found.group(1))) and file.is_file():
+            file.unlink(missing_ok=True)
+            removed += 1
+    if removed:
+        log.info(f"{folder}: removed {removed} unfinished file(s) of earlier runs that did not end")
+    return removed
+
+
+class Batch:
+    """One `detect` invocation: the stages, the output folder, and the rules above."""
+
+    def __init__(self, output: Path, stages: Stages, outputs: list[str], settings: dict[str, object],
+                 skip_existing: bool = False, quiet: bool = False) -> None:
+        self.output, self.stages, self.outputs = output, stages, outputs
+        self.settings, self.skip_existing, self.quiet = settings, skip_existing, quiet
+        sweep_partials(output)
+
+    def _targets(self, name: str) -> dict[str, Path]:
+        return {k: self.output / f"{name}{OUTPUT_SUFFIXES[k]}" for k in self.outputs}
+
+    def _owned(self, name: str, input_path: str) -> bool:
+        """Whether every file of `name` in the folder is absent or scope's for this input."""
+        targets = self._targets(name)
+        summary = _read_summary(self.output / f"{name}{OUTPUT_SUFFIXES[SUMMARY]}")
+        if summary is not None and summary.get("source", {}).get("path") == input_path:
+            return True
+        return not any(p.exists() or p.is_symlink() for p in targets.values())
+
+    def plan(self, paths: list[str]) -> list[Item]:
+        """Name every input's outputs before any frame is read (see the module's rules)."""
+        inputs = {Path(p).resolve() for p in paths if Path(p).exists()}
+        held: dict[str, str] = {}  # name -> real path of the input holding it
+        items = []
+        for path in paths:
+            source = Path(path)
+            if not source.exists():
+                items.append(Item(path, None, {}))
+                continue
+            real, own = str(source.resolve()), source_name(source)
+            first = self._targets(own)
+            hit = next((k for k, p in first.items() if p.resolve() in inputs), None)
+            if hit is not None:
+                raise ScopeError(f"{path}: its {hit} output {first[hit]} would replace an input; "
+                                 f"choose another -o folder{' or --no-video' if hit == 'video' else ''}")
+            parent = source.resolve().parent.name
+            candidates = itertools.chain([own], [f"{parent}_{own}"] if parent else [],
+                                         (f"{own}-{k}" for k in itertools.count(2)))
+            name = next(n for n in candidates if held.get(n, real) == real and self._owned(n, real))
+            if name != own:
+                log.warning(f"{path}: {own}.* is taken (by another input or by files scope did not write for "
+                            f"this one); writing {name}.*")
+            held[name] = real
+            items.append(Item(path, name, self._targets(name)))
+        return items
+
+    def _fingerprint(self, source: Path) -> dict[str, object]:
+        return {"source": identity(source), "settings": self.settings}
+
+    def _complete(self, item: Item, fingerprint: dict[str, object]) -> bool:
+        summary = _read_summary(item.targets[SUMMARY]) if SUMMARY in item.targets else None
+        if summary is None or summary.get("status") != "ok":
+            return False
+        same = all(summary.get(k) == v for k, v in fingerprint.items())
+        return same and all(p.exists() for p in item.targets.values())
+
+    def process(self, item: Item) -> dict[str, object]:
+        """Run one input; the JSON record of what happened (also its summary file)."""
+        record: dict[str, object] = {"input": item.path, "status": "ok"}
+        try:
+            source = open_source(item.path, self.stages.fps)
+        except ScopeError as exc:
+            log.error(str(exc))
+            return {**record, "status": "failed", "error": str(exc)}
+        fingerprint = self._fingerprint(source.path)
+        if self.skip_existing and self._complete(item, fingerprint):
+            log.info(f"{item.path}: outputs complete for these settings, skipped")
+            return {**record, "status": "skipped", "outputs": {k: str(p) for k, p in item.targets.items()}}
+        targets = dict(item.targets)
+        stats = pipeline.RunStats()
+        bar = tqdm(total=source.count, desc=source.name, unit="frame", file=sys.stderr, disable=self.quiet, leave=False)
+        writers = None
+        try:
+            writers = open_writers(targets, self.stages.names, source.name, source.width, source.height, source.fps)
+
+            def progress(s: pipeline.RunStats) -> None:
+                bar.update(1)
+                if s.frames % 10 == 0:
+                    bar.set_postfix(fps=f"{s.frames / max(s.wall, 1e-9):.1f}", key=f"{s.keyframes / s.frames:.2f}")
+
+            try:
+                pipeline.run(source, source.name, self.stages.make_policy(), self.stages.detector,
+                             self.stages.make_tracker(), writers, self.stages.grid, self.stages.obs_size, progress, stats)
+            except ScopeError as exc:
+                if stats.frames == 0:
+                    raise
+                record.update(status="partial", error=str(exc))  # decode broke midway: keep the frames done
+                log.error(f"{exc}; kept the {stats.frames} frames done")
+            record.update(outputs={k: str(p) for k, p in targets.items()}, policy=self.settings["policy"],
+                          detector=self.settings["detector"]["path"], tracker=self.settings["tracker"],
+                          **fingerprint, **stats.summary())
+            summary = {targets[SUMMARY]: json.dumps(record, indent=2) + "\n"} if SUMMARY in targets else {}
+            writers.commit(summary)
+        except BaseException as exc:
+            if writers is not None:
+                writers.abort()
+            if isinstance(exc, KeyboardInterrupt):
+                raise
+            message = str(exc) if isinstance(exc, ScopeError) else f"{item.path}: {type(exc).__name__}: {exc}"
+            log.error(message)
+            return {"input": item.path, "status": "failed", "error": message, "outputs": {}, **stats.summary()}
+        finally:
+            bar.close()
+        summary_line = stats.summary()
+        log.info(f"{item.path}: {stats.frames} frames, {summary_line['fps']} fps, "
+                 f"key-frames {summary_line['keyframe_ratio']:.0%}")
+        return record
+
+
+@contextlib.contextmanager
+def interruptible() -> Iterator[None]:
+    """SIGINT and SIGTERM both raise KeyboardInterrupt in the main thread, once: a second
+    signal while the first one's cleanup runs (removing unfinished files, joining threads)
+    is ignored, so the cleanup always completes."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    fired = False
+
+    def handler(signum: int, frame: object) -> None:
+        nonlocal fired
+        if not fired:
+            fired = True
+            raise KeyboardInterrupt
+
+    previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
