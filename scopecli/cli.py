@@ -519,13 +519,16 @@ def _train_options(f: object) -> object:
             text += f" [{next(iter(per_target))} only" + ("" if isinstance(default, tuple) else f"; default: {default}") + "]"
         elif not isinstance(default, tuple):
             text += " [default: " + "; ".join(f"{t} {v.default}" for t, v in per_target.items()) + "]"
-        flag = name.replace("_", "-")
+        flag, meta = name.replace("_", "-"), fld.metadata
         if isinstance(default, bool):
             option = click.option(f"--{flag}/--no-{flag}", default=None, help=text)
         elif isinstance(default, tuple):
             option = click.option(f"--{flag}", multiple=True, help=text)
         else:
-            option = click.option(f"--{flag}", type=type(default), default=None, help=text)
+            kind = (click.Choice(meta["choices"]) if "choices" in meta
+                    else click.Path(exists=True, dir_okay=False) if meta.get("file")
+                    else click.IntRange(meta["least"]) if "least" in meta else type(default))
+            option = click.option(f"--{flag}", type=kind, default=None, help=text)
         f = option(f)
     return f
 

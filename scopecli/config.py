@@ -17,9 +17,11 @@ from scopecli.errors import ScopeError
 
 def load(path: Path, command: click.Command) -> dict[str, object]:
     try:
-        data = yaml.safe_load(path.read_text())
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
     except OSError as exc:
         raise ScopeError(f"{path}: cannot read config ({exc.strerror})") from None
+    except UnicodeDecodeError as exc:
+        raise ScopeError(f"{path}: not UTF-8 text (byte {exc.start} cannot be read); save the config as UTF-8") from None
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""

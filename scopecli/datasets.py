@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import configparser
 import logging
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -91,10 +92,16 @@ class Sequence:
         return Sequence(self.name, self.frames, truth, self.ids_assigned)
 
 
-def _rows(path: Path, fields: int, sep: str | None = ",") -> list[tuple[int, list[float]]]:
-    """(line number, values) of each non-empty line with at least `fields` numbers."""
+def _rows(path: Path, fields: int, sep: str | None = ",", integers: tuple[int, ...] = (0, 1)) -> list[tuple[int, list[float]]]:
+    """(line number, values) of each non-empty line with at least `fields` finite numbers,
+    those at `integers` (frame, id, class) whole."""
+    raw = path.read_bytes()
+    try:
+        lines = raw.decode("utf-8").splitlines()
+    except UnicodeDecodeError as exc:
+        raise ScopeError(f"{path}:{raw[: exc.start].count(b'\n') + 1}: not UTF-8 text") from None
     out = []
-    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+    for lineno, line in enumerate(lines, 1):
         text = line.strip().rstrip(",")
         if not text:
             continue
@@ -105,6 +112,12 @@ def _rows(path: Path, fields: int, sep: str | None = ",") -> list[tuple[int, lis
             raise ScopeError(f"{path}:{lineno}: not numbers: {line.strip()[:80]!r}") from None
         if len(values) < fields:
             raise ScopeError(f"{path}:{lineno}: expected {fields} values, got {len(values)}: {line.strip()[:80]!r}")
+        if not all(math.isfinite(v) for v in values):
+            raise ScopeError(f"{path}:{lineno}: NaN or infinite value: {line.strip()[:80]!r}")
+        fractional = [i + 1 for i in integers if i < len(values) and not values[i].is_integer()]
+        if fractional:
+            raise ScopeError(f"{path}:{lineno}: field {fractional[0]} must be a whole number "
+                             f"(frame, id or class): {line.strip()[:80]!r}")
         out.append((lineno, values))
     return out
 
@@ -168,7 +181,7 @@ def read_visdrone(root: Path, seq: str) -> Sequence:
     if not ann.is_file():
         raise ScopeError(f"{ann}: annotation file missing for sequence {seq}")
     c = _Collector(frames.count, ann, frames.width, frames.height)
-    for lineno, v in _rows(ann, 8):
+    for lineno, v in _rows(ann, 8, integers=(0, 1, 7)):
         category, score = int(v[7]), v[6]
         if not 0 <= category < len(VISDRONE_NAMES):
             raise ScopeError(f"{ann}:{lineno}: category {category} is not a VisDrone category (0..11)")
@@ -183,7 +196,7 @@ def read_mot(folder: Path) -> Sequence:
     frames = ImageFolderSource(folder / section.get("imDir", "img1"), float(section.get("frameRate", 30)))
     gt = folder / "gt" / "gt.txt"
     c = _Collector(frames.count, gt, frames.width, frames.height)
-    for lineno, v in _rows(gt, 6):
+    for lineno, v in _rows(gt, 6, integers=(0, 1, 7)):
         cls = int(v[7]) if len(v) > 7 else 1
         name = MOT_NAMES[cls] if 0 < cls < len(MOT_NAMES) else f"class{cls}"
         considered = v[6] != 0 if len(v) > 6 else True
@@ -220,7 +233,7 @@ def associate_ids(truth: list[FrameTruth], min_iou: float = 0.3) -> None:
 
 def _yolo_truth(label: Path, width: int, height: int, names: list[str] | None) -> FrameTruth:
     c = _Collector(1, label, width, height)
-    for lineno, v in _rows(label, 5, sep=None):
+    for lineno, v in _rows(label, 5, sep=None, integers=(0,)):
         cls = int(v[0])
         if names is not None and not 0 <= cls < len(names):
             raise ScopeError(f"{label}:{lineno}: class {cls} is not in the names file ({len(names)} names)")

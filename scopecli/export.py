@@ -12,7 +12,6 @@ in float32) if parity still holds.
 from __future__ import annotations
 
 import json
-import pickle
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -26,6 +25,7 @@ from scopecli.detnet import VehicleNet
 from scopecli.env import REWARDS
 from scopecli.errors import ScopeError
 from scopecli.model import ScopeNet
+from scopecli.runs import load_checkpoint
 from scopecli.scopenet import INTERFACE
 from scopecli.tiles import parse_grid
 
@@ -43,15 +43,6 @@ class _Interface(torch.nn.Module):
 
     def forward(self, observation: torch.Tensor, h0: torch.Tensor, c0: torch.Tensor):
         return self.model(observation, h0, c0)
-
-
-def read_checkpoint(path: Path) -> dict:
-    if not path.is_file():
-        raise ScopeError(f"{path}: no such checkpoint")
-    try:
-        return torch.load(path, map_location="cpu", weights_only=False)
-    except (RuntimeError, ValueError, OSError, EOFError, pickle.UnpicklingError) as exc:
-        raise ScopeError(f"{path}: not a scope train checkpoint ({str(exc).splitlines()[0][:120]})") from None
 
 
 def build_model(ckpt: dict, path: Path) -> ScopeNet | VehicleNet:
@@ -87,7 +78,7 @@ def _fp16_weights(model: onnx.ModelProto) -> None:
 def export(checkpoint: Path, target: Path, fp16: bool = False, samples: int = 32) -> Parity:
     """Write `target` from `checkpoint` (policy or detector, told by the checkpoint), or nothing
     if onnxruntime and torch disagree."""
-    ckpt = read_checkpoint(checkpoint)
+    ckpt = load_checkpoint(checkpoint, "checkpoint", ("policy", "detector"))
     model = build_model(ckpt, checkpoint)
     is_detector = isinstance(model, VehicleNet)
     tmp = target.with_name(f".{target.stem}.partial.onnx")

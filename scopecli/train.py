@@ -17,7 +17,6 @@ from __future__ import annotations
 import contextlib
 import csv
 import dataclasses
-import pickle
 import time
 from pathlib import Path
 
@@ -32,7 +31,7 @@ from scopecli.datasets import open_dataset
 from scopecli.env import ScopeEnv, build_stages
 from scopecli.errors import ScopeError
 from scopecli.model import ScopeNet, centre_cells, focal_loss
-from scopecli.runs import metrics_and_pyplot, save_checkpoint
+from scopecli.runs import load_checkpoint, metrics_and_pyplot, save_checkpoint
 from scopecli.tiles import parse_grid, parse_size, tile_counts
 from scopecli.trainconfig import TrainConfig
 
@@ -87,7 +86,7 @@ def train(cfg: TrainConfig, quiet: bool = False) -> Path:
     optimizer = torch.optim.RMSprop(trained, lr=cfg.lr, alpha=cfg.alpha, eps=cfg.eps)
     start, env_steps, wall = 0, 0, 0.0
     if cfg.resume:
-        ckpt = torch.load(cfg.resume, weights_only=False)
+        ckpt = load_checkpoint(Path(cfg.resume), "--resume")
         model.load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])
         start, env_steps, wall = ckpt["update"], ckpt["env_steps"], ckpt["wall"]
@@ -270,13 +269,11 @@ def _load_trunk(model: ScopeNet, path: Path | None) -> None:
                          "the vehicles)")
     if model.variant != "D":
         raise ScopeError(f"--trunk {path}: only model D has a detector trunk (this run trains model {model.variant})")
+    ckpt = load_checkpoint(path, "--trunk", ("detector",))
     try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
-        assert ckpt.get("kind") == "detector", "not a detector checkpoint"
         model.load_trunk(ckpt["model"])
-    except (OSError, RuntimeError, KeyError, AssertionError, pickle.UnpicklingError, EOFError) as exc:
-        raise ScopeError(f"--trunk {path}: not a `scope train --target detector` checkpoint "
-                         f"({str(exc).splitlines()[0][:120]})") from None
+    except (RuntimeError, KeyError) as exc:
+        raise ScopeError(f"--trunk {path}: its detector does not fit model D ({str(exc).splitlines()[0][:120]})") from None
 
 
 def _untracked(info: dict) -> np.ndarray:

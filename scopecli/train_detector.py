@@ -27,7 +27,7 @@ from scopecli.augment import View, random_view
 from scopecli.datasets import open_dataset
 from scopecli.detnet import CLASSES, STRIDE, VehicleNet, centres
 from scopecli.errors import ScopeError
-from scopecli.runs import metrics_and_pyplot, save_checkpoint
+from scopecli.runs import load_checkpoint, metrics_and_pyplot, save_checkpoint
 from scopecli.trainconfig import DetectorConfig
 
 ALIASES = {"minibus": "van", "vehicle": "car"}  # dataset names -> our classes; other categories are ignored
@@ -160,7 +160,7 @@ def train(cfg: DetectorConfig, quiet: bool = False) -> Path:
         optimizer, lambda k: min(1.0, (k + 1) / max(warmup, 1)) * 0.5 * (1 + math.cos(math.pi * min(k, total) / total)))
     start, wall = 0, 0.0
     if cfg.resume:
-        ckpt = torch.load(cfg.resume, weights_only=False)
+        ckpt = load_checkpoint(Path(cfg.resume), "--resume", ("detector",))
         model.load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])
         schedule.load_state_dict(ckpt["schedule"])

@@ -6,8 +6,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 
-def _h(text: str, default: object) -> object:
-    return field(default=default, metadata={"help": text})
+def _h(text: str, default: object, **check: object) -> object:
+    """A hyperparameter: its help line, default, and what the CLI checks before any work
+    starts (`least`: smallest value; `choices`; `file`: must be an existing file)."""
+    return field(default=default, metadata={"help": text, **check})
 
 
 @dataclass
@@ -20,17 +22,19 @@ class TrainConfig:
     grid: str = _h("zoom grid ROWSxCOLS", "2x3")
     overlap: float = _h("tile overlap fraction", 0.0)
     model: str = _h("A (wide, no auxiliary heads), B (ResNet-18 style), C (the thesis's best), D (the vehicle "
-                    "detector's frozen trunk, a mark branch, per-cell scores: the shipped policy's)", "C")
+                    "detector's frozen trunk, a mark branch, per-cell scores: the shipped policy's)", "C",
+                    choices=("A", "B", "C", "D"))
     trunk: str = _h("model D (required): the `scope train --target detector` checkpoint whose trunk, frozen, finds "
-                    "the vehicles", "")
-    reward: str = _h("model-c (skip +-1, zoom: new objects or -cost) or thesis-1 (zoom 2k-cost, skip 0)", "model-c")
+                    "the vehicles", "", file=True)
+    reward: str = _h("model-c (skip +-1, zoom: new objects or -cost) or thesis-1 (zoom 2k-cost, skip 0)", "model-c",
+                     choices=("model-c", "thesis-1"))
     zoom_cost: float = _h("cost of a zoom that catches nothing (default 2 for model-c, 1 for thesis-1; < 0: default)", -1.0)
     containment: float = _h("share of a box a zoom must contain to catch it", 0.5)
     categories: str = _h("dataset categories that count as objects, comma-separated (default: all)", "")
     quadrants: bool = _h("augment: each frame's four quadrants are extra stages", True)
-    num_envs: int = _h("parallel environments (sub-processes)", 8)
-    num_steps: int = _h("steps per environment per update (rollout length)", 8)
-    updates: int = _h("number of A2C updates", 10000)
+    num_envs: int = _h("parallel environments (sub-processes)", 8, least=1)
+    num_steps: int = _h("steps per environment per update (rollout length)", 8, least=1)
+    updates: int = _h("number of A2C updates", 10000, least=1)
     gamma: float = _h("discount", 0.99)
     lr: float = _h("RMSProp learning rate", 7e-4)
     alpha: float = _h("RMSProp smoothing", 0.99)
@@ -45,19 +49,19 @@ class TrainConfig:
                                     "against returns of +-100 (the thesis's A2C had none)", True)
     imitation_updates: int = _h("warm start: for this many first updates, imitate the greedy oracle (cross-entropy "
                                 "on its action; the oracle acts with probability falling from 1 to 0) before A2C "
-                                "takes over; 0: pure A2C as in the thesis", 0)
+                                "takes over; 0: pure A2C as in the thesis", 0, least=0)
     perception_steps: int = _h("warm start before any rollout: this many supervised steps (Adam) teaching the "
                                "convolutions and the tile head where unmarked objects are, on random frames with "
-                               "random objects marked; 0: none", 0)
+                               "random objects marked; 0: none", 0, least=0)
     perception_lr: float = _h("Adam learning rate of the perception warm start", 3e-4)
-    perception_batch: int = _h("frames per step of the perception warm start", 16)
+    perception_batch: int = _h("frames per step of the perception warm start", 16, least=1)
     freeze_perception: bool = _h("after the warm start, train only the recurrent core and heads; the update reuses "
                                  "the rollout's features (no backward pass through the convolutions)", False)
-    checkpoint_every: int = _h("updates between checkpoints", 500)
+    checkpoint_every: int = _h("updates between checkpoints", 500, least=1)
     seed: int = _h("random seed", 0)
     threads: int = _h("torch threads for the learner (0: torch's default, fastest on a quiet machine; 1 where other "
-                      "jobs share the cores)", 0)
-    resume: str = _h("checkpoint to continue from", "")
+                      "jobs share the cores)", 0, least=0)
+    resume: str = _h("checkpoint to continue from", "", file=True)
 
 
 @dataclass
@@ -66,18 +70,18 @@ class DetectorConfig:
 
     data: tuple[str, ...] = _h("annotated images or sequences: VisDrone, MOTChallenge or YOLO layout (repeatable)", ())
     output: str = _h("run folder: checkpoints, metrics.csv, training.png", "runs/detector")
-    view: int = _h("side of the square training views, px (the model is fully convolutional)", 320)
-    input_size: int = _h("side of the exported model's input, px: the pipeline's tile on 1080p is 640", 640)
-    width: int = _h("channels of the stride-8 features (the model's size knob)", 48)
-    batch: int = _h("views per optimiser step", 32)
-    epochs: int = _h("number of epochs", 30)
-    steps_per_epoch: int = _h("optimiser steps per epoch (views are drawn at random, so an epoch is a budget)", 100)
+    view: int = _h("side of the square training views, px (the model is fully convolutional)", 320, least=32)
+    input_size: int = _h("side of the exported model's input, px: the pipeline's tile on 1080p is 640", 640, least=32)
+    width: int = _h("channels of the stride-8 features (the model's size knob)", 48, least=8)
+    batch: int = _h("views per optimiser step", 32, least=1)
+    epochs: int = _h("number of epochs", 30, least=1)
+    steps_per_epoch: int = _h("optimiser steps per epoch (views are drawn at random, so an epoch is a budget)", 100, least=1)
     lr: float = _h("AdamW peak learning rate (cosine decay after a short warm-up)", 3e-3)
     weight_decay: float = _h("AdamW weight decay", 5e-4)
     scale_min: float = _h("smallest zoom of a view (1080p letterboxed whole into 640 px is 1/3)", 0.25)
     scale_max: float = _h("largest zoom of a view (1 = native resolution, as on a tile)", 1.6)
     focus: float = _h("share of views centred near a vehicle (the rest anywhere)", 0.7)
-    frames_per_sequence: int = _h("frames read from each sequence, evenly spaced (video frames are redundant)", 40)
+    frames_per_sequence: int = _h("frames read from each sequence, evenly spaced (video frames are redundant)", 40, least=1)
     seed: int = _h("random seed", 0)
-    threads: int = _h("torch threads (0: torch's default)", 0)
-    resume: str = _h("checkpoint to continue from", "")
+    threads: int = _h("torch threads (0: torch's default)", 0, least=0)
+    resume: str = _h("checkpoint to continue from", "", file=True)

@@ -176,11 +176,11 @@ def test_model_d_keeps_the_detector_trunk_it_starts_from(data, tmp_path):
                                   "--checkpoint-every", "3", *TINY])
     assert result.exit_code == 0, result.output
     ckpt = json.loads(result.stdout.strip().splitlines()[-1])["checkpoint"]
-    detector, policy = torch.load(trunk, weights_only=False)["model"], torch.load(ckpt, weights_only=False)["model"]
+    detector, policy = torch.load(trunk, weights_only=True)["model"], torch.load(ckpt, weights_only=True)["model"]
     for name, weight in detector.items():  # weights and batch-norm statistics alike
         assert torch.equal(policy[f"trunk.{name}"], weight), name
     # --freeze-perception: A2C (updates 4-6) moved the recurrent core, not the cell head
-    earlier = torch.load(tmp_path / "d" / "checkpoints" / "update-0000003.pt", weights_only=False)["model"]
+    earlier = torch.load(tmp_path / "d" / "checkpoints" / "update-0000003.pt", weights_only=True)["model"]
     assert all(torch.equal(earlier[k], v) for k, v in policy.items() if k.startswith("cells."))
     assert not torch.equal(earlier["lstm.weight_hh_l0"], policy["lstm.weight_hh_l0"])
     onnx_path = tmp_path / "d.onnx"
