@@ -99,7 +99,8 @@ def _rows(path: Path, fields: int, sep: str | None = ",", integers: tuple[int, .
     try:
         lines = raw.decode("utf-8").splitlines()
     except UnicodeDecodeError as exc:
-        raise ScopeError(f"{path}:{raw[: exc.start].count(b'\n') + 1}: not UTF-8 text") from None
+        line = raw[: exc.start].count(b"\n") + 1
+        raise ScopeError(f"{path}:{line}: not UTF-8 text") from None
     out = []
     for lineno, line in enumerate(lines, 1):
         text = line.strip().rstrip(",")
