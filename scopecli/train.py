@@ -74,13 +74,13 @@ def train(cfg: TrainConfig, quiet: bool = False) -> Path:
         # hold cores, its OpenMP barriers stall and --threads 1 keeps updates steady.
         torch.set_num_threads(cfg.threads)
     obs_size, (rows, cols) = parse_size(cfg.obs_size), parse_grid(cfg.grid)
+    actions = 1 + rows * cols
+    model = ScopeNet(actions, obs_size, cfg.model, grid=(rows, cols, cfg.overlap))
+    if cfg.trunk or model.variant == "D":  # before the data: a wrong --trunk fails in seconds, not minutes
+        _load_trunk(model, Path(cfg.trunk) if cfg.trunk else None)
     seqs = _sequences(cfg)
     stages = _stages(cfg, seqs)  # decode once here; the workers memory-map the cache
     sequences = tuple(s.name for s in seqs)  # recorded in checkpoints and the exported model's metadata
-    actions = 1 + rows * cols
-    model = ScopeNet(actions, obs_size, cfg.model, grid=(rows, cols, cfg.overlap))
-    if cfg.trunk or model.variant == "D":
-        _load_trunk(model, Path(cfg.trunk) if cfg.trunk else None)
     frozen = {id(p) for p in model.perception_parameters()} if cfg.freeze_perception else set()
     trained = [p for p in model.parameters() if id(p) not in frozen]
     optimizer = torch.optim.RMSprop(trained, lr=cfg.lr, alpha=cfg.alpha, eps=cfg.eps)

@@ -196,9 +196,10 @@ def test_model_d_keeps_the_detector_trunk_it_starts_from(data, tmp_path):
 
 
 def test_trunk_is_refused_for_models_without_one(data, tmp_path):
-    result = CliRunner().invoke(main, ["train", "--data", str(data), "--output", str(tmp_path), "--trunk", "x.pt",
+    (tmp_path / "x.pt").write_bytes(b"not read: the model check comes first")
+    result = CliRunner().invoke(main, ["train", "--data", str(data), "--output", str(tmp_path), "--trunk", str(tmp_path / "x.pt"),
                                        "--updates", "2", *TINY])
-    assert result.exit_code == 2 and "--trunk x.pt: only model D has a detector trunk" in result.stderr
+    assert result.exit_code == 2 and "x.pt: only model D has a detector trunk" in result.stderr
     result = CliRunner().invoke(main, ["train", "--data", str(data), "--output", str(tmp_path), "--model", "D",
                                        "--updates", "2", *TINY])
     assert result.exit_code == 2 and "model D needs --trunk" in result.stderr
