@@ -15,7 +15,7 @@ outputs of each input committed together. Every rule about the user's files live
   together once all are complete, the summary last: a failed input (a full disk, a crash)
   leaves the folder as it was, and its JSON line on stdout says why. A decode error midway
   keeps the frames done (status "partial"). Temporary files of processes that died are
-  swept when a batch starts; SIGTERM is handled as Ctrl-C.
+  swept when a batch starts; SIGTERM is handled as Ctrl-C (`Interrupt`).
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from scopecli import pipeline
-from scopecli.errors import ScopeError
+from scopecli.errors import DecodeError, ScopeError
 from scopecli.policies import Policy
 from scopecli.source import open_source, source_name
 from scopecli.tracker import Tracker
@@ -123,9 +123,10 @@ class Batch:
     """One `detect` invocation: the stages, the output folder, and the rules above."""
 
     def __init__(self, output: Path, stages: Stages, outputs: list[str], settings: dict[str, object],
-                 skip_existing: bool = False, quiet: bool = False) -> None:
+                 skip_existing: bool = False, quiet: bool = False, interrupt: Interrupt | None = None) -> None:
         self.output, self.stages, self.outputs = output, stages, outputs
         self.settings, self.skip_existing, self.quiet = settings, skip_existing, quiet
+        self.interrupt = interrupt or Interrupt()
         sweep_partials(output)
 
     def _targets(self, name: str) -> dict[str, Path]:
@@ -178,6 +179,7 @@ class Batch:
 
     def process(self, item: Item) -> dict[str, object]:
         """Run one input; the JSON record of what happened (also its summary file)."""
+        self.interrupt.check()
         record: dict[str, object] = {"input": item.path, "status": "ok"}
         try:
             source = open_source(item.path, self.stages.fps)
@@ -196,6 +198,7 @@ class Batch:
             writers = open_writers(targets, self.stages.names, source.name, source.width, source.height, source.fps)
 
             def progress(s: pipeline.RunStats) -> None:
+                self.interrupt.check()  # a signal stops the run here, between frames
                 bar.update(1)
                 if s.frames % 10 == 0:
                     bar.set_postfix(fps=f"{s.frames / max(s.wall, 1e-9):.1f}", key=f"{s.keyframes / s.frames:.2f}")
@@ -203,7 +206,7 @@ class Batch:
             try:
                 pipeline.run(source, source.name, self.stages.make_policy(), self.stages.detector,
                              self.stages.make_tracker(), writers, self.stages.grid, self.stages.obs_size, progress, stats)
-            except ScopeError as exc:
+            except DecodeError as exc:
                 if stats.frames == 0:
                     raise
                 record.update(status="partial", error=str(exc))  # decode broke midway: keep the frames done
@@ -229,25 +232,32 @@ class Batch:
         return record
 
 
-@contextlib.contextmanager
-def interruptible() -> Iterator[None]:
-    """SIGINT and SIGTERM both raise KeyboardInterrupt in the main thread, once: a second
-    signal while the first one's cleanup runs (removing unfinished files, joining threads)
-    is ignored, so the cleanup always completes."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    fired = False
+class Interrupt:
+    """SIGINT and SIGTERM as a request to stop. The first signal only sets a flag that the run
+    checks between frames (`check`), so it stops where no lock is held and no file is half
+    written: an exception raised at an arbitrary point can land inside a queue's lock and hang
+    the cleanup, or skip it. A second signal raises KeyboardInterrupt at once."""
 
-    def handler(signum: int, frame: object) -> None:
-        nonlocal fired
-        if not fired:
-            fired = True
+    def __init__(self) -> None:
+        self.requested = False
+
+    def _handle(self, signum: int, frame: object) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+
+    def check(self) -> None:
+        if self.requested:
             raise KeyboardInterrupt
 
-    previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield
-    finally:
-        for s, h in previous.items():
-            signal.signal(s, h)
+    @contextlib.contextmanager
+    def installed(self) -> Iterator[Interrupt]:
+        if threading.current_thread() is not threading.main_thread():
+            yield self  # signals reach the main thread only; elsewhere Python's defaults stay
+            return
+        previous = {s: signal.signal(s, self._handle) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            yield self
+        finally:
+            for s, h in previous.items():
+                signal.signal(s, h)

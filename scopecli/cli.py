@@ -252,9 +252,9 @@ def detect(ctx: click.Context, inputs: tuple[str, ...], output: Path, quiet: boo
     130: interrupted (Ctrl-C or SIGTERM; unfinished files are removed).
     """
     _setup_logging(quiet)
-    with batch.interruptible():
+    with batch.Interrupt().installed() as interrupt:
         try:
-            runner, items = _detect_batch(ctx, list(inputs), output, quiet, o)
+            runner, items = _detect_batch(ctx, list(inputs), output, quiet, o, interrupt)
         except ScopeError as exc:
             click.echo(f"scope: {exc}", err=True)
             ctx.exit(EXIT_USAGE)
@@ -277,8 +277,8 @@ def detect(ctx: click.Context, inputs: tuple[str, ...], output: Path, quiet: boo
 _NOT_SETTINGS = {"detector", "policy_model", "labels", "providers", "threads", "skip_existing", *OUTPUT_SUFFIXES}
 
 
-def _detect_batch(ctx: click.Context, inputs: list[str], output: Path, quiet: bool,
-                  o: dict) -> tuple[batch.Batch, list[batch.Item]]:
+def _detect_batch(ctx: click.Context, inputs: list[str], output: Path, quiet: bool, o: dict,
+                  interrupt: batch.Interrupt) -> tuple[batch.Batch, list[batch.Item]]:
     """Everything checked before the first frame: inputs, output folder, models, options,
     output names."""
     paths = expand_inputs(inputs)
@@ -299,7 +299,9 @@ def _detect_batch(ctx: click.Context, inputs: list[str], output: Path, quiet: bo
     stages = batch.Stages(detector, detector.names, lambda: make_policy(o["policy"], o["policy_model"], providers),
                           lambda: build_tracker(o), grid, obs_size, o["fps"])
     _prepare_output(output)
-    runner = batch.Batch(output, stages, [k for k in OUTPUT_SUFFIXES if o[k]], settings, o["skip_existing"], quiet)
+    interrupt.check()
+    runner = batch.Batch(output, stages, [k for k in OUTPUT_SUFFIXES if o[k]], settings, o["skip_existing"], quiet,
+                         interrupt)
     return runner, runner.plan(paths)
 
 

@@ -16,7 +16,7 @@ from typing import TextIO
 import cv2
 import numpy as np
 
-from scopecli.errors import ScopeError
+from scopecli.errors import DecodeError, ScopeError
 
 VIDEO_SUFFIXES = {".mp4", ".avi", ".mov", ".mkv", ".m4v", ".mpg", ".mpeg", ".webm", ".ts"}
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
@@ -82,7 +82,7 @@ class VideoSource(FrameSource):
         if done == 0:
             raise ScopeError(f"{self.path}: no frames could be decoded")
         if self.count is not None and done < self.count:
-            raise ScopeError(f"{self.path}: decoding stopped at frame {done} of {self.count} (truncated or corrupt)")
+            raise DecodeError(f"{self.path}: decoding stopped at frame {done} of {self.count} (truncated or corrupt)")
 
 
 class ImageFolderSource(FrameSource):
@@ -105,10 +105,13 @@ class ImageFolderSource(FrameSource):
 
     def __iter__(self) -> Iterator[np.ndarray]:
         for file in self.files:
-            image = self._read(file)
+            try:
+                image = self._read(file)
+            except ScopeError as exc:
+                raise DecodeError(str(exc)) from None
             if image.shape[:2] != (self.height, self.width):
                 h, w = image.shape[:2]
-                raise ScopeError(
+                raise DecodeError(
                     f"{file}: frame is {w}x{h} but the sequence started at {self.width}x{self.height}"
                 )
             yield image

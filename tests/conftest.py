@@ -1,9 +1,11 @@
-"""Shared fixtures: paths into ../shared (skipped when absent) and small ONNX model builders."""
+"""Shared fixtures: paths into ../shared (skipped when absent), small ONNX model builders, and
+real video files written by the tests."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -21,16 +23,19 @@ def need(path: Path) -> Path:
 
 def constant_model(path: Path, outputs: dict[str, np.ndarray], input_shape=(1, 3, 64, 64),
                    metadata: dict[str, str] | None = None, gains: dict[str, np.ndarray] | None = None,
-                   input_name: str = "images") -> Path:
+                   input_name: str = "images", input_type: str = "float") -> Path:
     """A real ONNX model whose float outputs are `value + gain * mean(image)`.
 
     With no gain the outputs are fixed tensors built to known boxes; a gain makes them depend
-    on each image's brightness, so a batched call must keep images apart.
+    on each image's brightness, so a batched call must keep images apart. `input_type`
+    "uint8" makes a model that takes 8-bit images.
     """
     onnx = pytest.importorskip("onnx")
     from onnx import TensorProto, helper, numpy_helper
 
-    nodes = [helper.make_node("ReduceMean", [input_name, "axes"], ["mean"], keepdims=1)]
+    elem = {"float": TensorProto.FLOAT, "uint8": TensorProto.UINT8}[input_type]
+    nodes = [helper.make_node("Cast", [input_name], ["pixels"], to=TensorProto.FLOAT),
+             helper.make_node("ReduceMean", ["pixels", "axes"], ["mean"], keepdims=1)]
     inits = [numpy_helper.from_array(np.array([1, 2, 3], np.int64), "axes")]
     outs = []
     for name, value in outputs.items():
@@ -47,7 +52,7 @@ def constant_model(path: Path, outputs: dict[str, np.ndarray], input_shape=(1, 3
             nodes.append(helper.make_node("Identity", [f"{name}_value"], [name]))
             shape = list(value.shape)
         outs.append(helper.make_tensor_value_info(name, helper.np_dtype_to_tensor_dtype(value.dtype), shape))
-    graph = helper.make_graph(nodes, "constant", [helper.make_tensor_value_info(input_name, TensorProto.FLOAT, list(input_shape))],
+    graph = helper.make_graph(nodes, "constant", [helper.make_tensor_value_info(input_name, elem, list(input_shape))],
                               outs, inits)
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
     model.ir_version = 8
@@ -88,3 +93,24 @@ def scopenet_model(path: Path, bias: np.ndarray, channel_gain: np.ndarray, obs=(
         entry.key, entry.value = k, v
     onnx.save(model, str(path))
     return path
+
+
+def write_video(path: Path, frames: int = 12, size=(320, 240), fourcc="mp4v", grey=False, flat: bool = False) -> Path:
+    """A real video file: blurred noise (or, `flat`, mid-grey, which encodes to almost nothing)."""
+    rng = np.random.default_rng(0)
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), 10, size, not grey)
+    for _ in range(frames):
+        shape = (size[1], size[0]) if grey else (size[1], size[0], 3)
+        image = np.full(shape, 128, np.uint8) if flat else rng.integers(0, 255, shape, dtype=np.uint8)
+        writer.write(image if flat else cv2.GaussianBlur(image, (0, 0), 2))
+    writer.release()
+    return path
+
+
+@pytest.fixture(scope="session")
+def detector(tmp_path_factory):
+    """An ultralytics-layout model that finds one car near the centre of every image."""
+    out = np.zeros((1, 6, 84), np.float32)
+    out[0, :, 40] = [32, 32, 12, 8, 0.9, 0.1]
+    return constant_model(tmp_path_factory.mktemp("det") / "det.onnx", {"output0": out},
+                          metadata={"names": "{0: 'car', 1: 'truck'}"})

@@ -12,28 +12,7 @@ from click.testing import CliRunner
 
 from scopecli.cli import main
 
-from conftest import constant_model
-
-NAMES = "{0: 'car', 1: 'truck'}"
-
-
-@pytest.fixture(scope="module")
-def detector(tmp_path_factory):
-    """An ultralytics-layout model that finds one car near the centre of every image."""
-    out = np.zeros((1, 6, 84), np.float32)
-    out[0, :, 40] = [32, 32, 12, 8, 0.9, 0.1]
-    return constant_model(tmp_path_factory.mktemp("det") / "det.onnx", {"output0": out}, metadata={"names": NAMES})
-
-
-def write_video(path: Path, frames: int = 12, size=(320, 240), fourcc="mp4v", grey=False) -> Path:
-    rng = np.random.default_rng(0)
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), 10, size, not grey)
-    for _ in range(frames):
-        shape = (size[1], size[0]) if grey else (size[1], size[0], 3)
-        writer.write(cv2.GaussianBlur(rng.integers(0, 255, shape, dtype=np.uint8), (0, 0), 2))
-    writer.release()
-    return path
-
+from conftest import constant_model, write_video
 
 def run(args, detector, input=None):
     """`scope detect` with a fixed schedule unless args name a policy or a config: these tests
