@@ -240,3 +240,76 @@ print('ok')
 """
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr
+
+
+def test_options_are_checked_before_any_input_is_read(tmp_path, detector):
+    from conftest import scopenet_model
+
+    clip = write_video(tmp_path / "a.mp4", frames=2)
+    policy = scopenet_model(tmp_path / "policy.onnx", np.zeros(7, np.float32), np.zeros((7, 3), np.float32))
+    latin1 = tmp_path / "latin1.yaml"
+    latin1.write_bytes("policy: t\xe9les\n".encode("latin-1"))
+    cases = [
+        (["--obs-size", "0x0"], "'--obs-size': '0x0': each side must be at least 16"),
+        (["--grid", "3x3", "--policy", "scopenet", "--policy-model", policy], "--grid 3x3: the policy"),
+        (["--obs-size", "320x180", "--policy", "scopenet", "--policy-model", policy], "takes 64x36 observations"),
+        (["--labels", tmp_path / "nope.names"], "'--labels': File"),
+        (["--config", latin1], "latin1.yaml: not UTF-8 text"),
+    ]
+    for extra, message in cases:
+        out = tmp_path / "never"
+        result = CliRunner().invoke(main, ["detect", str(clip), "-o", str(out), "--detector", str(detector), *map(str, extra)])
+        assert result.exit_code == 2, (extra, result.output)
+        assert result.stderr.count("\n") == 1 and message in result.stderr, (extra, result.stderr)
+        assert not out.exists()  # refused before anything was written
+    warned = CliRunner().invoke(main, ["detect", str(clip), "-o", str(tmp_path / "o"), "--detector", str(detector),
+                                       "--policy", "tiles", "--policy-model", str(policy), "-q"])
+    assert warned.exit_code == 0 and "--policy-model" in warned.stderr and "not used by this policy" in warned.stderr
+
+
+def test_train_and_synth_options_are_checked_before_any_work(tmp_path):
+    cases = [
+        (["train", "--data", str(tmp_path), "--updates", "0"], "'--updates': 0 is not in the range x>=1"),
+        (["train", "--data", str(tmp_path), "--model", "Z"], "'--model': 'Z' is not one of 'A', 'B', 'C', 'D'"),
+        (["train", "--data", str(tmp_path), "--resume", str(tmp_path / "gone.pt")], "'--resume': File"),
+        (["synth", str(tmp_path / "s"), "--names", str(tmp_path / "gone.names")], "'--names': File"),
+        (["synth", str(tmp_path / "s"), "--size", "8x8"], "each side must be at least 16"),
+    ]
+    for args, message in cases:
+        result = CliRunner().invoke(main, args)
+        assert result.exit_code == 2 and result.stderr.count("\n") == 1 and message in result.stderr, (args, result.output)
+    assert not (tmp_path / "s").exists()
+
+
+def _fake_distribution(site, name):
+    """A real installed-package record, as pip leaves one (dist-info with METADATA)."""
+    info = site / f"{name.replace('-', '_')}-4.10.0.dist-info"
+    info.mkdir(parents=True)
+    (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {name}\nVersion: 4.10.0\n")
+
+
+def test_a_second_opencv_package_is_named_with_the_fix(tmp_path, detector):
+    site = tmp_path / "site"
+    _fake_distribution(site, "opencv-python")
+    clip = write_video(tmp_path / "a.mp4", frames=2)
+    env = {**__import__("os").environ, "PYTHONPATH": f"{site}:{Path(__file__).resolve().parents[1]}"}
+    proc = subprocess.run([sys.executable, "-m", "scopecli.cli", "detect", str(clip), "-o", str(tmp_path / "o"),
+                           "--detector", str(detector), "--policy", "round-robin:4", "-q"], env=env, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    assert "several OpenCV packages are installed (opencv-python, opencv-contrib-python-headless)" in proc.stderr
+    assert "pip uninstall -y opencv-python opencv-contrib-python-headless && pip install opencv-contrib-python-headless" in proc.stderr
+
+
+def test_contrib_trackers_missing_from_cv2_is_a_usage_error_with_the_fix(tmp_path, detector):
+    clip = write_video(tmp_path / "a.mp4", frames=2)
+    code = f"""
+import sys, cv2
+del cv2.TrackerCSRT_create  # what a plain opencv-python wheel's cv2 looks like
+from scopecli.cli import main
+sys.argv = ['scope', 'detect', {str(clip)!r}, '-o', {str(tmp_path / 'o')!r}, '--detector', {str(detector)!r}, '--tracker', 'csrt']
+main()
+"""
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert proc.returncode == 2 and proc.stderr.count("\n") == 1, proc.stderr
+    assert "--tracker csrt needs OpenCV's contrib trackers" in proc.stderr and "pip install opencv-contrib-python-headless" in proc.stderr
+    assert not (tmp_path / "o").exists()

@@ -66,6 +66,10 @@ def test_ignored_regions_drop_boxes_they_cover_at_least_half(tmp_path):
     ("1,7,ten,20,30,15,1,4,0,0", "not numbers"),
     ("9,7,10,20,30,15,1,4,0,0", "frame 9 but the sequence has 3 images"),
     ("1,7,10,20,30,15,1,14,0,0", "category 14 is not a VisDrone category"),
+    ("1,7,nan,20,30,15,1,4,0,0", "NaN or infinite value"),
+    ("1,7,10,20,inf,15,1,4,0,0", "NaN or infinite value"),
+    ("1.5,7,10,20,30,15,1,4,0,0", "field 1 must be a whole number"),
+    ("1,7.25,10,20,30,15,1,4,0,0", "field 2 must be a whole number"),
 ])
 def test_malformed_visdrone_lines_name_file_and_line(tmp_path, line, message):
     root = visdrone(tmp_path, ["1,1,10,20,30,15,1,4,0,0", line])
@@ -155,3 +159,21 @@ def test_flyover_boxes_land_on_the_object_in_every_frame():
         # the drawn object fills its box: the red pixels' extent matches the box to 2 px
         np.testing.assert_allclose([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1], [x0, y0, x1, y1], atol=2.5)
     assert seen > 5
+
+
+def test_annotation_files_that_are_not_utf8_name_file_and_line(tmp_path):
+    root = visdrone(tmp_path, ["1,1,10,20,30,15,1,4,0,0"])
+    ann = root / "annotations" / "seq1.txt"
+    ann.write_bytes(b"1,1,10,20,30,15,1,4,0,0\n2,1,10,20,30,15,1,4,0,0 \xe9t\xe9\n")
+    with pytest.raises(ScopeError, match=r"seq1.txt:2: not UTF-8 text"):
+        open_dataset(root)
+
+
+def test_yolo_labels_with_fractional_class_or_nan_name_the_line(tmp_path):
+    frames(tmp_path / "seq")
+    (tmp_path / "seq" / "0000001.txt").write_text("0 0.5 0.5 0.1 0.1\n1.5 0.5 0.5 0.1 0.1\n")
+    with pytest.raises(ScopeError, match=r"0000001.txt:2: field 1 must be a whole number"):
+        read_yolo(tmp_path / "seq")
+    (tmp_path / "seq" / "0000001.txt").write_text("0 nan 0.5 0.1 0.1\n")
+    with pytest.raises(ScopeError, match=r"0000001.txt:1: NaN or infinite"):
+        read_yolo(tmp_path / "seq")

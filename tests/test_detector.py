@@ -1,5 +1,7 @@
 """Each decoder on real ONNX graphs whose outputs encode known boxes, and the real models."""
 
+import re
+
 import numpy as np
 import pytest
 
@@ -132,3 +134,41 @@ def test_real_models_are_recognised_with_names_from_their_labels_file():
     assert (yolox.format, yolox.size) == ("yolox", (416, 416))
     assert (fastest.format, fastest.size) == ("fastestdet", (352, 352))
     assert yolox.names[2] == "car" and fastest.names[7] == "truck"
+
+
+def test_models_that_are_not_detectors_are_refused_with_what_was_seen(tmp_path):
+    from conftest import scopenet_model
+
+    rng = np.random.default_rng(0)
+    feature_map = rng.normal(0, 3, (1, 16, 8, 8)).astype(np.float32)  # [1, >=6, H, W] but no probabilities
+    cases = [
+        (constant_model(tmp_path / "features.onnx", {"features": feature_map}), "match no known detector layout"),
+        (scopenet_model(tmp_path / "policy.onnx", np.zeros(7, np.float32), np.zeros((7, 3), np.float32)),
+         "not an image detector: it takes inputs observation[1, 3, 36, 64], h0[1, 1, 8], c0[1, 1, 8]"),
+        (constant_model(tmp_path / "u8.onnx", {"output0": np.zeros((1, 6, 84), np.float32)}, input_type="uint8"),
+         "input images is tensor(uint8)"),
+        (constant_model(tmp_path / "grey.onnx", {"output0": np.zeros((1, 6, 84), np.float32)}, input_shape=(1, 1, 64, 64)),
+         "not an image detector"),
+    ]
+    for path, message in cases:
+        with pytest.raises(ScopeError, match=re.escape(message)):
+            OnnxDetector(path)
+
+
+@pytest.mark.parametrize("key,value", [("imgsz", "big"), ("names", "{'a': 'car'}"), ("scope.conf", "high"),
+                                       ("scope.conf", "7")])
+def test_bad_metadata_is_refused_by_name(tmp_path, key, value):
+    out = np.zeros((1, 6, 84), np.float32)
+    path = constant_model(tmp_path / "m.onnx", {"output0": out}, input_shape=(1, 3, "h", "w"), metadata={key: value})
+    with pytest.raises(ScopeError, match=re.escape(f"bad metadata {key}={value!r}")):
+        OnnxDetector(path)
+
+
+def test_labels_that_do_not_match_the_model_are_refused(tmp_path):
+    out = np.zeros((1, 7, 84), np.float32)
+    path = constant_model(tmp_path / "m.onnx", {"output0": out}, metadata={"names": NAMES})
+    assert OnnxDetector(path).names == ["car", "truck", "bus"]
+    labels = tmp_path / "two.txt"
+    labels.write_text("car\ntruck\n")
+    with pytest.raises(ScopeError, match="scores 3 classes but --labels .*two.txt names 2"):
+        OnnxDetector(path, labels=labels)

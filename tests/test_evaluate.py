@@ -114,7 +114,6 @@ def test_scope_eval_end_to_end_with_the_ideal_detector(tiny, tmp_path):
 
 
 def test_scope_eval_with_an_onnx_detector_and_bad_inputs(tiny, tmp_path):
-    from test_cli import detector as _  # noqa: F401
     from conftest import constant_model
 
     out = np.zeros((1, 6, 84), np.float32)
@@ -161,3 +160,21 @@ def test_ideal_recall_feeds_a_learned_policy_observations_with_marks(tmp_path):
     result = ideal_recall(seq, lambda tracked: ScopeNetPolicy(model), grid, obs_size=(160, 90), thresholds=(0.5,))
     assert result.keyframe_ratio == pytest.approx(0.1)  # one zoom, then the marks make it skip
     assert result.recall[0.5] == pytest.approx(1.0)
+
+
+def test_eval_json_stays_valid_json_when_a_metric_is_undefined(tiny, tmp_path):
+    import shutil
+
+    root = tmp_path / "empty"
+    shutil.copytree(tiny, root)
+    (root / "annotations" / "tiny.txt").write_text("")  # no objects: MOTA is -inf, AP undefined
+    out = tmp_path / "results"
+    result = CliRunner().invoke(main, ["eval", "--data", str(root), "--detector", "ideal", "--policy", "round-robin:4",
+                                       "-o", str(out), "-q"])
+    assert result.exit_code == 0, result.output
+
+    def refuse(constant):
+        raise AssertionError(f"{constant} is not JSON")
+
+    report = json.loads((out / "eval.json").read_text(), parse_constant=refuse)
+    assert report["pipeline"][0]["policy"] == "round-robin:4"

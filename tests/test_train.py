@@ -219,3 +219,40 @@ def test_mark_cells_see_the_marks_the_observation_draws_and_nothing_else():
     centres = box.points((tracked[:, :2] + tracked[:, 2:]) / 2) // 8
     assert {tuple(c) for c in np.argwhere(here > 0.5)[:, ::-1]} >= {tuple(c) for c in centres.astype(int)}
     assert (here > 0.5).sum() <= 8  # a 4x4 px mark touches at most 4 cells
+
+
+class _Payload:
+    """Unpickling this creates a file: proof that a checkpoint's code ran."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))
+
+
+@pytest.mark.parametrize("command", [
+    ["export-onnx", "{ckpt}", "-o", "{tmp}/out.onnx"],
+    ["train", "--data", "{data}", "--output", "{tmp}/r1", "--updates", "2", "--resume", "{ckpt}", *TINY],
+    ["train", "--data", "{data}", "--output", "{tmp}/r2", "--updates", "2", "--model", "D", "--trunk", "{ckpt}", *TINY],
+    ["train", "--target", "detector", "--data", "{data}", "--output", "{tmp}/r3", "--epochs", "1", "--resume", "{ckpt}", "-q"],
+])
+def test_a_crafted_checkpoint_is_refused_and_never_runs(command, data, tmp_path):
+    marker = tmp_path / "pwned"
+    ckpt = tmp_path / "evil.pt"
+    torch.save({"kind": "detector", "model": _Payload(marker)}, ckpt)
+    torch.load(ckpt, weights_only=False)  # the payload is live: an unsafe load runs it ...
+    assert marker.exists()
+    marker.unlink()
+    args = [a.format(ckpt=ckpt, data=data, tmp=tmp_path) for a in command]
+    result = CliRunner().invoke(main, args)
+    assert not marker.exists()  # ... scope's load does not
+    assert result.exit_code == 2 and "Traceback" not in result.output
+    assert result.stderr.count("\n") == 1 and "evil.pt: not a scope train checkpoint" in result.stderr
+
+
+def test_a_foreign_file_as_checkpoint_is_one_line(tmp_path):
+    junk = tmp_path / "notes.pt"
+    junk.write_text("hello")
+    result = CliRunner().invoke(main, ["export-onnx", str(junk), "-o", str(tmp_path / "m.onnx")])
+    assert result.exit_code == 2 and result.stderr.count("\n") == 1 and "notes.pt: not a scope train checkpoint" in result.stderr
