@@ -13,7 +13,6 @@ from scopecli import boxes, cli, config
 from scopecli.datasets import open_dataset
 from scopecli.synth import ProceduralScene, write_video
 
-from test_cli import detector  # noqa: F401  (fixture)
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 

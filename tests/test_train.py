@@ -64,7 +64,7 @@ def test_resume_continues_from_the_checkpoint(run, data, tmp_path):
 def test_export_parity_and_detect_runs_the_exported_policy(run, tmp_path):
     import cv2
 
-    from test_cli import write_video
+    from conftest import write_video
     from conftest import constant_model
 
     _, record = run
@@ -162,7 +162,7 @@ def test_model_d_pools_each_tile_over_the_cells_under_it():
 
 
 def test_model_d_keeps_the_detector_trunk_it_starts_from(data, tmp_path):
-    from test_cli import write_video
+    from conftest import write_video
     from conftest import constant_model
 
     runner = CliRunner()
