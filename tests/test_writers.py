@@ -116,3 +116,26 @@ def test_a_failing_writer_surfaces_its_error_and_leaves_no_files(tmp_path):
             writers.abort()
             raise
     assert list(tmp_path.iterdir()) == []
+
+
+def test_commit_is_all_or_nothing_when_a_file_cannot_be_completed(tmp_path):
+    import errno
+
+    from scopecli.writers import BackgroundWriters
+
+    class FullAtFinish(MotWriter):
+        def finish(self):
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+    def batch(second):
+        writers = BackgroundWriters([MotWriter(tmp_path / "a.mot.txt"), second,
+                                     CocoWriter(tmp_path / "a.coco.json", NAMES, 200, 120, "a")])
+        for r in results():
+            writers.write(r)
+        return writers
+
+    with pytest.raises(ScopeError, match=r"b.mot.txt: cannot write \(No space left on device\)"):
+        batch(FullAtFinish(tmp_path / "b.mot.txt")).commit({tmp_path / "a.summary.json": "{}\n"})
+    assert list(tmp_path.iterdir()) == []  # a.mot.txt was complete, yet not published alone
+    batch(MotWriter(tmp_path / "b.mot.txt")).commit({tmp_path / "a.summary.json": "{}\n"})
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.coco.json", "a.mot.txt", "a.summary.json", "b.mot.txt"]
