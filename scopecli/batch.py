@@ -67,8 +67,7 @@ class Item:
     """One input of the batch and the files it will write."""
 
     path: str  # as given
-    name: str | None  # None: the input does not exist (it fails in its turn)
-    targets: dict[str, Path]
+    targets: dict[str, Path]  # empty for an input that does not exist (it fails in its turn)
 
 
 def sha256(path: Path) -> str:
@@ -135,8 +134,9 @@ class Batch:
     def _owned(self, name: str, input_path: str) -> bool:
         """Whether every file of `name` in the folder is absent or scope's for this input."""
         targets = self._targets(name)
-        summary = _read_summary(self.output / f"{name}{OUTPUT_SUFFIXES[SUMMARY]}")
-        if summary is not None and summary.get("source", {}).get("path") == input_path:
+        summary = _read_summary(self.output / f"{name}{OUTPUT_SUFFIXES[SUMMARY]}") or {}
+        source = summary.get("source")
+        if isinstance(source, dict) and source.get("path") == input_path:
             return True
         return not any(p.exists() or p.is_symlink() for p in targets.values())
 
@@ -148,7 +148,7 @@ class Batch:
         for path in paths:
             source = Path(path)
             if not source.exists():
-                items.append(Item(path, None, {}))
+                items.append(Item(path, {}))
                 continue
             real, own = str(source.resolve()), source_name(source)
             first = self._targets(own)
@@ -164,7 +164,7 @@ class Batch:
                 log.warning(f"{path}: {own}.* is taken (by another input or by files scope did not write for "
                             f"this one); writing {name}.*")
             held[name] = real
-            items.append(Item(path, name, self._targets(name)))
+            items.append(Item(path, self._targets(name)))
         return items
 
     def _fingerprint(self, source: Path) -> dict[str, object]:

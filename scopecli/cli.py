@@ -6,6 +6,7 @@ import json
 import logging
 import sys
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 
 import click
@@ -55,7 +56,8 @@ class ScopeGroup(click.Group):
     """Click, with every usage error as one line (`scope: ...`, exit 2) like scope's own errors,
     instead of Click's three-line usage block."""
 
-    def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):  # noqa: ANN001
+    def main(self, args: list[str] | None = None, prog_name: str | None = None, complete_var: str | None = None,
+             standalone_mode: bool = True, **extra: object) -> int:
         try:
             code = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
         except click.UsageError as exc:
@@ -77,10 +79,10 @@ class ScopeGroup(click.Group):
 class _Size(click.ParamType):
     """WIDTHxHEIGHT (or ROWSxCOLS for a grid), each at least `least`."""
 
-    def __init__(self, what: str, parse, least: int) -> None:
+    def __init__(self, what: str, parse: Callable[[str], tuple[int, int]], least: int) -> None:
         self.name, self.parse, self.least = what, parse, least
 
-    def convert(self, value, param, ctx):  # noqa: ANN001
+    def convert(self, value: object, param: click.Parameter | None, ctx: click.Context | None) -> tuple[int, int]:
         if isinstance(value, tuple):
             return value
         try:
@@ -240,7 +242,8 @@ def view_settings(ctx: click.Context, o: dict, policy: object) -> tuple[pipeline
 @click.option("--coco/--no-coco", default=True, help="Write <name>.coco.json.")
 @click.option("--video/--no-video", default=True, help="Write the annotated <name>.mp4.")
 @click.option("--summary/--no-summary", default=True, help="Write <name>.summary.json.")
-@click.option("--skip-existing", is_flag=True, help="Skip inputs whose outputs are complete in the output folder.")
+@click.option("--skip-existing", is_flag=True,
+              help="Skip inputs whose outputs are complete for the same input, models and options (see the summary).")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar or log lines; errors still go to stderr.")
 @click.pass_context
 def detect(ctx: click.Context, inputs: tuple[str, ...], output: Path, quiet: bool, **o: object) -> None:
