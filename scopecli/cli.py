@@ -17,7 +17,7 @@ from scopecli.decoders import FAMILIES
 from scopecli.detector import OnnxDetector, shipped_model
 from scopecli.errors import ScopeError
 from scopecli.motion import TRACKERS, check_opencv, make_motion
-from scopecli.policies import POLICY_NAMES, make_policy
+from scopecli.policies import DEFAULT_LOOK_GAP, POLICY_NAMES, make_policy
 from scopecli.scopenet import shipped_policy
 from scopecli.source import expand_inputs
 from scopecli.tiles import parse_grid, parse_size
@@ -176,6 +176,8 @@ DETECTOR_OPTIONS = [
 VIEW_OPTIONS = [
     click.option("--policy-model", type=click.Path(exists=True, dir_okay=False, path_type=Path),
                  help="ScopeNet ONNX model for --policy scopenet [default: the shipped one, if any]."),
+    click.option("--max-look-gap", type=click.IntRange(0), default=DEFAULT_LOOK_GAP, show_default=True,
+                 help="scopenet: look at any tile unvisited for this many frames (a floor under the learned policy; 0: none)."),
     click.option("--grid", type=GRID, default="2x3", show_default=True, help="Zoom grid, ROWSxCOLS."),
     click.option("--overlap", type=click.FloatRange(0, 0.9), default=0.0, show_default=True, help="Tile overlap fraction."),
     click.option("--obs-size", type=SIZE, default="640x360", show_default=True, help="Policy observation size, WIDTHxHEIGHT."),
@@ -197,6 +199,11 @@ def build_detector(o: dict, path: Path | None) -> OnnxDetector:
     return OnnxDetector(path or shipped_model(), fmt=o["detector_format"], conf=o["conf"], nms_iou=o["nms_iou"],
                         classes=_csv(o["classes"]), class_map=_class_map(o["class_map"]), labels=o["labels"],
                         providers=_csv(o["providers"]), threads=o["threads"])
+
+
+def _policy_options(o: dict) -> dict[str, object]:
+    """The keyword arguments of `make_policy` that come from options."""
+    return {"model": o["policy_model"], "providers": _csv(o["providers"]), "max_look_gap": o["max_look_gap"]}
 
 
 def build_tracker(o: dict) -> Tracker:
@@ -288,8 +295,8 @@ def _detect_batch(ctx: click.Context, inputs: list[str], output: Path, quiet: bo
     if not paths:
         raise ScopeError("no inputs given (pass files, folders, globs, or - for stdin)")
     detector = build_detector(o, o["detector"])
-    providers = _csv(o["providers"])
-    policy = make_policy(o["policy"], o["policy_model"], providers)
+    policy_options = _policy_options(o)
+    policy = make_policy(o["policy"], **policy_options)
     grid, obs_size = view_settings(ctx, o, policy)
     if (warning := check_opencv(o["tracker"])) is not None:
         log.warning(warning)
@@ -299,7 +306,7 @@ def _detect_batch(ctx: click.Context, inputs: list[str], output: Path, quiet: bo
     settings.update({k: v for k, v in sorted(o.items()) if k not in _NOT_SETTINGS},
                     grid=f"{grid.rows}x{grid.cols}", overlap=grid.overlap, obs_size=f"{obs_size[0]}x{obs_size[1]}",
                     conf=detector.conf)
-    stages = batch.Stages(detector, detector.names, lambda: make_policy(o["policy"], o["policy_model"], providers),
+    stages = batch.Stages(detector, detector.names, lambda: make_policy(o["policy"], **policy_options),
                           lambda: build_tracker(o), grid, obs_size, o["fps"])
     _prepare_output(output)
     interrupt.check()
@@ -432,10 +439,11 @@ def evaluate(ctx: click.Context, data: tuple[Path, ...], detector: str, policies
         specs = list(policies or DEFAULT_EVAL_POLICIES)
         det = None if detector == "ideal" else build_detector(o, Path(detector) if detector else None)
         probe = next((s for s in specs if s.startswith("scopenet")), None)
-        view_policy = make_policy(probe, o["policy_model"], _csv(o["providers"])) if probe else None
+        policy_options = _policy_options(o)
+        view_policy = make_policy(probe, **policy_options) if probe else None
         for spec in specs:  # fail early on a bad name
             if spec.partition(":")[0] not in ("oracle", "random"):
-                make_policy(spec, o["policy_model"], _csv(o["providers"]))
+                make_policy(spec, **policy_options)
         grid_spec, obs_size = view_settings(ctx, o, view_policy)
         if (warning := check_opencv(o["tracker"])) is not None:
             log.warning(warning)
@@ -453,11 +461,10 @@ def evaluate(ctx: click.Context, data: tuple[Path, ...], detector: str, policies
         rows = []
         for spec in specs:
             run = ev.run_policy(seqs, spec, det, lambda: build_tracker(o), grid_spec, obs_size,
-                                policy_model=o["policy_model"], providers=_csv(o["providers"]))
+                                policy_options=policy_options)
             rows.append(ev.score(run, seqs))
             log.info(f"{run.name}: AP@0.5 {rows[-1]['AP50']:.3f}, {run.stats.summary()['fps']} fps")
-        recall = ev.recall_rows(seqs, specs, grid_spec, obs_size, thresholds, o["policy_model"],
-                                _csv(o["providers"])) if ideal_recall else []
+        recall = ev.recall_rows(seqs, specs, grid_spec, obs_size, thresholds, policy_options) if ideal_recall else []
     except ScopeError as exc:
         click.echo(f"scope: {exc}", err=True)
         ctx.exit(EXIT_INPUT_FAILED)

@@ -206,8 +206,9 @@ class _Collect:
 
 
 def make_eval_policy(spec: str, seq: Sequence, tracked: Callable[[], np.ndarray], reference_ratio: float,
-                     policy_model=None, providers=None) -> Policy:
-    """`oracle`, `random[:ratio]`, or any `scope detect` policy."""
+                     policy_options: dict | None = None) -> Policy:
+    """`oracle`, `random[:ratio]`, or any `scope detect` policy (`policy_options`: the keyword
+    arguments of `make_policy`: model, providers, max_look_gap)."""
     from scopecli.policies import make_policy
 
     name, _, arg = spec.partition(":")
@@ -215,7 +216,7 @@ def make_eval_policy(spec: str, seq: Sequence, tracked: Callable[[], np.ndarray]
         return OraclePolicy(seq.truth, tracked)
     if name == "random":
         return RandomPolicy(float(arg) if arg else reference_ratio)
-    return make_policy(spec, policy_model, providers)
+    return make_policy(spec, **(policy_options or {}))
 
 
 @dataclass
@@ -226,7 +227,7 @@ class PolicyRun:
 
 
 def run_policy(seqs: list[Sequence], spec: str, detector, make_tracker: Callable, grid_spec, obs_size,
-               reference_ratio: float = 0.25, policy_model=None, providers=None) -> PolicyRun:
+               reference_ratio: float = 0.25, policy_options: dict | None = None) -> PolicyRun:
     """One policy through the real pipeline on every sequence. `detector` is a detector
     callable, or None for the ideal detector (ground truth inside each crop)."""
     from scopecli import pipeline
@@ -235,7 +236,7 @@ def run_policy(seqs: list[Sequence], spec: str, detector, make_tracker: Callable
     all_tracks, name = [], spec
     for seq in seqs:
         tracker = make_tracker()
-        inner = make_eval_policy(spec, seq, lambda: tracker.tracks.xyxy, reference_ratio, policy_model, providers)
+        inner = make_eval_policy(spec, seq, lambda: tracker.tracks.xyxy, reference_ratio, policy_options)
         name = inner.name
         policy = Recording(inner)
         det = detector if detector is not None else IdealDetector(seq.truth, policy)
@@ -290,7 +291,7 @@ PIPELINE_COLUMNS = [("policy", "policy", ""), ("AP50", "AP@0.5", ".3f"), ("AP", 
 
 
 def recall_rows(seqs: list[Sequence], specs: list[str], grid_spec, obs_size, thresholds=CONTAINMENT_THRESHOLDS,
-                policy_model=None, providers=None) -> list[dict[str, object]]:
+                policy_options: dict | None = None) -> list[dict[str, object]]:
     """Ideal-detector, ideal-tracker recall per policy: the learned ones given, then the fixed
     tile schedules given (round-robin, interval), round-robin and random at the learned policy's
     key-frame ratio (25% without one), then the oracle."""
@@ -303,7 +304,7 @@ def recall_rows(seqs: list[Sequence], specs: list[str], grid_spec, obs_size, thr
         for seq in seqs:
             grid = grid_spec.build(seq.frames.width, seq.frames.height, seq.name)
             results.append((len(seq.truth), ideal_recall(
-                seq, lambda tracked: make_eval_policy(spec, seq, tracked, ratio, policy_model, providers),
+                seq, lambda tracked: make_eval_policy(spec, seq, tracked, ratio, policy_options),
                 grid, obs_size, thresholds)))
         frames = sum(n for n, _ in results)
         row: dict[str, object] = {"policy": spec if not spec.startswith("random") else f"random:{ratio:.2f}",

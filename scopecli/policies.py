@@ -73,6 +73,49 @@ class RoundRobin(Policy):
         return ((frame_index // self.every) % len(self.grid),)
 
 
+class LookFloor(Policy):
+    """A floor under a learned policy: no tile goes unvisited for more than `gap` frames.
+
+    A learned policy fails silently on footage unlike its training data: it sees nothing
+    worth a look and stops zooming, or keeps zooming into one tile where the detector finds
+    nothing, and then nothing new is ever found elsewhere. Whenever some tile has not been
+    looked at for `gap` frames, the floor looks there on this frame instead of what the policy
+    chose (a zoom it wanted elsewhere is asked for again on the next frame). Tiles start
+    staggered, so a policy that never zooms becomes round-robin with a key-frame every
+    gap/tiles frames; one that looks around by itself is never overruled. The gap is at least
+    the number of tiles (one look per frame). The learned policy's own attributes (model path,
+    grid, observation size) read through.
+    """
+
+    def __init__(self, inner: Policy, gap: int) -> None:
+        self.inner, self.gap, self.name = inner, gap, inner.name
+        self.needs_observation, self.uses_tiles = inner.needs_observation, inner.uses_tiles
+
+    def __getattr__(self, name: str) -> object:
+        if name == "inner":  # not set yet: no recursion
+            raise AttributeError(name)
+        return getattr(self.inner, name)
+
+    def reset(self, grid: TileGrid) -> None:
+        super().reset(grid)
+        self.inner.reset(grid)
+        n = len(grid)
+        self.effective_gap = max(self.gap, n)
+        # tile k is first due at frame k * gap / n
+        self.last_look = np.array([k * self.effective_gap // n - self.effective_gap for k in range(n)])
+
+    def plan(self, frame_index: int, observation: np.ndarray | None) -> Plan:
+        plan = self.inner(frame_index, observation)
+        stale = frame_index - self.last_look
+        oldest = int(np.argmax(stale))
+        if stale[oldest] >= self.effective_gap and oldest not in plan:
+            plan = (oldest,)
+        for k in plan:
+            if k >= 0:
+                self.last_look[k] = frame_index
+        return plan
+
+
 def _every(spec: str, text: str | None, default: int | None) -> int:
     if text is None:
         if default is None:
@@ -84,10 +127,13 @@ def _every(spec: str, text: str | None, default: int | None) -> int:
 
 
 POLICY_NAMES = ("scopenet", "full-frame", "tiles", "tiles+full", "interval:N", "round-robin[:N]")
+DEFAULT_LOOK_GAP = 48  # frames; chosen on validation sequences (README, "The shipped policy")
 
 
-def make_policy(spec: str, model: str | Path | None = None, providers: list[str] | None = None) -> Policy:
-    """Build a policy from its command-line name (see POLICY_NAMES)."""
+def make_policy(spec: str, model: str | Path | None = None, providers: list[str] | None = None,
+                max_look_gap: int = DEFAULT_LOOK_GAP) -> Policy:
+    """Build a policy from its command-line name (see POLICY_NAMES); a learned one gets the
+    `LookFloor` of `max_look_gap` frames (0: none)."""
     name, _, arg = spec.partition(":")
     arg = arg or None
     if name == "scopenet":
@@ -96,7 +142,8 @@ def make_policy(spec: str, model: str | Path | None = None, providers: list[str]
         model = model or shipped_policy()
         if model is None:
             raise ScopeError("policy 'scopenet' needs a model: pass --policy-model policy.onnx (none ships with this installation)")
-        return ScopeNetPolicy(model, providers)
+        learned = ScopeNetPolicy(model, providers)
+        return LookFloor(learned, max_look_gap) if max_look_gap else learned
     if name == "full-frame" and arg is None:
         return FullFrame()
     if name == "tiles" and arg is None:

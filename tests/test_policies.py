@@ -80,3 +80,65 @@ def test_scopenet_decides_skip_or_zoom_first_then_the_tile():
     logits = np.log(np.array([0.3, 0.05, 0.05, 0.4, 0.1, 0.05, 0.05]))
     assert decide(logits) == (2,)
     assert decide(np.log(np.array([0.6, 0.3, 0.02, 0.02, 0.02, 0.02, 0.02]))) == SKIP
+
+
+class _Scripted:
+    """A stand-in learned policy: plays a fixed list of plans, then skips."""
+
+    name, needs_observation, uses_tiles = "scripted", False, True
+
+    def __init__(self, plans):
+        self.plans = plans
+
+    def reset(self, grid):
+        self.grid = grid
+
+    def __call__(self, frame_index, observation):
+        return self.plans[frame_index] if frame_index < len(self.plans) else SKIP
+
+
+def _looks(policy, frames=240):
+    from scopecli.policies import LookFloor
+
+    floor = LookFloor(policy, gap=24)
+    floor.reset(TileGrid(1920, 1080))
+    return [floor(i, None) for i in range(frames)]
+
+
+def _longest_gap(plans, tiles=6):
+    worst = 0
+    for k in range(tiles):
+        seen = [i for i, p in enumerate(plans) if k in p]
+        assert seen, f"tile {k} never visited"
+        worst = max(worst, seen[0], *np.diff(seen), len(plans) - 1 - seen[-1])
+    return worst
+
+
+def test_look_floor_turns_a_policy_that_never_zooms_into_round_robin():
+    plans = _looks(_Scripted([]))
+    assert [p for p in plans[:12]] == [(0,), SKIP, SKIP, SKIP, (1,), SKIP, SKIP, SKIP, (2,), SKIP, SKIP, SKIP]
+    assert sum(bool(p) for p in plans) == 240 // 4 and _longest_gap(plans) <= 24
+
+
+def test_look_floor_breaks_a_fixation_on_one_tile():
+    plans = _looks(_Scripted([(0,)] * 240))
+    assert _longest_gap(plans) <= 24
+    assert sum(p == (0,) for p in plans) == 240 - 5 * (240 // 24)  # the floor takes one frame per other tile per gap
+
+
+def test_look_floor_never_overrules_a_policy_that_looks_around():
+    inner = [((i // 3) % 6,) if i % 3 == 0 else SKIP for i in range(240)]  # every tile every 18 frames
+    assert _looks(_Scripted(inner)) == inner
+
+
+def test_scopenet_gets_the_floor_unless_it_is_switched_off(tmp_path):
+    from scopecli.policies import LookFloor
+
+    path = scopenet_model(tmp_path / "p.onnx", np.array([9, 0, 0, 0, 0, 0, 0], np.float32), np.zeros((7, 3), np.float32))
+    floored, bare = make_policy("scopenet", path), make_policy("scopenet", path, max_look_gap=0)
+    assert isinstance(floored, LookFloor) and isinstance(bare, ScopeNetPolicy)
+    assert floored.obs_size == bare.obs_size == (64, 36) and floored.path == path  # metadata reads through
+    grid = TileGrid(320, 180)
+    floored.reset(grid)
+    obs = np.zeros((36, 64, 3), np.uint8)
+    assert sum(bool(floored(i, obs)) for i in range(96)) == 96 * 6 // 48  # always-skip model: the floor's looks only
