@@ -79,12 +79,13 @@ class LookFloor(Policy):
     A learned policy fails silently on footage unlike its training data: it sees nothing
     worth a look and stops zooming, or keeps zooming into one tile where the detector finds
     nothing, and then nothing new is ever found elsewhere. Whenever some tile has not been
-    looked at for `gap` frames, the floor looks there on this frame instead of what the policy
-    chose (a zoom it wanted elsewhere is asked for again on the next frame). Tiles start
-    staggered, so a policy that never zooms becomes round-robin with a key-frame every
-    gap/tiles frames; one that looks around by itself is never overruled. The gap is at least
-    the number of tiles (one look per frame). The learned policy's own attributes (model path,
-    grid, observation size) read through.
+    looked at for `gap` frames, the floor looks there on this frame too: in place of a skip,
+    or beside the policy's own zoom (two tiles on that frame). It never defers a look the
+    policy asked for: measured, a floor that replaced the policy's zoom lost recall where the
+    policy works. Tiles start staggered, so a policy that never zooms becomes round-robin with
+    a key-frame every gap/tiles frames; one that looks around by itself is never overruled.
+    The gap is at least the number of tiles (one forced look per frame). The learned policy's
+    own attributes (model path, grid, observation size) read through.
     """
 
     def __init__(self, inner: Policy, gap: int) -> None:
@@ -109,7 +110,7 @@ class LookFloor(Policy):
         stale = frame_index - self.last_look
         oldest = int(np.argmax(stale))
         if stale[oldest] >= self.effective_gap and oldest not in plan:
-            plan = (oldest,)
+            plan = (*plan, oldest)
         for k in plan:
             if k >= 0:
                 self.last_look[k] = frame_index
@@ -127,7 +128,10 @@ def _every(spec: str, text: str | None, default: int | None) -> int:
 
 
 POLICY_NAMES = ("scopenet", "full-frame", "tiles", "tiles+full", "interval:N", "round-robin[:N]")
-DEFAULT_LOOK_GAP = 48  # frames; chosen on validation sequences (README, "The shipped policy")
+# Frames. With the 2x3 grid, a policy that never zooms then becomes round-robin:4, the fixed
+# schedule it replaced: chosen on validation sequences as the largest gap that keeps the
+# weakest one at round-robin:4's recall (benchmarks/bench_floor.py; README, "The shipped policy").
+DEFAULT_LOOK_GAP = 24
 
 
 def make_policy(spec: str, model: str | Path | None = None, providers: list[str] | None = None,

@@ -123,7 +123,8 @@ def test_look_floor_turns_a_policy_that_never_zooms_into_round_robin():
 def test_look_floor_breaks_a_fixation_on_one_tile():
     plans = _looks(_Scripted([(0,)] * 240))
     assert _longest_gap(plans) <= 24
-    assert sum(p == (0,) for p in plans) == 240 - 5 * (240 // 24)  # the floor takes one frame per other tile per gap
+    assert all(p[0] == 0 for p in plans)  # every look the policy asked for is kept ...
+    assert sum(len(p) == 2 for p in plans) == 5 * (240 // 24)  # ... and one more per other tile per gap
 
 
 def test_look_floor_never_overrules_a_policy_that_looks_around():
@@ -141,4 +142,7 @@ def test_scopenet_gets_the_floor_unless_it_is_switched_off(tmp_path):
     grid = TileGrid(320, 180)
     floored.reset(grid)
     obs = np.zeros((36, 64, 3), np.uint8)
-    assert sum(bool(floored(i, obs)) for i in range(96)) == 96 * 6 // 48  # always-skip model: the floor's looks only
+    from scopecli.policies import DEFAULT_LOOK_GAP
+
+    looks = sum(bool(floored(i, obs)) for i in range(96))
+    assert looks == 96 * 6 // DEFAULT_LOOK_GAP  # an always-skip model: the floor's looks only
