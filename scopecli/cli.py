@@ -95,7 +95,7 @@ class _Size(click.ParamType):
 
 
 SIZE = _Size("size", parse_size, 16)  # an observation or frame smaller than 16 px shows nothing
-GRID = _Size("grid", parse_grid, 1)
+GRID = _Size("grid", parse_grid, 0)  # parse_grid refuses empty grids; (0, 0) is auto
 
 
 def _load_config(ctx: click.Context, param: click.Parameter, value: str | None) -> str | None:
@@ -178,7 +178,9 @@ VIEW_OPTIONS = [
                  help="ScopeNet ONNX model for --policy scopenet [default: the shipped one, if any]."),
     click.option("--max-look-gap", type=click.IntRange(0), default=DEFAULT_LOOK_GAP, show_default=True,
                  help="scopenet: look at any tile unvisited for this many frames (a floor under the learned policy; 0: none)."),
-    click.option("--grid", type=GRID, default="2x3", show_default=True, help="Zoom grid, ROWSxCOLS."),
+    click.option("--grid", type=GRID, default="auto", show_default=True,
+                 help="Zoom grid, ROWSxCOLS; auto: tiles of about the detector's input at full resolution (2x3 on 1080p). "
+                      "scopenet uses the grid it was trained for."),
     click.option("--overlap", type=click.FloatRange(0, 0.9), default=0.0, show_default=True, help="Tile overlap fraction."),
     click.option("--obs-size", type=SIZE, default="640x360", show_default=True, help="Policy observation size, WIDTHxHEIGHT."),
 ]
@@ -211,20 +213,23 @@ def build_tracker(o: dict) -> Tracker:
     return Tracker(make_motion(o["tracker"]), o["match_iou"], o["max_misses"], o["max_lost"])
 
 
-def view_settings(ctx: click.Context, o: dict, policy: object) -> tuple[pipeline.GridSpec, tuple[int, int]]:
-    """Grid and observation size: a ScopeNet model's own unless given, and then they must be
-    the ones it was trained for (its tiles are fixed regions of its fixed-size input)."""
+def view_settings(ctx: click.Context, o: dict, policy: object,
+                  tile: tuple[int, int]) -> tuple[pipeline.GridSpec, tuple[int, int]]:
+    """Grid and observation size. A ScopeNet model takes its own, and a given one must be what
+    it was trained for (its tiles are fixed regions of its fixed-size input); other policies
+    get `--grid`, by default sized per input to the detector's input (`tile`)."""
     (rows, cols), obs = o["grid"], o["obs_size"]
-    grid = pipeline.GridSpec(rows, cols, o["overlap"])
+    grid = pipeline.GridSpec(rows, cols, o["overlap"], tile)
     if hasattr(policy, "obs_size"):
         given = {k for k in ("grid", "obs_size") if ctx.get_parameter_source(k).name != "DEFAULT"}
         if "grid" in given and (rows, cols) != (policy.rows, policy.cols):
-            raise ScopeError(f"--grid {rows}x{cols}: the policy {policy.path} was trained for a "
+            raise ScopeError(f"--grid {grid.label}: the policy {policy.path} was trained for a "
                              f"{policy.rows}x{policy.cols} grid")
         if "obs_size" in given and tuple(obs) != tuple(policy.obs_size):
             raise ScopeError(f"--obs-size {obs[0]}x{obs[1]}: the policy {policy.path} takes "
                              f"{policy.obs_size[0]}x{policy.obs_size[1]} observations")
-        grid = pipeline.GridSpec(policy.rows, policy.cols, policy.overlap if "grid" not in given else o["overlap"])
+        overlap = policy.overlap if "grid" not in given else o["overlap"]
+        grid = pipeline.GridSpec(policy.rows, policy.cols, overlap, tile)
         obs = policy.obs_size
     elif o["policy_model"] is not None:
         log.warning(f"--policy-model {o['policy_model']}: not used by this policy (only by scopenet)")
@@ -297,14 +302,14 @@ def _detect_batch(ctx: click.Context, inputs: list[str], output: Path, quiet: bo
     detector = build_detector(o, o["detector"])
     policy_options = _policy_options(o)
     policy = make_policy(o["policy"], **policy_options)
-    grid, obs_size = view_settings(ctx, o, policy)
+    grid, obs_size = view_settings(ctx, o, policy, detector.size)
     if (warning := check_opencv(o["tracker"])) is not None:
         log.warning(warning)
     models = {"detector": detector.path, "policy_model": getattr(policy, "path", None),
               "labels": Path(o["labels"]) if o["labels"] else None}
     settings = {k: ({"path": str(v), "sha256": batch.sha256(v)} if v is not None else None) for k, v in models.items()}
     settings.update({k: v for k, v in sorted(o.items()) if k not in _NOT_SETTINGS},
-                    grid=f"{grid.rows}x{grid.cols}", overlap=grid.overlap, obs_size=f"{obs_size[0]}x{obs_size[1]}",
+                    grid=grid.label, overlap=grid.overlap, obs_size=f"{obs_size[0]}x{obs_size[1]}",
                     conf=detector.conf)
     stages = batch.Stages(detector, detector.names, lambda: make_policy(o["policy"], **policy_options),
                           lambda: build_tracker(o), grid, obs_size, o["fps"])
@@ -398,6 +403,7 @@ Examples:
   scope eval --data visdrone/ --detector ideal --policy scopenet --policy-model policy.onnx --policy oracle
   scope eval --data data/ --detector model.onnx -o results/ --policy tiles --policy interval:5
 """
+IDEAL_TILE = (640, 640)  # the ideal detector has no input size: tiles sized as for the shipped one
 DEFAULT_EVAL_POLICIES = ("full-frame", "tiles", "interval:5", "round-robin:4", *(["scopenet"] if shipped_policy() else []),
                          "oracle")
 
@@ -444,7 +450,7 @@ def evaluate(ctx: click.Context, data: tuple[Path, ...], detector: str, policies
         for spec in specs:  # fail early on a bad name
             if spec.partition(":")[0] not in ("oracle", "random"):
                 make_policy(spec, **policy_options)
-        grid_spec, obs_size = view_settings(ctx, o, view_policy)
+        grid_spec, obs_size = view_settings(ctx, o, view_policy, det.size if det is not None else IDEAL_TILE)
         if (warning := check_opencv(o["tracker"])) is not None:
             log.warning(warning)
         thresholds = [float(c) for c in _csv(containment) or []]

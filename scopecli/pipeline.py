@@ -19,7 +19,7 @@ from scopecli import boxes, observation
 from scopecli.detections import Detections
 from scopecli.errors import ScopeError
 from scopecli.policies import Policy
-from scopecli.tiles import Rect, TileGrid, region
+from scopecli.tiles import Rect, TileGrid, grid_for, region
 from scopecli.tracker import Tracker
 from scopecli.writers import FrameResult, Writer
 
@@ -29,18 +29,27 @@ Detector = Callable[[list[np.ndarray]], list[Detections]]
 
 @dataclass
 class GridSpec:
-    rows: int = 2
-    cols: int = 3
+    """The zoom grid of a run. rows = cols = 0 (`--grid auto`): sized per input from its frame
+    and the detector's input (`tiles.grid_for`)."""
+
+    rows: int = 0
+    cols: int = 0
     overlap: float = 0.0
+    tile: tuple[int, int] = (640, 640)  # the detector's input, width x height
     min_tile: int = 32  # tiles smaller than this (px) are refused: nothing to zoom into
+
+    @property
+    def label(self) -> str:
+        return f"{self.rows}x{self.cols}" if self.rows else "auto"
 
     def build(self, width: int, height: int, name: str, check: bool = True) -> TileGrid:
         """The grid for this frame size; with `check`, refuse tiles too small to zoom into."""
-        grid = TileGrid(width, height, self.rows, self.cols, self.overlap)
+        rows, cols = (self.rows, self.cols) if self.rows else grid_for(width, height, self.tile)
+        grid = TileGrid(width, height, rows, cols, self.overlap)
         tw, th = grid.tile_size
         if check and min(tw, th) < self.min_tile:
             raise ScopeError(
-                f"{name}: frames of {width}x{height} give {tw}x{th} tiles on a {self.rows}x{self.cols} grid, "
+                f"{name}: frames of {width}x{height} give {tw}x{th} tiles on a {rows}x{cols} grid, "
                 f"smaller than {self.min_tile} px; use a coarser --grid or --policy full-frame"
             )
         return grid
@@ -54,6 +63,7 @@ class RunStats:
     detector_pixels: int = 0  # full-resolution pixels those images covered
     seconds: dict[str, float] = field(default_factory=lambda: dict.fromkeys(STAGES, 0.0))
     wall: float = 0.0
+    grid: str = ""  # rows x cols the run zoomed on
 
     def add(self, other: RunStats) -> None:
         """Accumulate another run's counts (several sequences scored as one)."""
@@ -66,6 +76,7 @@ class RunStats:
         n = max(self.frames, 1)
         return {
             "frames": self.frames,
+            **({"grid": self.grid} if self.grid else {}),
             "keyframe_ratio": round(self.keyframes / n, 4),
             "detector_calls": self.detector_calls,
             "detector_calls_per_frame": round(self.detector_calls / n, 4),
@@ -178,6 +189,7 @@ def run(
             clock.lap("decode")
             if grid is None:
                 grid = grid_spec.build(frame.shape[1], frame.shape[0], name, check=policy.uses_tiles)
+                stats.grid = f"{grid.rows}x{grid.cols}"
                 policy.reset(grid)
             tracks = tracker.advance(frame)
             clock.lap("track")

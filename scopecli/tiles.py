@@ -5,6 +5,7 @@ Action k (1-based) zooms into tile k-1, tiles numbered row by row from the top l
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -14,8 +15,22 @@ from scopecli import boxes
 Rect = tuple[int, int, int, int]  # x0, y0, x1, y1 in frame pixels, x1/y1 exclusive
 
 
+AUTO = (0, 0)  # a grid of (0, 0) rows x cols: sized by `grid_for` from each frame
+
+
+def grid_for(width: int, height: int, tile: tuple[int, int]) -> tuple[int, int]:
+    """Rows and columns of native-resolution tiles about the detector's input size (`tile`,
+    width x height): 2x3 on 1080p and 4x6 on 4K for a 640 input, 1x2 on 1024x540, the whole
+    frame on 684x547. A frame up to 1.25 inputs across gets one tile there (shrunk to no less
+    than 0.8x) rather than two that overlap by three quarters; smaller tiles would be upscaled
+    and their vehicles grow out of the sizes the detector learned."""
+    return (max(1, math.ceil(height / tile[1] - 0.25)), max(1, math.ceil(width / tile[0] - 0.25)))
+
+
 def parse_grid(text: str) -> tuple[int, int]:
-    """'2x3' -> (rows, cols)."""
+    """'2x3' -> (rows, cols); 'auto' -> AUTO."""
+    if text.strip().lower() == "auto":
+        return AUTO
     try:
         rows, cols = (int(v) for v in text.lower().split("x"))
     except ValueError:

@@ -240,8 +240,8 @@ def test_the_last_input_failing_on_its_first_frame_exits_1_not_abort(tmp_path, d
     """The decode thread was left running when the last input failed at once; at exit the
     process then aborted (exit 134, SIGABRT) in about half the runs."""
     good, tiny = write_video(tmp_path / "good.mp4", frames=3), write_video(tmp_path / "tiny.mp4", size=(48, 32))
-    codes = [subprocess.run(scope_process([good, tiny, "-o", tmp_path / "out", "-q", "--policy", "round-robin:4"],
-                                          detector), capture_output=True).returncode for _ in range(4)]
+    args = [good, tiny, "-o", tmp_path / "out", "-q", "--policy", "round-robin:4", "--grid", "2x3"]  # 2x3: tiles too small
+    codes = [subprocess.run(scope_process(args, detector), capture_output=True).returncode for _ in range(4)]
     assert codes == [1] * 4
 
 

@@ -105,9 +105,10 @@ def test_zero_frames_and_empty_folder(tmp_path, detector):
 
 def test_frames_smaller_than_one_tile(tmp_path, detector):
     tiny = write_video(tmp_path / "tiny.mp4", size=(48, 32))
-    result = run([tiny, "-o", tmp_path / "out"], detector)
+    result = run([tiny, "-o", tmp_path / "out", "--grid", "2x3"], detector)
     assert result.exit_code == 1 and "smaller than 32 px" in error_lines(result)[0]
     assert run([tiny, "-o", tmp_path / "out", "--policy", "full-frame"], detector).exit_code == 0
+    assert run([tiny, "-o", tmp_path / "out2"], detector).exit_code == 0  # the default grid: one tile, the frame
 
 
 def test_grayscale_inputs_are_read_as_colour(tmp_path, detector):

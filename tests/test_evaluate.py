@@ -72,7 +72,7 @@ class Never(Policy):
 
 def test_ideal_recall_orders_policies_sensibly(tiny):
     (seq,) = open_dataset(tiny)
-    grid = GridSpec().build(480, 270, "tiny")
+    grid = GridSpec(2, 3).build(480, 270, "tiny")
     every = ideal_recall(seq, lambda tracked: make_eval_policy("tiles", seq, tracked, 0.25), grid)
     never = ideal_recall(seq, lambda tracked: Never(), grid)
     oracle = ideal_recall(seq, lambda tracked: make_eval_policy("oracle", seq, tracked, 0.25), grid)
@@ -99,7 +99,7 @@ def test_scope_eval_end_to_end_with_the_ideal_detector(tiny, tmp_path):
     out = tmp_path / "results"
     result = CliRunner().invoke(main, ["eval", "--data", str(tiny), "--detector", "ideal", "-o", str(out), "-q",
                                        "--policy", "tiles", "--policy", "interval:2", "--policy", "round-robin:4",
-                                       "--policy", "oracle"])
+                                       "--policy", "oracle", "--grid", "2x3"])
     assert result.exit_code == 0, result.output
     assert "| tiles |" in result.stdout and "| oracle |" in result.stdout and "recall @1.0" in result.stdout
     report = json.loads((out / "eval.json").read_text())
@@ -156,7 +156,7 @@ def test_ideal_recall_feeds_a_learned_policy_observations_with_marks(tmp_path):
     gain = np.zeros((7, 3), np.float32)
     gain[0, :2] = [2e5, -2e5]  # ... until their marks show: then skip
     model = scopenet_model(tmp_path / "p.onnx", bias, gain, obs=(160, 90))
-    grid = GridSpec().build(480, 270, "grey")
+    grid = GridSpec(2, 3).build(480, 270, "grey")
     result = ideal_recall(seq, lambda tracked: ScopeNetPolicy(model), grid, obs_size=(160, 90), thresholds=(0.5,))
     assert result.keyframe_ratio == pytest.approx(0.1)  # one zoom, then the marks make it skip
     assert result.recall[0.5] == pytest.approx(1.0)

@@ -30,7 +30,8 @@ def test_tiles_on_kit_ais_mos_tracks_the_labelled_cars(tmp_path):
                                        "--no-video", "-q"])
     assert result.exit_code == 0, result.output
     record = json.loads(result.stdout)
-    assert record["frames"] == 20 and record["detector_calls_per_frame"] == 6
+    assert record["frames"] == 20 and record["grid"] == "2x2"  # 684x547 frames, tiles of about the 416 input
+    assert record["detector_calls_per_frame"] == 4
     tracks = np.loadtxt(tmp_path / "MOS.mot.txt", delimiter=",", ndmin=2)
     frames = sorted(seq.glob("*.png"))
     recall = []

@@ -78,3 +78,41 @@ def test_detections_from_overlapping_tiles_are_merged_once_and_cut_objects_rejoi
     found = detect_regions(frame, grid.tiles, truth_in_crop)
     order = np.argsort(found.xyxy[:, 0])
     np.testing.assert_allclose(found.xyxy[order], np.concatenate([whole, cut]))
+
+
+@pytest.mark.parametrize("size,grid", [((1920, 1080), (2, 3)), ((3840, 2160), (4, 6)), ((1024, 540), (1, 2)),
+                                       ((684, 547), (1, 1)), ((1284, 377), (1, 2)), ((1764, 430), (1, 3)),
+                                       ((1080, 1920), (3, 2)), ((640, 512), (1, 1))])
+def test_auto_grid_gives_native_tiles_of_about_the_detector_input(size, grid):
+    from scopecli.tiles import grid_for
+
+    assert grid_for(*size, (640, 640)) == grid
+    tiles = GridSpec(tile=(640, 640)).build(*size, "clip")
+    tw, th = tiles.tile_size
+    assert (tiles.rows, tiles.cols) == grid
+    assert 0.8 * 640 <= max(tw, th) <= 1.25 * 640  # at the detector's scale: never a small tile upscaled
+
+
+def test_auto_grid_in_detect_follows_the_frame_and_the_detector(tmp_path, detector):
+    import json
+
+    from click.testing import CliRunner
+
+    from scopecli.cli import main
+
+    from conftest import scopenet_model, write_video
+
+    clip = write_video(tmp_path / "wide.mp4", frames=2, size=(1024, 540))
+
+    def calls(*args):
+        result = CliRunner().invoke(main, ["detect", str(clip), "-o", str(tmp_path / "o"), "--detector", str(detector),
+                                           "--no-video", "-q", *map(str, args)])
+        assert result.exit_code == 0, result.output
+        record = json.loads(result.stdout)
+        return record["grid"], record["detector_calls_per_frame"]
+
+    # the test detector's input is 64x64: auto gives tiles of about 64 px
+    assert calls("--policy", "tiles") == ("9x16", 144)
+    assert calls("--policy", "tiles", "--grid", "1x2") == ("1x2", 2)
+    policy = scopenet_model(tmp_path / "p.onnx", np.zeros(7, np.float32), np.zeros((7, 3), np.float32))
+    assert calls("--policy", "scopenet", "--policy-model", policy)[0] == "2x3"  # the grid it was trained for
