@@ -203,9 +203,10 @@ def build_detector(o: dict, path: Path | None) -> OnnxDetector:
                         providers=_csv(o["providers"]), threads=o["threads"])
 
 
-def _policy_options(o: dict) -> dict[str, object]:
-    """The keyword arguments of `make_policy` that come from options."""
-    return {"model": o["policy_model"], "providers": _csv(o["providers"]), "max_look_gap": o["max_look_gap"]}
+def _policy_options(o: dict, detector_input: tuple[int, int]) -> dict[str, object]:
+    """The keyword arguments of `make_policy` that come from options and the detector."""
+    return {"model": o["policy_model"], "providers": _csv(o["providers"]), "max_look_gap": o["max_look_gap"],
+            "detector_input": detector_input}
 
 
 def build_tracker(o: dict) -> Tracker:
@@ -213,27 +214,31 @@ def build_tracker(o: dict) -> Tracker:
     return Tracker(make_motion(o["tracker"]), o["match_iou"], o["max_misses"], o["max_lost"])
 
 
-def view_settings(ctx: click.Context, o: dict, policy: object,
-                  tile: tuple[int, int]) -> tuple[pipeline.GridSpec, tuple[int, int]]:
+def view_settings(ctx: click.Context, o: dict, policy: object, tile: tuple[int, int],
+                  strict_grid: bool = True) -> tuple[pipeline.GridSpec, tuple[int, int]]:
     """Grid and observation size. A ScopeNet model takes its own, and a given one must be what
-    it was trained for (its tiles are fixed regions of its fixed-size input); other policies
+    it was trained for (its tiles are fixed regions of its fixed-size input; with
+    `strict_grid` off, a given --grid is for the other policies of an eval); other policies
     get `--grid`, by default sized per input to the detector's input (`tile`)."""
     (rows, cols), obs = o["grid"], o["obs_size"]
     grid = pipeline.GridSpec(rows, cols, o["overlap"], tile)
     if hasattr(policy, "obs_size"):
         given = {k for k in ("grid", "obs_size") if ctx.get_parameter_source(k).name != "DEFAULT"}
-        if "grid" in given and (rows, cols) != (policy.rows, policy.cols):
+        if strict_grid and "grid" in given and (rows, cols) != (policy.rows, policy.cols):
             raise ScopeError(f"--grid {grid.label}: the policy {policy.path} was trained for a "
                              f"{policy.rows}x{policy.cols} grid")
         if "obs_size" in given and tuple(obs) != tuple(policy.obs_size):
             raise ScopeError(f"--obs-size {obs[0]}x{obs[1]}: the policy {policy.path} takes "
                              f"{policy.obs_size[0]}x{policy.obs_size[1]} observations")
-        overlap = policy.overlap if "grid" not in given else o["overlap"]
+        overlap = o["overlap"] if "grid" in given and strict_grid else policy.overlap
         grid = pipeline.GridSpec(policy.rows, policy.cols, overlap, tile)
         obs = policy.obs_size
-    elif o["policy_model"] is not None:
-        log.warning(f"--policy-model {o['policy_model']}: not used by this policy (only by scopenet)")
     return grid, tuple(obs)
+
+
+def _unused_policy_model(o: dict, learned: bool) -> None:
+    if o["policy_model"] is not None and not learned:
+        log.warning(f"--policy-model {o['policy_model']}: not used by this policy (only by scopenet)")
 
 
 @main.command(epilog=EXAMPLES)
@@ -300,9 +305,10 @@ def _detect_batch(ctx: click.Context, inputs: list[str], output: Path, quiet: bo
     if not paths:
         raise ScopeError("no inputs given (pass files, folders, globs, or - for stdin)")
     detector = build_detector(o, o["detector"])
-    policy_options = _policy_options(o)
+    policy_options = _policy_options(o, detector.size)
     policy = make_policy(o["policy"], **policy_options)
     grid, obs_size = view_settings(ctx, o, policy, detector.size)
+    _unused_policy_model(o, hasattr(policy, "obs_size"))
     if (warning := check_opencv(o["tracker"])) is not None:
         log.warning(warning)
     models = {"detector": detector.path, "policy_model": getattr(policy, "path", None),
@@ -445,12 +451,20 @@ def evaluate(ctx: click.Context, data: tuple[Path, ...], detector: str, policies
         specs = list(policies or DEFAULT_EVAL_POLICIES)
         det = None if detector == "ideal" else build_detector(o, Path(detector) if detector else None)
         probe = next((s for s in specs if s.startswith("scopenet")), None)
-        policy_options = _policy_options(o)
+        policy_options = _policy_options(o, det.size if det is not None else IDEAL_TILE)
         view_policy = make_policy(probe, **policy_options) if probe else None
         for spec in specs:  # fail early on a bad name
             if spec.partition(":")[0] not in ("oracle", "random"):
                 make_policy(spec, **policy_options)
-        grid_spec, obs_size = view_settings(ctx, o, view_policy, det.size if det is not None else IDEAL_TILE)
+        tile = det.size if det is not None else IDEAL_TILE
+        learned_grid, obs_size = view_settings(ctx, o, view_policy, tile, strict_grid=False)
+        _unused_policy_model(o, view_policy is not None)
+        fixed_grid = pipeline.GridSpec(*o["grid"], o["overlap"], tile)
+
+        def grid_of(spec: str) -> pipeline.GridSpec:
+            """Each policy on its own grid, as `scope detect` would run it."""
+            return learned_grid if spec.startswith("scopenet") else fixed_grid
+
         if (warning := check_opencv(o["tracker"])) is not None:
             log.warning(warning)
         thresholds = [float(c) for c in _csv(containment) or []]
@@ -466,11 +480,11 @@ def evaluate(ctx: click.Context, data: tuple[Path, ...], detector: str, policies
     try:
         rows = []
         for spec in specs:
-            run = ev.run_policy(seqs, spec, det, lambda: build_tracker(o), grid_spec, obs_size,
+            run = ev.run_policy(seqs, spec, det, lambda: build_tracker(o), grid_of(spec), obs_size,
                                 policy_options=policy_options)
             rows.append(ev.score(run, seqs))
             log.info(f"{run.name}: AP@0.5 {rows[-1]['AP50']:.3f}, {run.stats.summary()['fps']} fps")
-        recall = ev.recall_rows(seqs, specs, grid_spec, obs_size, thresholds, policy_options) if ideal_recall else []
+        recall = ev.recall_rows(seqs, specs, grid_of, obs_size, thresholds, policy_options) if ideal_recall else []
     except ScopeError as exc:
         click.echo(f"scope: {exc}", err=True)
         ctx.exit(EXIT_INPUT_FAILED)

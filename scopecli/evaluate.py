@@ -71,14 +71,18 @@ class Recording(Policy):
     decoded ahead on another thread, so counting them would run ahead)."""
 
     def __init__(self, inner: Policy, observe: bool = False) -> None:
-        self.inner, self.name = inner, inner.name + ("+obs" if observe else "")
+        self.inner, self.name, self.observe = inner, inner.name + ("+obs" if observe else ""), observe
         self.needs_observation, self.uses_tiles = inner.needs_observation or observe, inner.uses_tiles
         self.last: Plan = SKIP
         self.index = -1
 
+    def fit(self, grid: TileGrid) -> TileGrid:
+        return self.inner.fit(grid)
+
     def reset(self, grid: TileGrid) -> None:
         super().reset(grid)
         self.inner.reset(grid)
+        self.needs_observation = self.inner.needs_observation or self.observe
 
     def plan(self, frame_index: int, observation: np.ndarray | None) -> Plan:
         self.index, self.last = frame_index, self.inner(frame_index, observation)
@@ -121,7 +125,8 @@ def ideal_recall(seq: Sequence, make: Callable[[Callable[[], np.ndarray]], Polic
         tracked_ids: set[int] = set()
         current = {"boxes": np.zeros((0, 4), np.float32)}
         policy = make(lambda: current["boxes"])
-        policy.reset(grid)
+        planned = policy.fit(grid)
+        policy.reset(planned)
         hit = total = keys = 0
         frames = iter(seq.frames) if policy.needs_observation else None
         for i, t in enumerate(seq.truth):
@@ -133,7 +138,7 @@ def ideal_recall(seq: Sequence, make: Callable[[Callable[[], np.ndarray]], Polic
             plan = policy(i, obs)
             keys += bool(plan)
             for k in plan:
-                tracked_ids |= t.ids_inside(region(grid, k), c)
+                tracked_ids |= t.ids_inside(region(planned, k), c)
             hit += len(tracked_ids & present)
             total += len(present)
         recall[c] = hit / total if total else 1.0
@@ -290,11 +295,11 @@ PIPELINE_COLUMNS = [("policy", "policy", ""), ("AP50", "AP@0.5", ".3f"), ("AP", 
                     ("ms_detect", "detect ms", ".1f"), ("ms_track", "track ms", ".1f"), ("ms_write", "write ms", ".1f")]
 
 
-def recall_rows(seqs: list[Sequence], specs: list[str], grid_spec, obs_size, thresholds=CONTAINMENT_THRESHOLDS,
+def recall_rows(seqs: list[Sequence], specs: list[str], grid_of: Callable, obs_size, thresholds=CONTAINMENT_THRESHOLDS,
                 policy_options: dict | None = None) -> list[dict[str, object]]:
     """Ideal-detector, ideal-tracker recall per policy: the learned ones given, then the fixed
     tile schedules given (round-robin, interval), round-robin and random at the learned policy's
-    key-frame ratio (25% without one), then the oracle."""
+    key-frame ratio (25% without one), then the oracle; `grid_of(spec)` is each one's grid."""
     learned = [s for s in specs if s.startswith("scopenet")]
     schedules = [s for s in specs if s.partition(":")[0] in ("round-robin", "interval")]
     rows: list[dict[str, object]] = []
@@ -302,7 +307,7 @@ def recall_rows(seqs: list[Sequence], specs: list[str], grid_spec, obs_size, thr
     def add(spec: str, ratio: float) -> float:
         results = []
         for seq in seqs:
-            grid = grid_spec.build(seq.frames.width, seq.frames.height, seq.name)
+            grid = grid_of(spec).build(seq.frames.width, seq.frames.height, seq.name)
             results.append((len(seq.truth), ideal_recall(
                 seq, lambda tracked: make_eval_policy(spec, seq, tracked, ratio, policy_options),
                 grid, obs_size, thresholds)))

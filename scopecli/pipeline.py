@@ -188,7 +188,7 @@ def run(
         for index, frame in enumerate(stream):
             clock.lap("decode")
             if grid is None:
-                grid = grid_spec.build(frame.shape[1], frame.shape[0], name, check=policy.uses_tiles)
+                grid = policy.fit(grid_spec.build(frame.shape[1], frame.shape[0], name, check=policy.uses_tiles))
                 stats.grid = f"{grid.rows}x{grid.cols}"
                 policy.reset(grid)
             tracks = tracker.advance(frame)

@@ -1,6 +1,6 @@
 """Scheduling policies: on each frame, where (if anywhere) the detector looks.
 
-A policy is any object with `needs_observation`, `reset(grid)` and
+A policy is any object with `needs_observation`, `fit(grid)`, `reset(grid)` and
 `__call__(frame_index, observation) -> plan`, where a plan is a tuple of tile indices
 (`FULL_FRAME` for the whole frame downsampled); the empty tuple skips detection. A new
 schedule is a few lines: subclass `Policy` and write `plan`.
@@ -8,12 +8,16 @@ schedule is a few lines: subclass `Policy` and write `plan`.
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import numpy as np
 
 from scopecli.errors import ScopeError
-from scopecli.tiles import FULL_FRAME, TileGrid
+from scopecli.observation import Letterbox
+from scopecli.tiles import FULL_FRAME, TileGrid, grid_for
+
+log = logging.getLogger("scope")
 
 Plan = tuple[int, ...]
 SKIP: Plan = ()
@@ -25,6 +29,11 @@ class Policy:
     name = "policy"
     needs_observation = False
     uses_tiles = True
+
+    def fit(self, grid: TileGrid) -> TileGrid:
+        """The grid this policy plans on, given the run's grid for an input's frames (the
+        same one, but for a learned policy that does not suit those frames: `Floor`)."""
+        return grid
 
     def reset(self, grid: TileGrid) -> None:
         self.grid = grid
@@ -73,40 +82,83 @@ class RoundRobin(Policy):
         return ((frame_index // self.every) % len(self.grid),)
 
 
-class LookFloor(Policy):
-    """A floor under a learned policy: no tile goes unvisited for more than `gap` frames.
+class Floor(Policy):
+    """The floor under a learned policy, so that on any footage it does at least what the
+    fixed schedule it replaces (round-robin:4) does.
 
-    A learned policy fails silently on footage unlike its training data: it sees nothing
-    worth a look and stops zooming, or keeps zooming into one tile where the detector finds
-    nothing, and then nothing new is ever found elsewhere. Whenever some tile has not been
-    looked at for `gap` frames, the floor looks there on this frame too: in place of a skip,
-    or beside the policy's own zoom (two tiles on that frame). It never defers a look the
-    policy asked for: measured, a floor that replaced the policy's zoom lost recall where the
-    policy works. Tiles start staggered, so a policy that never zooms becomes round-robin with
-    a key-frame every gap/tiles frames; one that looks around by itself is never overruled.
-    The gap is at least the number of tiles (one forced look per frame). The learned policy's
-    own attributes (model path, grid, observation size) read through.
+    1. **Frames it was not made for.** A policy trained on 640x360 views of 1080p footage
+       picks among fixed regions of its observation. On a frame whose tiles on its grid
+       would be upscaled into the detector (1024x540: 341x270 tiles, 1.9x), or whose aspect
+       leaves more than a fifth of the observation as letterbox bars (4:1 strips, portrait),
+       its picks are worse than a fixed schedule on native tiles (measured: README, "The
+       floor"). There it gives way, with a warning, to round-robin:4 on the auto grid
+       (`tiles.grid_for`).
+    2. **Looking nowhere.** A learned policy fails silently on footage unlike its training
+       data: it sees nothing worth a look and stops zooming, or keeps zooming into one tile
+       where the detector finds nothing. Whenever some tile has not been looked at for `gap`
+       frames (0: never), the floor looks there on this frame too: in place of a skip, or
+       beside the policy's own zoom (two tiles on that frame). It never defers a look the
+       policy asked for: measured, a floor that replaced the policy's zoom lost recall where
+       the policy works. Tiles start staggered, so a policy that never zooms becomes
+       round-robin with a key-frame every gap/tiles frames; one that looks around by itself
+       is never overruled. The gap is at least the number of tiles.
+
+    The learned policy's own attributes (model path, grid, observation size) read through.
     """
 
-    def __init__(self, inner: Policy, gap: int) -> None:
-        self.inner, self.gap, self.name = inner, gap, inner.name
+    def __init__(self, inner: Policy, gap: int, detector_input: tuple[int, int] = (640, 640)) -> None:
+        self.inner, self.gap, self.name, self.detector_input = inner, gap, inner.name, detector_input
         self.needs_observation, self.uses_tiles = inner.needs_observation, inner.uses_tiles
+        self.fallback: Policy | None = None
 
     def __getattr__(self, name: str) -> object:
         if name == "inner":  # not set yet: no recursion
             raise AttributeError(name)
         return getattr(self.inner, name)
 
+    def misfit(self, grid: TileGrid) -> str | None:
+        """Why the learned policy does not suit frames of this grid, or None."""
+        tw, th = grid.tile_size
+        side = max(self.detector_input)
+        if max(tw, th) < 0.8 * side:
+            return f"its {grid.rows}x{grid.cols} tiles would be {tw}x{th}, upscaled {side / max(tw, th):.1f}x into the detector"
+        ow, oh = getattr(self.inner, "obs_size", (grid.width, grid.height))
+        box = Letterbox.fit(grid.width, grid.height, (ow, oh))
+        filled = (ow - 2 * box.pad_x) * (oh - 2 * box.pad_y) / (ow * oh)
+        if filled < 0.8:
+            return f"{grid.width}x{grid.height} frames fill {filled:.0%} of its {ow}x{oh} observation"
+        return None
+
+    def fit(self, grid: TileGrid) -> TileGrid:
+        reason = self.misfit(grid)
+        self.fallback = None
+        if reason is None:
+            return grid
+        rows, cols = grid_for(grid.width, grid.height, self.detector_input)
+        auto = TileGrid(grid.width, grid.height, rows, cols)
+        self.fallback = RoundRobin(4)
+        log.warning(f"the {self.name} policy does not suit these frames ({reason}): "
+                    f"round-robin:4 on a {rows}x{cols} grid instead")
+        return auto
+
     def reset(self, grid: TileGrid) -> None:
         super().reset(grid)
+        self.needs_observation = self.fallback is None and self.inner.needs_observation
+        if self.fallback is not None:
+            self.fallback.reset(grid)
+            return
         self.inner.reset(grid)
         n = len(grid)
-        self.effective_gap = max(self.gap, n)
+        self.effective_gap = max(self.gap, n) if self.gap else 0
         # tile k is first due at frame k * gap / n
         self.last_look = np.array([k * self.effective_gap // n - self.effective_gap for k in range(n)])
 
     def plan(self, frame_index: int, observation: np.ndarray | None) -> Plan:
+        if self.fallback is not None:
+            return self.fallback(frame_index, observation)
         plan = self.inner(frame_index, observation)
+        if not self.effective_gap:
+            return plan
         stale = frame_index - self.last_look
         oldest = int(np.argmax(stale))
         if stale[oldest] >= self.effective_gap and oldest not in plan:
@@ -135,9 +187,9 @@ DEFAULT_LOOK_GAP = 24
 
 
 def make_policy(spec: str, model: str | Path | None = None, providers: list[str] | None = None,
-                max_look_gap: int = DEFAULT_LOOK_GAP) -> Policy:
-    """Build a policy from its command-line name (see POLICY_NAMES); a learned one gets the
-    `LookFloor` of `max_look_gap` frames (0: none)."""
+                max_look_gap: int = DEFAULT_LOOK_GAP, detector_input: tuple[int, int] = (640, 640)) -> Policy:
+    """Build a policy from its command-line name (see POLICY_NAMES); a learned one stands on
+    a `Floor` (`max_look_gap` 0: no look gap; the fallback on unsuited frames stays)."""
     name, _, arg = spec.partition(":")
     arg = arg or None
     if name == "scopenet":
@@ -146,8 +198,7 @@ def make_policy(spec: str, model: str | Path | None = None, providers: list[str]
         model = model or shipped_policy()
         if model is None:
             raise ScopeError("policy 'scopenet' needs a model: pass --policy-model policy.onnx (none ships with this installation)")
-        learned = ScopeNetPolicy(model, providers)
-        return LookFloor(learned, max_look_gap) if max_look_gap else learned
+        return Floor(ScopeNetPolicy(model, providers), max_look_gap, detector_input)
     if name == "full-frame" and arg is None:
         return FullFrame()
     if name == "tiles" and arg is None:

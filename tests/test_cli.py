@@ -208,7 +208,7 @@ def test_scopenet_policy_runs_end_to_end_on_the_tracker_marks(tmp_path, detector
     clip = tmp_path / "grey"  # lossless neutral grey: blue == green, so only marks move the logits
     clip.mkdir()
     for i in range(12):
-        cv2.imwrite(str(clip / f"{i + 1:07d}.png"), np.full((240, 320, 3), 128, np.uint8))
+        cv2.imwrite(str(clip / f"{i + 1:07d}.png"), np.full((180, 320, 3), 128, np.uint8))  # 16:9, as the policy
     result = run([clip, "-o", tmp_path / "o", "--policy", "scopenet", "--policy-model", policy, "--max-look-gap", "0"],
                  detector)  # the policy alone: no floor
     assert result.exit_code == 0, result.stderr

@@ -98,9 +98,9 @@ class _Scripted:
 
 
 def _looks(policy, frames=240):
-    from scopecli.policies import LookFloor
+    from scopecli.policies import Floor
 
-    floor = LookFloor(policy, gap=24)
+    floor = Floor(policy, gap=24)
     floor.reset(TileGrid(1920, 1080))
     return [floor(i, None) for i in range(frames)]
 
@@ -132,17 +132,38 @@ def test_look_floor_never_overrules_a_policy_that_looks_around():
     assert _looks(_Scripted(inner)) == inner
 
 
-def test_scopenet_gets_the_floor_unless_it_is_switched_off(tmp_path):
-    from scopecli.policies import LookFloor
+def test_scopenet_stands_on_the_floor_and_gap_0_leaves_it_alone(tmp_path):
+    from scopecli.policies import DEFAULT_LOOK_GAP, Floor
 
     path = scopenet_model(tmp_path / "p.onnx", np.array([9, 0, 0, 0, 0, 0, 0], np.float32), np.zeros((7, 3), np.float32))
     floored, bare = make_policy("scopenet", path), make_policy("scopenet", path, max_look_gap=0)
-    assert isinstance(floored, LookFloor) and isinstance(bare, ScopeNetPolicy)
-    assert floored.obs_size == bare.obs_size == (64, 36) and floored.path == path  # metadata reads through
-    grid = TileGrid(320, 180)
-    floored.reset(grid)
+    assert isinstance(floored, Floor) and isinstance(floored.inner, ScopeNetPolicy)
+    assert floored.obs_size == (64, 36) and floored.path == path  # metadata reads through
     obs = np.zeros((36, 64, 3), np.uint8)
-    from scopecli.policies import DEFAULT_LOOK_GAP
+    for policy, looks in ((floored, 96 * 6 // DEFAULT_LOOK_GAP), (bare, 0)):  # an always-skip model
+        grid = policy.fit(TileGrid(1920, 1080))
+        policy.reset(grid)
+        assert sum(bool(policy(i, obs)) for i in range(96)) == looks
 
-    looks = sum(bool(floored(i, obs)) for i in range(96))
-    assert looks == 96 * 6 // DEFAULT_LOOK_GAP  # an always-skip model: the floor's looks only
+
+@pytest.mark.parametrize("size,grid,why", [((1024, 540), (1, 2), "tiles would be 341x341, upscaled 1.9x"),
+                                           ((1764, 430), (1, 3), "1764x430 frames fill 44% of its 64x36 observation"),
+                                           ((1080, 1920), (3, 2), "1080x1920 frames fill 31%")])
+def test_frames_the_policy_was_not_made_for_get_round_robin_on_native_tiles(tmp_path, size, grid, why, caplog):
+    import logging
+
+    path = scopenet_model(tmp_path / "p.onnx", np.array([0, 0, 9, 0, 0, 0, 0], np.float32), np.zeros((7, 3), np.float32))
+    policy = make_policy("scopenet", path)
+    logging.getLogger("scope").addHandler(caplog.handler)
+    try:
+        planned = policy.fit(TileGrid(*size, 2, 3))
+    finally:
+        logging.getLogger("scope").removeHandler(caplog.handler)
+    assert (planned.rows, planned.cols) == grid and why in caplog.text and "round-robin:4" in caplog.text
+    policy.reset(planned)
+    assert not policy.needs_observation  # the learned policy does not run at all
+    assert [policy(i, None) for i in range(9)] == [(0,), (), (), (), (1 % len(planned),), (), (), (), (2 % len(planned),)]
+    fits = policy.fit(TileGrid(1920, 1080, 2, 3))  # 1080p: the learned policy, its own grid
+    assert (fits.rows, fits.cols) == (2, 3)
+    policy.reset(fits)
+    assert policy.needs_observation and policy(0, np.zeros((36, 64, 3), np.uint8))[0] == 1  # the policy's own pick
