@@ -177,7 +177,8 @@ VIEW_OPTIONS = [
     click.option("--policy-model", type=click.Path(exists=True, dir_okay=False, path_type=Path),
                  help="ScopeNet ONNX model for --policy scopenet [default: the shipped one, if any]."),
     click.option("--max-look-gap", type=click.IntRange(0), default=DEFAULT_LOOK_GAP, show_default=True,
-                 help="scopenet: look at any tile unvisited for this many frames (a floor under the learned policy; 0: none)."),
+                 help="scopenet's floor: look at any tile unvisited for this many frames, and use round-robin:4 on "
+                      "frames the policy was not made for (0: no floor, the policy alone)."),
     click.option("--grid", type=GRID, default="auto", show_default=True,
                  help="Zoom grid, ROWSxCOLS; auto: tiles of about the detector's input at full resolution (2x3 on 1080p). "
                       "scopenet uses the grid it was trained for."),

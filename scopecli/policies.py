@@ -96,7 +96,7 @@ class Floor(Policy):
     2. **Looking nowhere.** A learned policy fails silently on footage unlike its training
        data: it sees nothing worth a look and stops zooming, or keeps zooming into one tile
        where the detector finds nothing. Whenever some tile has not been looked at for `gap`
-       frames (0: never), the floor looks there on this frame too: in place of a skip, or
+       frames, the floor looks there on this frame too: in place of a skip, or
        beside the policy's own zoom (two tiles on that frame). It never defers a look the
        policy asked for: measured, a floor that replaced the policy's zoom lost recall where
        the policy works. Tiles start staggered, so a policy that never zooms becomes
@@ -149,7 +149,7 @@ class Floor(Policy):
             return
         self.inner.reset(grid)
         n = len(grid)
-        self.effective_gap = max(self.gap, n) if self.gap else 0
+        self.effective_gap = max(self.gap, n)
         # tile k is first due at frame k * gap / n
         self.last_look = np.array([k * self.effective_gap // n - self.effective_gap for k in range(n)])
 
@@ -157,8 +157,6 @@ class Floor(Policy):
         if self.fallback is not None:
             return self.fallback(frame_index, observation)
         plan = self.inner(frame_index, observation)
-        if not self.effective_gap:
-            return plan
         stale = frame_index - self.last_look
         oldest = int(np.argmax(stale))
         if stale[oldest] >= self.effective_gap and oldest not in plan:
@@ -189,7 +187,7 @@ DEFAULT_LOOK_GAP = 24
 def make_policy(spec: str, model: str | Path | None = None, providers: list[str] | None = None,
                 max_look_gap: int = DEFAULT_LOOK_GAP, detector_input: tuple[int, int] = (640, 640)) -> Policy:
     """Build a policy from its command-line name (see POLICY_NAMES); a learned one stands on
-    a `Floor` (`max_look_gap` 0: no look gap; the fallback on unsuited frames stays)."""
+    a `Floor` with this look gap (0: no floor, the learned policy alone)."""
     name, _, arg = spec.partition(":")
     arg = arg or None
     if name == "scopenet":
@@ -198,7 +196,8 @@ def make_policy(spec: str, model: str | Path | None = None, providers: list[str]
         model = model or shipped_policy()
         if model is None:
             raise ScopeError("policy 'scopenet' needs a model: pass --policy-model policy.onnx (none ships with this installation)")
-        return Floor(ScopeNetPolicy(model, providers), max_look_gap, detector_input)
+        learned = ScopeNetPolicy(model, providers)
+        return Floor(learned, max_look_gap, detector_input) if max_look_gap else learned
     if name == "full-frame" and arg is None:
         return FullFrame()
     if name == "tiles" and arg is None:

@@ -132,12 +132,12 @@ def test_look_floor_never_overrules_a_policy_that_looks_around():
     assert _looks(_Scripted(inner)) == inner
 
 
-def test_scopenet_stands_on_the_floor_and_gap_0_leaves_it_alone(tmp_path):
+def test_scopenet_stands_on_the_floor_and_gap_0_runs_it_alone(tmp_path):
     from scopecli.policies import DEFAULT_LOOK_GAP, Floor
 
     path = scopenet_model(tmp_path / "p.onnx", np.array([9, 0, 0, 0, 0, 0, 0], np.float32), np.zeros((7, 3), np.float32))
     floored, bare = make_policy("scopenet", path), make_policy("scopenet", path, max_look_gap=0)
-    assert isinstance(floored, Floor) and isinstance(floored.inner, ScopeNetPolicy)
+    assert isinstance(floored, Floor) and isinstance(bare, ScopeNetPolicy)
     assert floored.obs_size == (64, 36) and floored.path == path  # metadata reads through
     obs = np.zeros((36, 64, 3), np.uint8)
     for policy, looks in ((floored, 96 * 6 // DEFAULT_LOOK_GAP), (bare, 0)):  # an always-skip model
