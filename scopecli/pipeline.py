@@ -64,6 +64,7 @@ class RunStats:
     seconds: dict[str, float] = field(default_factory=lambda: dict.fromkeys(STAGES, 0.0))
     wall: float = 0.0
     grid: str = ""  # rows x cols the run zoomed on
+    fallback: str = ""  # the fixed schedule that ran instead of a learned policy, if one did
 
     def add(self, other: RunStats) -> None:
         """Accumulate another run's counts (several sequences scored as one)."""
@@ -77,6 +78,7 @@ class RunStats:
         return {
             "frames": self.frames,
             **({"grid": self.grid} if self.grid else {}),
+            **({"fallback": self.fallback} if self.fallback else {}),
             "keyframe_ratio": round(self.keyframes / n, 4),
             "detector_calls": self.detector_calls,
             "detector_calls_per_frame": round(self.detector_calls / n, 4),
@@ -190,6 +192,7 @@ def run(
             if grid is None:
                 grid = policy.fit(grid_spec.build(frame.shape[1], frame.shape[0], name, check=policy.uses_tiles))
                 stats.grid = f"{grid.rows}x{grid.cols}"
+                stats.fallback = getattr(getattr(policy, "fallback", None), "name", "")
                 policy.reset(grid)
             tracks = tracker.advance(frame)
             clock.lap("track")

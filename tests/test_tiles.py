@@ -115,4 +115,12 @@ def test_auto_grid_in_detect_follows_the_frame_and_the_detector(tmp_path, detect
     assert calls("--policy", "tiles") == ("9x16", 144)
     assert calls("--policy", "tiles", "--grid", "1x2") == ("1x2", 2)
     policy = scopenet_model(tmp_path / "p.onnx", np.zeros(7, np.float32), np.zeros((7, 3), np.float32))
-    assert calls("--policy", "scopenet", "--policy-model", policy)[0] == "2x3"  # the grid it was trained for
+    assert calls("--policy", "scopenet", "--policy-model", policy, "--max-look-gap", "0")[0] == "2x3"  # its own grid
+    # on its floor: 1024x540 suits it (no upscale for a 64 px input, close to its 16:9 view) ...
+    assert calls("--policy", "scopenet", "--policy-model", policy)[0] == "2x3"
+    # ... a square clip does not: round-robin:4 on the auto grid runs instead, and the summary says so
+    square = write_video(tmp_path / "square.mp4", frames=2, size=(480, 480))
+    result = CliRunner().invoke(main, ["detect", str(square), "-o", str(tmp_path / "o"), "--detector", str(detector),
+                                       "--no-video", "-q", "--policy", "scopenet", "--policy-model", str(policy)])
+    record = json.loads(result.stdout)
+    assert record["fallback"] == "round-robin:4" and record["grid"] == "8x8" and "does not suit" in result.stderr
