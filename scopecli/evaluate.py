@@ -319,14 +319,20 @@ def recall_rows(seqs: list[Sequence], specs: list[str], grid_of: Callable, obs_s
         rows.append(row)
         return float(row["keyframe_ratio"])
 
-    reference = 0.25
-    for spec in learned:
-        reference = max(add(spec, reference), 0.01)  # a policy that never zooms has no ratio to match
-    matched = f"round-robin:{max(1, round(1 / max(reference, 1e-6)))}"
+    def matched(ratio: float) -> str:
+        return f"round-robin:{max(1, round(1 / max(ratio, 1e-6)))}"
+
+    reference, done = 0.25, set()
+    for spec in learned:  # each learned policy (one per skip threshold: its compute curve) beside
+        reference = max(add(spec, reference), 0.01)  # round-robin at its key-frame ratio
+        if len(learned) > 1 and matched(reference) not in done:
+            done.add(matched(reference))
+            add(matched(reference), reference)
     for spec in schedules:
-        if spec != matched:
+        if spec not in done and spec != matched(reference):
             add(spec, reference)
-    add(matched, reference)
+    if matched(reference) not in done:
+        add(matched(reference), reference)
     add("random", reference)
     add("oracle", reference)
     return rows

@@ -167,6 +167,16 @@ class Floor(Policy):
         return plan
 
 
+def _threshold(spec: str, text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = -1.0
+    if not 0 < value < 1:
+        raise ScopeError(f"policy {spec!r}: the skip threshold must be a probability between 0 and 1, e.g. scopenet:0.7")
+    return value
+
+
 def _every(spec: str, text: str | None, default: int | None) -> int:
     if text is None:
         if default is None:
@@ -177,7 +187,7 @@ def _every(spec: str, text: str | None, default: int | None) -> int:
     return int(text)
 
 
-POLICY_NAMES = ("scopenet", "full-frame", "tiles", "tiles+full", "interval:N", "round-robin[:N]")
+POLICY_NAMES = ("scopenet[:P]", "full-frame", "tiles", "tiles+full", "interval:N", "round-robin[:N]")
 # Frames. With the 2x3 grid, a policy that never zooms then becomes round-robin:4, the fixed
 # schedule it replaced: chosen on validation sequences as the largest gap that keeps the
 # weakest one at round-robin:4's recall (benchmarks/bench_floor.py; README, "The shipped policy").
@@ -191,12 +201,12 @@ def make_policy(spec: str, model: str | Path | None = None, providers: list[str]
     name, _, arg = spec.partition(":")
     arg = arg or None
     if name == "scopenet":
-        from scopecli.scopenet import ScopeNetPolicy, shipped_policy
+        from scopecli.scopenet import SKIP_THRESHOLD, ScopeNetPolicy, shipped_policy
 
         model = model or shipped_policy()
         if model is None:
             raise ScopeError("policy 'scopenet' needs a model: pass --policy-model policy.onnx (none ships with this installation)")
-        learned = ScopeNetPolicy(model, providers)
+        learned = ScopeNetPolicy(model, providers, _threshold(spec, arg) if arg else SKIP_THRESHOLD)
         return Floor(learned, max_look_gap, detector_input) if max_look_gap else learned
     if name == "full-frame" and arg is None:
         return FullFrame()

@@ -23,13 +23,18 @@ def shipped_policy() -> Path | None:
         return None
 
 
-def decide(logits: np.ndarray) -> Plan:
-    """Skip when the policy gives skipping at least half its probability, else the most
-    probable tile. A plain argmax over all actions under-zooms: when the policy is sure a zoom
-    is due but unsure where, the tiles split the zoom probability and skip wins."""
+SKIP_THRESHOLD = 0.5  # the default of `decide`, and of `scopenet:P`
+
+
+def decide(logits: np.ndarray, threshold: float = SKIP_THRESHOLD) -> Plan:
+    """Skip when the policy gives skipping at least `threshold` of its probability, else the
+    most probable tile. A plain argmax over all actions under-zooms: when the policy is sure
+    a zoom is due but unsure where, the tiles split the zoom probability and skip wins. The
+    threshold is the run-time compute knob: above 0.5 the policy looks unless it is surer
+    that nothing is due, below it looks only when it is surer that something is."""
     p = np.exp(logits - logits.max())
     p /= p.sum()
-    return SKIP if p[0] >= 0.5 else (int(np.argmax(p[1:])),)
+    return SKIP if p[0] >= threshold else (int(np.argmax(p[1:])),)
 
 
 class ScopeNetPolicy(Policy):
@@ -38,8 +43,11 @@ class ScopeNetPolicy(Policy):
     name = "scopenet"
     needs_observation = True
 
-    def __init__(self, path: str | Path, providers: list[str] | None = None) -> None:
+    def __init__(self, path: str | Path, providers: list[str] | None = None, threshold: float = SKIP_THRESHOLD) -> None:
         path = Path(path)
+        self.threshold = threshold
+        if threshold != SKIP_THRESHOLD:
+            self.name = f"scopenet:{threshold:g}"
         if not path.is_file():
             raise ScopeError(f"{path}: policy model not found")
         chosen = execution_providers(providers, path)
@@ -76,4 +84,4 @@ class ScopeNetPolicy(Policy):
     def plan(self, frame_index: int, observation: np.ndarray | None) -> Plan:
         x = observation.transpose(2, 0, 1)[None].astype(np.float32) / 255.0
         logits, self.h, self.c = self.session.run(["logits", "h1", "c1"], {"observation": x, "h0": self.h, "c0": self.c})
-        return decide(logits[0])
+        return decide(logits[0], self.threshold)

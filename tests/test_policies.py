@@ -167,3 +167,35 @@ def test_frames_the_policy_was_not_made_for_get_round_robin_on_native_tiles(tmp_
     assert (fits.rows, fits.cols) == (2, 3)
     policy.reset(fits)
     assert policy.needs_observation and policy(0, np.zeros((36, 64, 3), np.uint8))[0] == 1  # the policy's own pick
+
+
+def test_the_skip_threshold_moves_the_policy_along_its_compute_curve(tmp_path):
+    from scopecli.scopenet import decide
+
+    logits = np.log(np.array([0.6, 0.3, 0.1, 0, 0, 0, 0]) + 1e-9)  # 60% sure a skip is right
+    assert decide(logits) == SKIP
+    assert decide(logits, threshold=0.7) == (0,)  # asks for more certainty to skip: looks
+    path = scopenet_model(tmp_path / "p.onnx", np.zeros(7, np.float32), np.zeros((7, 3), np.float32))
+    eager = make_policy("scopenet:0.7", path, max_look_gap=0)
+    assert eager.threshold == 0.7 and eager.name == "scopenet:0.7"
+    for bad in ("scopenet:1.5", "scopenet:often", "scopenet:0"):
+        with pytest.raises(ScopeError, match="skip threshold must be a probability between 0 and 1"):
+            make_policy(bad, path)
+
+
+def test_eval_puts_each_threshold_beside_round_robin_at_its_key_frame_ratio(tmp_path):
+    from scopecli.evaluate import recall_rows
+    from scopecli.pipeline import GridSpec
+    from scopecli.synth import ProceduralScene, write_visdrone
+    from scopecli.datasets import open_dataset
+
+    write_visdrone(tmp_path, "s", ProceduralScene(640, 360, 12, seed=2, size_range=(14, 24), roads=True, frames_hint=24), 24,
+                   video=False)
+    seqs = open_dataset(tmp_path)
+    skip_bias = np.array([0.4, 0, 0, 0, 0, 0, 0], np.float32)  # p(skip) about 0.2: zooms at 0.5, not at 0.1
+    path = scopenet_model(tmp_path / "p.onnx", skip_bias, np.zeros((7, 3), np.float32))
+    rows = recall_rows(seqs, ["scopenet:0.1", "scopenet"], lambda spec: GridSpec(2, 3), (64, 36), (0.5,),
+                       {"model": path, "max_look_gap": 0})
+    names = [r["policy"] for r in rows]
+    assert names[:4] == ["scopenet:0.1", "round-robin:100", "scopenet", "round-robin:1"]  # never / always zooms
+    assert rows[0]["keyframe_ratio"] == 0 and rows[2]["keyframe_ratio"] == 1
