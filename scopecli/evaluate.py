@@ -77,7 +77,9 @@ class Recording(Policy):
         self.index = -1
 
     def fit(self, grid: TileGrid) -> TileGrid:
-        return self.inner.fit(grid)
+        planned = self.inner.fit(grid)
+        self.fallback = self.inner.fallback
+        return planned
 
     def reset(self, grid: TileGrid) -> None:
         super().reset(grid)
@@ -303,8 +305,11 @@ def recall_rows(seqs: list[Sequence], specs: list[str], grid_of: Callable, obs_s
     learned = [s for s in specs if s.startswith("scopenet")]
     schedules = [s for s in specs if s.partition(":")[0] in ("round-robin", "interval")]
     rows: list[dict[str, object]] = []
+    added: dict[str, float] = {}  # spec -> its key-frame ratio: each policy is one row
 
     def add(spec: str, ratio: float) -> float:
+        if spec in added:
+            return added[spec]
         results = []
         for seq in seqs:
             grid = grid_of(spec).build(seq.frames.width, seq.frames.height, seq.name)
@@ -317,22 +322,21 @@ def recall_rows(seqs: list[Sequence], specs: list[str], grid_of: Callable, obs_s
         for c in thresholds:
             row[f"recall@{c:.1f}"] = sum(n * r.recall[c] for n, r in results) / frames
         rows.append(row)
-        return float(row["keyframe_ratio"])
+        added[spec] = float(row["keyframe_ratio"])
+        return added[spec]
 
     def matched(ratio: float) -> str:
         return f"round-robin:{max(1, round(1 / max(ratio, 1e-6)))}"
 
-    reference, done = 0.25, set()
-    for spec in learned:  # each learned policy (one per skip threshold: its compute curve) beside
-        reference = max(add(spec, reference), 0.01)  # round-robin at its key-frame ratio
-        if len(learned) > 1 and matched(reference) not in done:
-            done.add(matched(reference))
+    reference = 0.25
+    for spec in learned:
+        reference = max(add(spec, reference), 0.01)  # a policy that never zooms has no ratio to match
+        if len(learned) > 1:  # a compute curve (scopenet:P): each point beside round-robin at its ratio
             add(matched(reference), reference)
     for spec in schedules:
-        if spec not in done and spec != matched(reference):
+        if spec != matched(reference):
             add(spec, reference)
-    if matched(reference) not in done:
-        add(matched(reference), reference)
+    add(matched(reference), reference)
     add("random", reference)
     add("oracle", reference)
     return rows

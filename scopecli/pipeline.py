@@ -192,7 +192,7 @@ def run(
             if grid is None:
                 grid = policy.fit(grid_spec.build(frame.shape[1], frame.shape[0], name, check=policy.uses_tiles))
                 stats.grid = f"{grid.rows}x{grid.cols}"
-                stats.fallback = getattr(getattr(policy, "fallback", None), "name", "")
+                stats.fallback = policy.fallback.name if policy.fallback is not None else ""
                 policy.reset(grid)
             tracks = tracker.advance(frame)
             clock.lap("track")

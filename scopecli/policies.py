@@ -29,6 +29,7 @@ class Policy:
     name = "policy"
     needs_observation = False
     uses_tiles = True
+    fallback: Policy | None = None  # the fixed schedule running in this policy's place, if any (`Floor`)
 
     def fit(self, grid: TileGrid) -> TileGrid:
         """The grid this policy plans on, given the run's grid for an input's frames (the
@@ -88,7 +89,7 @@ class Floor(Policy):
 
     1. **Frames it was not made for.** A policy trained on 640x360 views of 1080p footage
        picks among fixed regions of its observation. On a frame whose tiles on its grid
-       would be upscaled into the detector (1024x540: 341x270 tiles, 1.9x), or whose aspect
+       would be upscaled into the detector (1024x540: 341x341 tiles, 1.9x), or whose aspect
        leaves more than a fifth of the observation as letterbox bars (4:1 strips, portrait),
        its picks are worse than a fixed schedule on native tiles (measured: README, "The
        floor"). There it gives way, with a warning, to round-robin:4 on the auto grid
@@ -109,7 +110,6 @@ class Floor(Policy):
     def __init__(self, inner: Policy, gap: int, detector_input: tuple[int, int] = (640, 640)) -> None:
         self.inner, self.gap, self.name, self.detector_input = inner, gap, inner.name, detector_input
         self.needs_observation, self.uses_tiles = inner.needs_observation, inner.uses_tiles
-        self.fallback: Policy | None = None
 
     def __getattr__(self, name: str) -> object:
         if name == "inner":  # not set yet: no recursion
@@ -171,7 +171,7 @@ def _threshold(spec: str, text: str) -> float:
     try:
         value = float(text)
     except ValueError:
-        value = -1.0
+        value = float("nan")  # refused below, as out of range is
     if not 0 < value < 1:
         raise ScopeError(f"policy {spec!r}: the skip threshold must be a probability between 0 and 1, e.g. scopenet:0.7")
     return value
@@ -190,7 +190,7 @@ def _every(spec: str, text: str | None, default: int | None) -> int:
 POLICY_NAMES = ("scopenet[:P]", "full-frame", "tiles", "tiles+full", "interval:N", "round-robin[:N]")
 # Frames. With the 2x3 grid, a policy that never zooms then becomes round-robin:4, the fixed
 # schedule it replaced: chosen on validation sequences as the largest gap that keeps the
-# weakest one at round-robin:4's recall (benchmarks/bench_floor.py; README, "The shipped policy").
+# weakest one at round-robin:4's recall (benchmarks/bench_floor.py; README, "The floor").
 DEFAULT_LOOK_GAP = 24
 
 
