@@ -77,9 +77,11 @@ class Recording(Policy):
         self.index = -1
 
     def fit(self, grid: TileGrid) -> TileGrid:
-        planned = self.inner.fit(grid)
-        self.fallback = self.inner.fallback
-        return planned
+        return self.inner.fit(grid)
+
+    @property
+    def fallback(self) -> Policy | None:
+        return self.inner.fallback
 
     def reset(self, grid: TileGrid) -> None:
         super().reset(grid)
@@ -123,11 +125,12 @@ def ideal_recall(seq: Sequence, make: Callable[[Callable[[], np.ndarray]], Polic
     reads it, learned policies see them as marks in their observation).
     """
     recall, keys = {}, 0
+    current = {"boxes": np.zeros((0, 4), np.float32)}
+    policy = make(lambda: current["boxes"])  # built and fitted once; reset for each threshold
+    planned = policy.fit(grid)
     for c in thresholds:
         tracked_ids: set[int] = set()
-        current = {"boxes": np.zeros((0, 4), np.float32)}
-        policy = make(lambda: current["boxes"])
-        planned = policy.fit(grid)
+        current["boxes"] = np.zeros((0, 4), np.float32)
         policy.reset(planned)
         hit = total = keys = 0
         frames = iter(seq.frames) if policy.needs_observation else None

@@ -127,8 +127,11 @@ class _LineWriter:
     """Shared base of the text formats: one line per track per frame."""
 
     def __init__(self, target: Path) -> None:
-        self.target = target
         self.file = AtomicFile(target)
+
+    @property
+    def target(self) -> Path:
+        return self.file.target
 
     def finish(self) -> list[tuple[Path, Path]]:
         return self.file.finish()
@@ -314,10 +317,6 @@ class BackgroundWriters:
         self.error: BaseException | None = None
         self.thread = threading.Thread(target=self._run, daemon=True, name="scope-writers")
         self.thread.start()
-
-    @property
-    def targets(self) -> list[Path]:
-        return [w.target for w in self.writers]
 
     def _run(self) -> None:
         while (item := self.queue.get()) is not None:
