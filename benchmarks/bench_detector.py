@@ -1,15 +1,16 @@
 """The shipped vehicle detector against YOLOX-Nano on held-out real aerial frames.
 
-Held out from the detector's training (split by sequence): KIT AIS MunichStreet02 (20
-consecutive frames, 1284x377) and DJI-00760 (11 frames of a 1080p drone video). Each frame
-is scored twice per detector: as the pipeline's 2x3 tiles (each tile at its own size, the
-truth cropped to it), and whole (letterboxed into the network input). AP@0.5 is
+Held out from the detector's training (split by source and sequence): KIT AIS
+MunichStreet02 (20 consecutive frames, 1284x377), DJI-00760 (11 frames of a 1080p drone
+video) and HIT-UAV val (139 thermal frames, 640x512). Each frame is scored twice per
+detector: as `tiles` runs it (the auto grid's native tiles for that detector's input, boxes
+merged back into the frame), and whole (letterboxed into the network input). AP@0.5 is
 class-agnostic over all labelled vehicles; YOLOX-Nano keeps its car, truck and bus classes,
 merged. Latency: median per call on one core at each model's default threshold (0.5 named
 in the shipped model, 0.25 for YOLOX), resize and NMS included, and of the network alone;
 both detectors in the same run.
 Data: KIT AIS Data Set (CC-BY 3.0); DJI images by Yauhen Kharuzhy and the Minsk OSM
-community (CC-BY-SA).
+community (CC-BY-SA); HIT-UAV (CC BY 4.0, Suo et al., Scientific Data 10, 227, 2023).
 
     python benchmarks/bench_detector.py [--model weights_export/vehicles.onnx] [--conf 0.01] [--json out.json]
 """
@@ -27,11 +28,12 @@ import numpy as np
 from scopecli.datasets import FrameTruth, open_dataset
 from scopecli.detector import OnnxDetector
 from scopecli.evaluate import coco_ap
-from scopecli.tiles import TileGrid
+from scopecli.pipeline import GridSpec, detect_regions
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
-HELD_OUT = [SHARED / "data" / "aerial-cars" / "kit-ais" / "MunichStreet02", SHARED / "data" / "aerial-cars" / "dji" / "DJI-00760"]
+HELD_OUT = [SHARED / "data" / "aerial-cars" / "kit-ais" / "MunichStreet02", SHARED / "data" / "aerial-cars" / "dji" / "DJI-00760",
+            SHARED / "data" / "hit-uav" / "val"]
 YOLOX = SHARED / "models" / "yolox_nano" / "yolox_nano.onnx"
 
 
@@ -44,26 +46,22 @@ def frames() -> list[tuple[str, np.ndarray, FrameTruth]]:
     return out
 
 
-def views(image: np.ndarray, tiles: bool) -> list[tuple[int, int, int, int]]:
+def views(image: np.ndarray, detector: OnnxDetector, tiles: bool) -> list[tuple[int, int, int, int]]:
     h, w = image.shape[:2]
-    return TileGrid(w, h).tiles if tiles else [(0, 0, w, h)]
+    return GridSpec(tile=detector.size).build(w, h, "frame", check=False).tiles if tiles else [(0, 0, w, h)]
 
 
 def ap50(detector: OnnxDetector, data: list[tuple[str, np.ndarray, FrameTruth]], tiles: bool) -> float:
-    """AP@0.5 over all images: the tiles of every frame, or the whole frames."""
-    truth, predictions = [], []
-    for _, image, t in data:
-        for x0, y0, x1, y1 in views(image, tiles):
-            predictions.append(detector([image[y0:y1, x0:x1]])[0])
-            truth.append(t.crop((x0, y0, x1, y1)))
-    return coco_ap(truth, predictions)["AP50"]
+    """AP@0.5 over all frames, detected on the auto grid's tiles (merged) or whole."""
+    found = [detect_regions(image, views(image, detector, tiles), detector) for _, image, _ in data]
+    return coco_ap([t for _, _, t in data], found)["AP50"]
 
 
 def latency_ms(detector: OnnxDetector, data: list[tuple[str, np.ndarray, FrameTruth]], tiles: bool) -> float:
     """Median ms of a whole detector call: resize, inference, decoding, NMS."""
     seconds = []
     for _, image, _ in data:
-        for x0, y0, x1, y1 in views(image, tiles):
+        for x0, y0, x1, y1 in views(image, detector, tiles):
             start = time.perf_counter()
             detector([image[y0:y1, x0:x1]])
             seconds.append(time.perf_counter() - start)
@@ -97,7 +95,7 @@ def main() -> None:
     }
     print(f"held-out frames: {', '.join(f'{k} ({v})' for k, v in by_seq.items())}; "
           f"{sum(len(t.xyxy) for _, _, t in data)} vehicles\n")
-    print("| detector | input | AP@0.5 tiles | AP@0.5 full frames | ms per tile (1 core) | ms per full frame | ms network alone |")
+    print("| detector | input | AP@0.5 auto-grid tiles | AP@0.5 full frames | ms per tile (1 core) | ms per full frame | ms network alone |")
     print("|---|---|---|---|---|---|---|")
     rows = []
     for name, kwargs in detectors.items():

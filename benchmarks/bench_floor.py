@@ -8,7 +8,7 @@ The gap is chosen on the validation sequences and reported on the held-out ones:
   frame DJI-00760-00021; KIT AIS MunichStreet02 (real consecutive frames).
 Part 1: the policy alone with an ideal detector and ideal tracker (`scope eval --detector
 ideal`, recall of object-frames at containment 0.5). Part 2: the shipped detector and the
-real tracker (AP@0.5) on the real sequences. Data attribution: KIT AIS Data Set (CC-BY 3.0);
+real tracker (AP@0.5) on every sequence. Data attribution: KIT AIS Data Set (CC-BY 3.0);
 DJI images by Yauhen Kharuzhy and the Minsk OSM community (CC-BY-SA).
 
     python benchmarks/bench_floor.py [--frames 150] [--gaps 0,12,24,48,96]
@@ -87,19 +87,17 @@ def main() -> None:
                     cells.append(f"{net['recall@0.5']:.3f} ({net['keyframe_ratio']:.2f}) / {rr['recall@0.5']:.3f}")
                 print(f"| {split} | {name} | " + " | ".join(cells)
                       + f" | {rows['oracle']['recall@0.5']:.3f} ({rows['oracle']['keyframe_ratio']:.2f}) |", flush=True)
-        print("\n## Shipped detector, real tracker: AP@0.5 (detector calls per frame), real sequences\n")
+        print("\n## Shipped detector, real tracker: AP@0.5 (detector calls per frame)\n")
         policies = [f"scopenet gap {g or 'off'}" for g in gaps] + ["round-robin:4", "full-frame", "tiles"]
-        print("| sequence | " + " | ".join(policies) + " |")
-        print("|---|" + "---|" * len(policies))
-        for seqs in splits.values():
+        print("| split | sequence | " + " | ".join(policies) + " |")
+        print("|---|---|" + "---|" * len(policies))
+        for split, seqs in splits.items():
             for name, folder in seqs.items():
-                if "real" not in name:
-                    continue
                 cells = []
                 for gap in gaps:
                     cells.append(_ap(folder, ["scopenet"], Path(tmp), gap)["scopenet"])
                 fixed = _ap(folder, ["round-robin:4", "full-frame", "tiles"], Path(tmp), 0)
-                print(f"| {name} | " + " | ".join(cells + list(fixed.values())) + " |", flush=True)
+                print(f"| {split} | {name} | " + " | ".join(cells + list(fixed.values())) + " |", flush=True)
 
 
 def _ap(folder: Path, policies: list[str], tmp: Path, gap: int) -> dict[str, str]:

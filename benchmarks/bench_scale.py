@@ -4,8 +4,10 @@ detector's training: how far it is from seeing vehicles "from about 8 to 150 px"
 Each frame is rescaled by 0.5, 0.75, 1, 1.5 and 2 (its boxes with it) and scored as the
 pipeline would run it: the auto grid's native tiles for that size (`tiles.grid_for`), the
 truth cropped to each tile, AP@0.5 class-agnostic over all labelled vehicles. At 1x it is
-also scored grey (colour removed) and dark (a night-like gamma and gain), and per class, for
-the classes the detector and the labels share by name. Frames: KIT AIS MunichStreet02 (20,
+also scored grey (colour removed) and dark (a night-like gamma and gain, the same transform
+the detector's training draws from), per class for the classes the detector and the labels
+share by name, and for "any large vehicle" (van, truck, bus, minibus, other_vehicle labels
+against van, truck and bus detections), where labels name no class the detector has. Frames: KIT AIS MunichStreet02 (20,
 1284x377) and DJI-00760 (11, 1920x1080), RGB; HIT-UAV val (139, 640x512, thermal).
 Attribution: KIT AIS Data Set (CC-BY 3.0); DJI images by Yauhen Kharuzhy and the Minsk OSM
 community (CC-BY-SA); HIT-UAV (CC BY 4.0, Suo et al., Scientific Data 10, 227, 2023).
@@ -21,11 +23,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from scopecli.augment import darken
 from scopecli.datasets import FrameTruth, open_dataset
 from scopecli.detections import Detections
 from scopecli.detector import OnnxDetector
-from scopecli.evaluate import coco_ap
-from scopecli.pipeline import GridSpec, detect_regions
+from scopecli.evaluate import coco_ap, tiled_detections
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO.parent / "shared" / "data"
@@ -44,7 +46,7 @@ def variant(image: np.ndarray, kind: str) -> np.ndarray:
     if kind == "grey":
         return cv2.cvtColor(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY), cv2.COLOR_GRAY2BGR)
     if kind == "dark":
-        return np.clip(255 * (image / 255.0) ** 2.2 * 0.6, 0, 255).astype(np.uint8)
+        return darken(image, 2.2, 0.6)
     return image
 
 
@@ -58,19 +60,19 @@ def scaled(image: np.ndarray, truth: FrameTruth, s: float) -> tuple[np.ndarray, 
 
 
 def detect(detector: OnnxDetector, frames: list[tuple[np.ndarray, FrameTruth]]) -> list[Detections]:
-    out = []
-    for image, _ in frames:
-        h, w = image.shape[:2]
-        grid = GridSpec(tile=detector.size).build(w, h, "frame", check=False)
-        out.append(detect_regions(image, grid.tiles, detector))
-    return out
+    return tiled_detections(detector, [image for image, _ in frames], detector.size)
 
 
-def ap(truth: list[FrameTruth], found: list[Detections], names: list[str], category: str | None = None) -> float:
-    if category is None:
+LARGE = ({"van", "truck", "bus", "minibus", "other_vehicle"}, {"van", "truck", "bus"})  # labels, detector classes
+
+
+def ap(truth: list[FrameTruth], found: list[Detections], names: list[str], labels: set[str] | None = None,
+       classes: set[str] | None = None) -> float:
+    """AP@0.5 of all vehicles, or of the boxes labelled `labels` against detections of `classes`."""
+    if labels is None:
         return coco_ap(truth, found)["AP50"]
-    keep_truth = [t[np.array([str(c).lower() == category for c in t.category], bool)] for t in truth]
-    cls = [i for i, n in enumerate(names) if n.lower() == category]
+    keep_truth = [t[np.array([str(c).lower() in labels for c in t.category], bool)] for t in truth]
+    cls = [i for i, n in enumerate(names) if n.lower() in classes]
     keep_found = [d[np.isin(d.class_id, cls)] for d in found]
     return coco_ap(keep_truth, keep_found)["AP50"]
 
@@ -96,7 +98,11 @@ def main() -> None:
         truth, found = [t for _, t in frames], detect(detector, frames)
         shared = sorted({str(c).lower() for t in truth for c in t.category} & {n.lower() for n in detector.names})
         boxes = {c: sum(int((np.array([str(x).lower() for x in t.category]) == c).sum()) for t in truth) for c in shared}
-        per_class = ", ".join(f"{c} {ap(truth, found, detector.names, c):.3f} ({boxes[c]})" for c in shared)
+        per_class = [f"{c} {ap(truth, found, detector.names, {c}, {c}):.3f} ({boxes[c]})" for c in shared]
+        large = sum(int(np.isin([str(x).lower() for x in t.category], list(LARGE[0])).sum()) for t in truth)
+        if large:
+            per_class.append(f"any large vehicle {ap(truth, found, detector.names, *LARGE):.3f} ({large})")
+        per_class = ", ".join(per_class)
         print(f"| {name} | " + " | ".join(cells) + f" | {per_class} |", flush=True)
 
 

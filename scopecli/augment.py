@@ -3,8 +3,9 @@
 Aerial imagery has no "up": a view is a random crop at a random scale, turned by a multiple
 of 90 degrees and maybe mirrored, so boxes stay axis-aligned and exact. The scale range
 spans what the pipeline feeds the detector: a 1080p frame letterboxed whole into 640 px
-(about 1/3) up to a tile at native resolution, and beyond. Parts of a view off the image are
-grey 114, as in the letterbox. Colour jitter covers light, haze and camera differences.
+(about 1/3) up to a tile at native resolution, and beyond (low flights, 4K). Parts of a view
+off the image are grey 114, as in the letterbox. Colour jitter covers light, haze and camera
+differences; grey and night-like views cover monochrome, thermal and dusk footage.
 """
 
 from __future__ import annotations
@@ -44,16 +45,26 @@ def warp_boxes(xyxy: np.ndarray, m: np.ndarray) -> np.ndarray:
     return np.concatenate([moved.min(1), moved.max(1)], 1).astype(np.float32)
 
 
+GREY, NIGHT = 0.2, 0.15  # shares of views turned grey, and darkened like dusk or night footage
+
+
+def darken(image: np.ndarray, gamma: float, gain: float) -> np.ndarray:
+    """Night-like: shadows crushed by a gamma, everything dimmed by a gain."""
+    return np.clip(255 * (image / 255.0) ** gamma * gain, 0, 255).astype(np.uint8)
+
+
 def jitter_colour(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Brightness, contrast, saturation and hue shifts; now and then grey, blurred or noisy."""
+    """Brightness, contrast, saturation and hue shifts; now and then grey, dark, blurred or noisy."""
     out = image.astype(np.float32)
     out = (out - 128) * rng.uniform(0.7, 1.3) + 128 + rng.uniform(-30, 30)
     hsv = cv2.cvtColor(np.clip(out, 0, 255).astype(np.uint8), cv2.COLOR_BGR2HSV).astype(np.int16)
     hsv[..., 0] = (hsv[..., 0] + rng.integers(-8, 9)) % 180
     hsv[..., 1] = np.clip(hsv[..., 1] * rng.uniform(0.6, 1.4), 0, 255)
     out = cv2.cvtColor(hsv.astype(np.uint8), cv2.COLOR_HSV2BGR)
-    if rng.random() < 0.1:
+    if rng.random() < GREY:
         out = cv2.cvtColor(cv2.cvtColor(out, cv2.COLOR_BGR2GRAY), cv2.COLOR_GRAY2BGR)
+    if rng.random() < NIGHT:
+        out = darken(out, rng.uniform(1.5, 2.6), rng.uniform(0.35, 0.8))
     if rng.random() < 0.2:
         out = cv2.GaussianBlur(out, (0, 0), rng.uniform(0.5, 1.5))
     if rng.random() < 0.2:

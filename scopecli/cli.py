@@ -217,23 +217,25 @@ def build_tracker(o: dict) -> Tracker:
 
 def view_settings(ctx: click.Context, o: dict, policy: object, tile: tuple[int, int],
                   strict_grid: bool = True) -> tuple[pipeline.GridSpec, tuple[int, int]]:
-    """Grid and observation size. A ScopeNet model takes its own, and a given one must be what
-    it was trained for (its tiles are fixed regions of its fixed-size input; with
-    `strict_grid` off, a given --grid is for the other policies of an eval); other policies
-    get `--grid`, by default sized per input to the detector's input (`tile`)."""
+    """Grid and observation size. A ScopeNet model takes its own observation size, and its own
+    grid unless it pools its cell map over any grid; a given one must be what it was trained
+    for (its tiles are fixed regions of its fixed-size input; with `strict_grid` off, a given
+    --grid is for the other policies of an eval). Other policies get `--grid`, by default
+    sized per input to the detector's input (`tile`)."""
     (rows, cols), obs = o["grid"], o["obs_size"]
     grid = pipeline.GridSpec(rows, cols, o["overlap"], tile)
     if hasattr(policy, "obs_size"):
         given = {k for k in ("grid", "obs_size") if ctx.get_parameter_source(k).name != "DEFAULT"}
-        if strict_grid and "grid" in given and (rows, cols) != (policy.rows, policy.cols):
-            raise ScopeError(f"--grid {grid.label}: the policy {policy.path} was trained for a "
-                             f"{policy.rows}x{policy.cols} grid")
         if "obs_size" in given and tuple(obs) != tuple(policy.obs_size):
             raise ScopeError(f"--obs-size {obs[0]}x{obs[1]}: the policy {policy.path} takes "
                              f"{policy.obs_size[0]}x{policy.obs_size[1]} observations")
-        overlap = o["overlap"] if "grid" in given and strict_grid else policy.overlap
-        grid = pipeline.GridSpec(policy.rows, policy.cols, overlap, tile)
         obs = policy.obs_size
+        if not policy.any_grid:  # one that pools its cell map over any grid gets --grid like the others
+            if strict_grid and "grid" in given and (rows, cols) != (policy.rows, policy.cols):
+                raise ScopeError(f"--grid {grid.label}: the policy {policy.path} was trained for a "
+                                 f"{policy.rows}x{policy.cols} grid")
+            overlap = o["overlap"] if "grid" in given and strict_grid else policy.overlap
+            grid = pipeline.GridSpec(policy.rows, policy.cols, overlap, tile)
     return grid, tuple(obs)
 
 
@@ -619,17 +621,22 @@ def train(ctx: click.Context, target: str, quiet: bool, **options: object) -> No
 @click.argument("checkpoint", type=click.Path(path_type=Path))
 @click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), required=True, help="ONNX file to write.")
 @click.option("--fp16", is_flag=True, help="Store weights in half precision (half the size), if parity holds.")
+@click.option("--weights", type=click.Path(dir_okay=False, path_type=Path),
+              help="Detector checkpoints: also write its weights alone (no optimiser state) here, the trunk "
+                   "`scope train --model D --trunk` starts from.")
 @click.pass_context
-def export_onnx(ctx: click.Context, checkpoint: Path, output: Path, fp16: bool) -> None:
-    """Export a `scope train` checkpoint to the ScopeNet ONNX model `scope detect` runs.
+def export_onnx(ctx: click.Context, checkpoint: Path, output: Path, fp16: bool, weights: Path | None) -> None:
+    """Export a `scope train` checkpoint (policy or detector) to the ONNX model `scope detect` runs.
 
-    Checks that onnxruntime and torch pick the same actions; prints the parity as JSON.
+    Checks that onnxruntime and torch agree; prints the parity as JSON.
     """
     try:
         _need("torch", "onnx", extra="train")
-        from scopecli.export import export
+        from scopecli.export import export, write_weights
 
         parity = export(checkpoint, output, fp16)
+        if weights is not None:
+            write_weights(checkpoint, weights)
     except ScopeError as exc:
         click.echo(f"scope: {exc}", err=True)
         ctx.exit(EXIT_USAGE)

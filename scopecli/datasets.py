@@ -54,18 +54,14 @@ class FrameTruth:
     def __getitem__(self, mask: np.ndarray) -> FrameTruth:
         return FrameTruth(self.xyxy[mask], self.ids[mask], self.category[mask], self.ignore)
 
-    def ids_inside(self, rect: tuple[int, int, int, int], containment: float) -> set[int]:
-        """Ids of the objects a zoom into `rect` catches: at least `containment` of the box inside."""
-        if not len(self.xyxy):
-            return set()
-        return set(self.ids[boxes.containment(self.xyxy, rect) >= containment - 1e-6].tolist())
-
     def crop(self, rect: tuple[int, int, int, int]) -> FrameTruth:
-        """The truth of a sub-image: boxes at least half inside it, clipped to it, in its pixels."""
-        x0, y0, x1, y1 = rect
+        """The truth of a sub-image, in its pixels: boxes at least half inside it and ignore
+        regions that reach into it, clipped to it."""
+        shift, size = np.array(rect[:2] * 2, np.float32), (rect[2] - rect[0], rect[3] - rect[1])
         keep = boxes.containment(self.xyxy, rect) >= 0.5 - 1e-6 if len(self.xyxy) else np.zeros(0, bool)
-        xyxy = np.clip(self.xyxy[keep] - np.array([x0, y0, x0, y0], np.float32), 0, [x1 - x0, y1 - y0] * 2)
-        return FrameTruth(xyxy.astype(np.float32), self.ids[keep], self.category[keep])
+        reach = boxes.containment(self.ignore, rect) > 0 if len(self.ignore) else np.zeros(0, bool)
+        return FrameTruth(boxes.clip_xyxy(self.xyxy[keep] - shift, *size), self.ids[keep], self.category[keep],
+                          boxes.clip_xyxy(self.ignore[reach] - shift, *size))
 
 
 @dataclass

@@ -28,14 +28,14 @@ DEFAULT_CONF = 0.25  # for models that do not name their own threshold
 SHIPPED = "vehicles.onnx"  # the aerial-vehicle detector in weights_export/, installed as scopecli.weights
 
 
-def shipped_model(name: str = SHIPPED) -> Path:
+def shipped_model(name: str = SHIPPED, option: str = "--detector") -> Path:
     """A model shipped with scope: installed beside the code (scopecli/weights/), or in the
     weights_export/ folder of a source checkout."""
     here = Path(__file__).resolve().parent
     for folder in (here / "weights", here.parent / "weights_export"):
         if (folder / name).is_file():
             return folder / name
-    raise ScopeError(f"{name}: the shipped model is missing from this installation; reinstall scope or pass --detector")
+    raise ScopeError(f"{name}: the shipped model is missing from this installation; reinstall scope or pass {option}")
 
 
 @dataclass(frozen=True)

@@ -2,15 +2,17 @@
 
 An episode plays every stage (a sequence, or with augmentation one of its four quadrants,
 each downsampled to the observation size) in a fresh random order. On each frame the agent
-skips (action 0) or zooms into tile k (action k); an object becomes tracked when a zoom
-contains it (`containment` of its box inside the tile) and stays tracked while in view:
-ground truth is the tracker here, the detector is no part of training.
+skips (action 0) or zooms into tile k (action k); what a zoom catches and what stays
+tracked is the ideal world's rule (`ideal.IdealTracker`, the same one `scope eval` scores
+policies with): ground truth is the tracker here, the detector is no part of training.
 
 Rewards (`reward`):
 - "model-c" (the thesis's second function, default): skip +1 if every object in view is
-  tracked, else -1; zoom: the number of objects it newly catches, or -zoom_cost (2) if none.
+  tracked, else -1; zoom: the number of objects it newly catches, or -zoom_cost (2) if none
+  (a zoom onto an ignore region, which a real detector would answer, costs nothing).
 - "thesis-1" (its first): zoom 2k - zoom_cost (1) for k new objects; skip 0.
-The zoom cost is the knob between compute and recall.
+The zoom cost is the knob between compute and recall. With `recall` (a detector's measured
+recall by object size), zooms fail the way that detector does (`ideal.SizeRecall`).
 
 `info` holds the true number of objects and of tracked objects in the returned observation
 (the targets of ScopeNet's auxiliary heads), `untracked_tiles`: per tile, the untracked
@@ -29,7 +31,8 @@ from gymnasium import spaces
 
 from scopecli import observation
 from scopecli.datasets import FrameTruth, Sequence
-from scopecli.tiles import TileGrid, tile_counts
+from scopecli.ideal import IdealTracker, SizeRecall
+from scopecli.tiles import TileGrid, busiest_tile
 
 REWARDS = {"model-c": 2.0, "thesis-1": 1.0}  # reward function -> its default zoom cost
 
@@ -88,50 +91,48 @@ class ScopeEnv(gym.Env):
     metadata = {"render_modes": []}
 
     def __init__(self, stages: list[Stage], reward: str = "model-c", zoom_cost: float | None = None,
-                 containment: float = 0.5) -> None:
+                 containment: float = 0.5, recall: SizeRecall | None = None) -> None:
         if reward not in REWARDS:
             raise ValueError(f"unknown reward {reward!r}; choose one of {', '.join(REWARDS)}")
         self.stages, self.reward_name = stages, reward
         self.zoom_cost = REWARDS[reward] if zoom_cost is None else zoom_cost
-        self.containment = containment
+        self.world, self.recall = IdealTracker(containment), recall
         h, w = stages[0].frames.shape[1:3]
         self.observation_space = spaces.Box(0, 255, (h, w, 3), np.uint8)
         self.action_space = spaces.Discrete(1 + len(stages[0].grid))
 
     def _observe(self) -> tuple[np.ndarray, dict[str, int]]:
         stage, t = self.stages[self.order[self.stage]], self.frame
-        truth = stage.truth[t]
-        self.tracked &= set(truth.ids.tolist())  # an object that leaves the view is no longer tracked
-        held = np.isin(truth.ids, list(self.tracked))
-        obs = observation.draw_marks(np.array(stage.frames[t]), truth.xyxy[held], stage.letterbox)
-        untracked = tile_counts(truth.xyxy[~held], stage.grid.tiles, self.containment)
-        oracle = 1 + int(np.argmax(untracked)) if untracked.any() else 0
-        return obs, {"objects": len(truth.ids), "tracked": int(held.sum()), "oracle": oracle, "stage": stage.name,
-                     "untracked_tiles": untracked.astype(np.float32)}
+        w = self.world
+        w.see(stage.truth[t])
+        obs = observation.draw_marks(np.array(stage.frames[t]), w.marks, stage.letterbox)
+        best = busiest_tile(w.untracked, stage.grid.tiles, w.containment)
+        return obs, {"objects": len(w.truth.ids), "tracked": int(w.held.sum()), "oracle": 0 if best is None else 1 + best,
+                     "stage": stage.name, "untracked_tiles": w.counts(stage.grid.tiles).astype(np.float32)}
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         self.order = self.np_random.permutation(len(self.stages))
-        self.stage, self.frame, self.tracked = 0, 0, set()
+        self.stage, self.frame = 0, 0
+        self.world.reset()
         return self._observe()
 
     def step(self, action: int):
         stage = self.stages[self.order[self.stage]]
-        truth = stage.truth[self.frame]
-        present = set(truth.ids.tolist())
         if action == 0:
-            reward = (1.0 if present <= self.tracked else -1.0) if self.reward_name == "model-c" else 0.0
+            reward = (1.0 if self.world.all_tracked else -1.0) if self.reward_name == "model-c" else 0.0
         else:
-            new = truth.ids_inside(stage.grid.tiles[action - 1], self.containment) - self.tracked
-            self.tracked |= new
+            rect = stage.grid.tiles[action - 1]
+            zoom = self.world.zoom(rect, self.recall and self.recall.finds(rect, self.np_random))
             if self.reward_name == "model-c":
-                reward = float(len(new)) if new else -self.zoom_cost
-            else:
-                reward = 2.0 * len(new) - self.zoom_cost
+                reward = float(zoom.new) if zoom.new else -self.zoom_cost if zoom.missed else 0.0
+            else:  # an ignore region answered: no catch, no cost
+                reward = 2.0 * zoom.new - self.zoom_cost if zoom.new or zoom.missed else 0.0
         self.frame += 1
         terminated = False
         if self.frame == len(stage.truth):
-            self.stage, self.frame, self.tracked = self.stage + 1, 0, set()
+            self.stage, self.frame = self.stage + 1, 0
+            self.world.reset()
             terminated = self.stage == len(self.stages)
         if terminated:
             obs = np.zeros(self.observation_space.shape, np.uint8)

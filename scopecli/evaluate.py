@@ -6,8 +6,9 @@
   detection inside one counts as neither hit nor false positive.
 - `mot_metrics`: MOTA and IDF1 by motmetrics, on IoU >= 0.5.
 - `ideal_recall`: the policy alone, with an ideal detector and an ideal tracker (the
-  thesis's Table 6.3): an object becomes tracked when a zoom contains it (containment
-  threshold) and stays tracked while in view.
+  thesis's Table 6.3), by the rules of `ideal` (those ScopeNet trains under): an object
+  becomes tracked when a zoom contains it (containment threshold) and stays tracked while
+  in view; ignore regions are neither scored nor charged.
 - `OraclePolicy` (the upper bound: ground truth names the tile with the most untracked
   objects) and `RandomPolicy` (zooms at a given key-frame ratio), for comparison.
 """
@@ -24,6 +25,7 @@ import numpy as np
 from scopecli import boxes, observation
 from scopecli.datasets import FrameTruth, Sequence
 from scopecli.detections import Detections
+from scopecli.ideal import IdealTracker
 from scopecli.policies import SKIP, Plan, Policy
 from scopecli.tiles import TileGrid, busiest_tile, region
 
@@ -33,21 +35,31 @@ CONTAINMENT_THRESHOLDS = (0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
 class OraclePolicy(Policy):
     """Zooms into the tile holding the most untracked objects; skips when all are tracked.
 
-    `tracked()` gives the boxes tracked now (the real tracker's, or the ideal tracker's); a
-    true object counts as tracked when one of them overlaps it by IoU >= 0.5.
+    `view` says which true objects are untracked (`untracked_at(frame_index)`) and how much of
+    a box a tile must contain (`containment`): the ideal tracker (`ideal.IdealTracker`), or
+    the real one (`RealTracked`).
     """
 
     name = "oracle"
 
-    def __init__(self, truth: list[FrameTruth], tracked: Callable[[], np.ndarray], containment: float = 1.0) -> None:
-        self.truth, self.tracked, self.containment = truth, tracked, containment
+    def __init__(self, view) -> None:
+        self.view = view
 
     def plan(self, frame_index: int, observation: np.ndarray | None) -> Plan:
-        t = self.truth[frame_index].xyxy
-        held = self.tracked()
-        untracked = t if not len(held) else t[boxes.iou(t, held).max(1) < 0.5] if len(t) else t
-        best = busiest_tile(untracked, self.grid.tiles, self.containment)
+        best = busiest_tile(self.view.untracked_at(frame_index), self.grid.tiles, self.view.containment)
         return SKIP if best is None else (best,)
+
+
+class RealTracked:
+    """The oracle's view of a real tracker: a true object is tracked when one of the tracks
+    overlaps it by IoU >= 0.5; tiles catch at the ideal world's containment."""
+
+    def __init__(self, truth: list[FrameTruth], tracks: Callable[[], np.ndarray], containment: float = 0.5) -> None:
+        self.truth, self.tracks, self.containment = truth, tracks, containment
+
+    def untracked_at(self, frame_index: int) -> np.ndarray:
+        t, held = self.truth[frame_index].xyxy, self.tracks()
+        return t if not len(held) or not len(t) else t[boxes.iou(t, held).max(1) < 0.5]
 
 
 class RandomPolicy(Policy):
@@ -94,7 +106,9 @@ class Recording(Policy):
 
 
 class IdealDetector:
-    """Answers each crop with the true boxes inside it (containment >= 0.5, clipped to it).
+    """Answers each crop with the true boxes inside it (containment >= 0.5, clipped to it), and
+    with the ignore regions inside it: a real detector finds the vehicles there too, and the
+    tracker then carries them (marked, unscored), as in the ideal world (`ideal`).
 
     With `cost`, a real detector also runs on every crop, its answer discarded: the compute of
     that detector with a perfect answer, for speed measurements at a known object count.
@@ -107,8 +121,9 @@ class IdealDetector:
         if self.cost is not None:
             self.cost(crops)
         t = self.truth[self.policy.index]
-        found = [t.crop(region(self.policy.grid, k)).xyxy for k in self.policy.last]
-        return [Detections(xyxy, np.ones(len(xyxy)), np.zeros(len(xyxy))) for xyxy in found]
+        found = [t.crop(region(self.policy.grid, k)) for k in self.policy.last]
+        return [Detections(np.concatenate([f.xyxy, f.ignore]), np.ones(len(f.xyxy) + len(f.ignore)),
+                           np.zeros(len(f.xyxy) + len(f.ignore))) for f in found]
 
 
 @dataclass
@@ -117,35 +132,33 @@ class RecallResult:
     keyframe_ratio: float
 
 
-def ideal_recall(seq: Sequence, make: Callable[[Callable[[], np.ndarray]], Policy], grid: TileGrid,
+def ideal_recall(seq: Sequence, make: Callable[[IdealTracker], Policy], grid: TileGrid,
                  obs_size: tuple[int, int] = (640, 360), thresholds=CONTAINMENT_THRESHOLDS) -> RecallResult:
-    """Recall of (object, frame) pairs tracked by an ideal tracker fed by this policy's zooms.
+    """Recall of (object, frame) pairs tracked by the ideal tracker (`ideal`) fed by this
+    policy's zooms, at each containment threshold.
 
-    `make(tracked)` builds the policy; `tracked()` returns the boxes tracked now (an oracle
-    reads it, learned policies see them as marks in their observation).
+    `make(world)` builds the policy once; the oracle reads the world, learned policies see
+    its marks in their observation.
     """
     recall, keys = {}, 0
-    current = {"boxes": np.zeros((0, 4), np.float32)}
-    policy = make(lambda: current["boxes"])  # built and fitted once; reset for each threshold
+    world = IdealTracker()
+    policy = make(world)
     planned = policy.fit(grid)
     for c in thresholds:
-        tracked_ids: set[int] = set()
-        current["boxes"] = np.zeros((0, 4), np.float32)
+        world.containment = c
+        world.reset()
         policy.reset(planned)
         hit = total = keys = 0
         frames = iter(seq.frames) if policy.needs_observation else None
         for i, t in enumerate(seq.truth):
-            present = {int(v) for v in t.ids}
-            tracked_ids &= present  # an object that leaves the view is no longer tracked
-            mask = np.isin(t.ids, list(tracked_ids))
-            current["boxes"] = t.xyxy[mask]
-            obs = observation.render(next(frames), current["boxes"], obs_size) if frames is not None else None
+            world.see(t)
+            obs = observation.render(next(frames), world.marks, obs_size) if frames is not None else None
             plan = policy(i, obs)
             keys += bool(plan)
             for k in plan:
-                tracked_ids |= t.ids_inside(region(planned, k), c)
-            hit += len(tracked_ids & present)
-            total += len(present)
+                world.zoom(region(planned, k))
+            hit += int(world.held.sum())
+            total += len(t.ids)
         recall[c] = hit / total if total else 1.0
     return RecallResult(recall, keys / max(len(seq.truth), 1))
 
@@ -182,6 +195,66 @@ def coco_ap(truth: list[FrameTruth], predictions: list[Detections], max_dets: in
             "precision": precision}
 
 
+def tiled_detections(detector: Callable[[list[np.ndarray]], list[Detections]], images: list[np.ndarray],
+                     tile: tuple[int, int]) -> list[Detections]:
+    """A detector run as `tiles` runs it: each image cut into the auto grid's native-resolution
+    tiles for a `tile`-sized input (`tiles.grid_for`), the boxes of the tiles merged back."""
+    from scopecli.pipeline import GridSpec, detect_regions
+
+    return [detect_regions(image, GridSpec(tile=tile).build(image.shape[1], image.shape[0], "image", check=False).tiles,
+                           detector) for image in images]
+
+
+def best_f1_threshold(truth: list[FrameTruth], found: list[Detections],
+                      thresholds: np.ndarray = np.arange(0.1, 0.81, 0.05)) -> tuple[float, float]:
+    """The score threshold with the best F1 at IoU 0.5 (each true box matched once, best
+    scores first; detections mostly inside ignore regions count as neither), and that F1:
+    the threshold a detector's boxes should be cut at when only boxes above it are kept."""
+    scores, hits, positives = [], [], 0
+    for t, d in zip(truth, found):
+        positives += len(t.xyxy)
+        order = np.argsort(-d.confidence)
+        overlap = boxes.iou(d.xyxy[order], t.xyxy) if len(t.xyxy) and len(d) else np.zeros((len(d), len(t.xyxy)))
+        ignored = np.zeros(len(d), bool)
+        for r in t.ignore:
+            ignored |= boxes.containment(d.xyxy[order], tuple(r)) >= 0.5
+        free = np.ones(len(t.xyxy), bool)
+        for i in range(len(order)):
+            best = int(np.argmax(np.where(free, overlap[i], -1))) if free.any() else -1
+            hit = best >= 0 and overlap[i, best] >= 0.5
+            if hit:
+                free[best] = False
+            if hit or not ignored[i]:
+                scores.append(float(d.confidence[order[i]]))
+                hits.append(hit)
+    s, h = np.array(scores), np.array(hits, bool)
+    f1 = [2 * (h & (s >= c)).sum() / max((s >= c).sum() + positives, 1) for c in thresholds]
+    best = int(np.argmax(f1))
+    return round(float(thresholds[best]), 2), float(f1[best])
+
+
+SIZE_EDGES = (0, 8, 12, 16, 24, 32, 48, 64, 96, 128, 192)  # px, longest side at the detector's input
+
+
+def recall_by_size(truth: list[FrameTruth], found: list[Detections], scales: list[float], conf: float,
+                   edges: tuple[int, ...] = SIZE_EDGES) -> dict[str, list]:
+    """A detector's recall per object size: the share of true boxes that a detection with at
+    least `conf` overlaps by IoU >= 0.5, binned by the box's longest side at the detector's
+    input (frame px times the frame's `scales`, input over tile). Ignore regions do not count."""
+    hits, totals = np.zeros(len(edges), int), np.zeros(len(edges), int)
+    for t, d, s in zip(truth, found, scales):
+        if not len(t.xyxy):
+            continue
+        d = d[d.confidence >= conf]
+        hit = boxes.iou(t.xyxy, d.xyxy).max(1) >= 0.5 if len(d) else np.zeros(len(t.xyxy), bool)
+        side = np.maximum(t.xyxy[:, 2] - t.xyxy[:, 0], t.xyxy[:, 3] - t.xyxy[:, 1]) * s
+        bins = np.searchsorted(edges, side, side="right") - 1
+        np.add.at(totals, bins, 1)
+        np.add.at(hits, bins, hit.astype(int))
+    return {"edges_px": list(edges), "recall": [round(h / n, 4) if n else None for h, n in zip(hits.tolist(), totals.tolist())],
+            "boxes": totals.tolist(), "conf": float(conf)}
+
+
 def mot_metrics(truth: list[list[FrameTruth]], predictions: list[list[Detections]]) -> dict[str, float]:
     """MOTA and IDF1 over all sequences (IoU >= 0.5); tracks inside ignore regions are dropped."""
     import motmetrics as mm
@@ -215,15 +288,15 @@ class _Collect:
         self.tracks.append(result.tracks)
 
 
-def make_eval_policy(spec: str, seq: Sequence, tracked: Callable[[], np.ndarray], reference_ratio: float,
-                     policy_options: dict | None = None) -> Policy:
-    """`oracle`, `random[:ratio]`, or any `scope detect` policy (`policy_options`: the keyword
-    arguments of `make_policy`: model, providers, max_look_gap)."""
+def make_eval_policy(spec: str, view, reference_ratio: float, policy_options: dict | None = None) -> Policy:
+    """`oracle` (reading `view`: see `OraclePolicy`), `random[:ratio]`, or any `scope detect`
+    policy (`policy_options`: the keyword arguments of `make_policy`: model, providers,
+    max_look_gap)."""
     from scopecli.policies import make_policy
 
     name, _, arg = spec.partition(":")
     if name == "oracle":
-        return OraclePolicy(seq.truth, tracked)
+        return OraclePolicy(view)
     if name == "random":
         return RandomPolicy(float(arg) if arg else reference_ratio)
     return make_policy(spec, **(policy_options or {}))
@@ -246,7 +319,7 @@ def run_policy(seqs: list[Sequence], spec: str, detector, make_tracker: Callable
     all_tracks, name = [], spec
     for seq in seqs:
         tracker = make_tracker()
-        inner = make_eval_policy(spec, seq, lambda: tracker.tracks.xyxy, reference_ratio, policy_options)
+        inner = make_eval_policy(spec, RealTracked(seq.truth, lambda: tracker.tracks.xyxy), reference_ratio, policy_options)
         name = inner.name
         policy = Recording(inner)
         det = detector if detector is not None else IdealDetector(seq.truth, policy)
@@ -317,7 +390,7 @@ def recall_rows(seqs: list[Sequence], specs: list[str], grid_of: Callable, obs_s
         for seq in seqs:
             grid = grid_of(spec).build(seq.frames.width, seq.frames.height, seq.name)
             results.append((len(seq.truth), ideal_recall(
-                seq, lambda tracked: make_eval_policy(spec, seq, tracked, ratio, policy_options),
+                seq, lambda world: make_eval_policy(spec, world, ratio, policy_options),
                 grid, obs_size, thresholds)))
         frames = sum(n for n, _ in results)
         row: dict[str, object] = {"policy": spec if not spec.startswith("random") else f"random:{ratio:.2f}",

@@ -42,7 +42,9 @@ class _Interface(torch.nn.Module):
         self.model = model
 
     def forward(self, observation: torch.Tensor, h0: torch.Tensor, c0: torch.Tensor):
-        return self.model(observation, h0, c0)
+        x, tiles, cells = self.model.perceive_cells(observation)
+        out = self.model.act(x, tiles, h0, c0)
+        return out if cells is None else (*out, cells)
 
 
 def build_model(ckpt: dict, path: Path) -> ScopeNet | VehicleNet:
@@ -103,14 +105,24 @@ def export(checkpoint: Path, target: Path, fp16: bool = False, samples: int = 32
     return parity
 
 
+def write_weights(checkpoint: Path, target: Path) -> None:
+    """A detector checkpoint without its optimiser state: what `scope train --model D` needs
+    of the detector (its trunk), small enough to ship beside the ONNX model."""
+    ckpt = load_checkpoint(checkpoint, "checkpoint", ("detector",))
+    keep = ("kind", "model", "classes", "width", "input_size", "epoch", "date", "config", "validation")
+    tmp = target.with_name(f".{target.name}.partial")
+    torch.save({k: ckpt[k] for k in keep if k in ckpt}, tmp)
+    tmp.replace(target)
+
+
 def _export_policy(model: ScopeNet, ckpt: dict, tmp: Path) -> None:
     w, h = ckpt["obs_size"]
     h0, c0 = model.initial_state(2)
+    outputs = ["logits", "value", "h1", "c1", "counts"] + (["cells"] if model.variant == "D" else [])
     torch.onnx.export(_Interface(model).eval(), (torch.rand(2, 3, h, w), h0, c0), str(tmp), dynamo=False, opset_version=17,
-                      input_names=["observation", "h0", "c0"], output_names=["logits", "value", "h1", "c1", "counts"],
+                      input_names=["observation", "h0", "c0"], output_names=outputs,
                       dynamic_axes={"observation": {0: "batch"}, "h0": {1: "batch"}, "c0": {1: "batch"},
-                                    "logits": {0: "batch"}, "value": {0: "batch"}, "h1": {1: "batch"},
-                                    "c1": {1: "batch"}, "counts": {0: "batch"}})
+                                    **{o: {1 if o in ("h1", "c1") else 0: "batch"} for o in outputs}})
 
 
 def _policy_metadata(ckpt: dict) -> dict[str, str]:
@@ -145,16 +157,18 @@ def _detector_metadata(ckpt: dict) -> dict[str, str]:
     size, cfg = ckpt["input_size"], ckpt["config"]
     return {"names": repr(dict(enumerate(ckpt["classes"]))), "imgsz": repr([size, size]), "stride": "8", "task": "detect",
             "description": "scope aerial-vehicle detector: RGB/255, letterboxed at the centre on grey 114",
-            # the scores are trained towards the IoU of their box, so 0.5 keeps the boxes
-            # expected to count as hits at IoU 0.5
-            "scope.conf": "0.5",
+            # the threshold of best F1 on the validation frames; without them 0.5: the scores
+            # are trained towards the IoU of their box, so 0.5 keeps the boxes expected to hit
+            "scope.conf": str(ckpt.get("validation", {}).get("conf", 0.5)),
             "scope.training_data": json.dumps(list(cfg["data"])), "scope.epochs": str(ckpt["epoch"]),
             "scope.views": str(ckpt["epoch"] * cfg["steps_per_epoch"] * cfg["batch"]), "scope.date": ckpt["date"]}
 
 
 def check_parity(model: ScopeNet, onnx_path: Path, obs_size: tuple[int, int], samples: int = 32) -> Parity:
-    """Run both on the same observation sequence (LSTM state carried), compare actions."""
+    """Run both on the same observation sequence (LSTM state carried), compare actions (and
+    model D's cell map, which `detect` pools on other grids: its best cell too)."""
     session = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+    with_cells = model.variant == "D"
     rng = np.random.default_rng(0)
     th, tc = model.initial_state(1)
     oh, oc = th.numpy(), tc.numpy()
@@ -162,10 +176,16 @@ def check_parity(model: ScopeNet, onnx_path: Path, obs_size: tuple[int, int], sa
     for _ in range(samples):
         x = rng.random((1, 3, obs_size[1], obs_size[0]), dtype=np.float32)
         with torch.no_grad():
-            t_logits, _, th, tc, _ = model(torch.from_numpy(x), th, tc)
-        o_logits, oh, oc = session.run(["logits", "h1", "c1"], {"observation": x, "h0": oh, "c0": oc})
-        same += int(np.argmax(o_logits) == int(t_logits.argmax()))
+            t_x, t_tiles, t_cells = model.perceive_cells(torch.from_numpy(x))
+            t_logits, _, th, tc, _ = model.act(t_x, t_tiles, th, tc)
+        o_logits, oh, oc, *o_cells = session.run(["logits", "h1", "c1", *(["cells"] if with_cells else [])],
+                                                 {"observation": x, "h0": oh, "c0": oc})
+        agree = np.argmax(o_logits) == int(t_logits.argmax())
         worst = max(worst, float(np.abs(o_logits - t_logits.numpy()).max()))
+        if with_cells:
+            agree &= np.argmax(o_cells[0]) == int(t_cells.argmax())
+            worst = max(worst, float(np.abs(o_cells[0] - t_cells.numpy()).max()))
+        same += int(agree)
     return Parity(same, samples, worst)
 
 

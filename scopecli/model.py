@@ -30,6 +30,7 @@ import torch
 from torch import nn
 
 from scopecli.detnet import STRIDE, VehicleNet
+from scopecli.observation import cell_span
 from scopecli.tiles import TileGrid
 
 MODELS = ("A", "B", "C", "D")
@@ -187,16 +188,11 @@ def _cell_regions(obs_size: tuple[int, int], grid: tuple[int, int, float]) -> li
     """Each tile's cells on the stride-8 map (y0, y1, x0, x1): those whose centre is inside
     the tile. A small object is caught by a zoom (containment >= 0.5) about when its centre is
     inside, so this is the cell an object's centre marks. The tiles split the whole view, which
-    is exact for footage of the observation's aspect ratio (16:9 at 640x360); for other shapes
-    the letterbox bars shift them by at most the bar's width."""
+    is exact for footage of the observation's aspect ratio (16:9 at 640x360); on other frames
+    `scope detect` pools the exported cell map over the run's own tiles instead."""
     w, h = obs_size
     rows, cols, overlap = grid
-
-    def span(a: float, b: float) -> tuple[int, int]:  # cells i with a <= (i + 0.5) * STRIDE < b
-        first = max(0, int(np.ceil(a / STRIDE - 0.5)))
-        return first, max(first + 1, int(np.ceil(b / STRIDE - 0.5)))
-
-    return [(*span(y0, y1), *span(x0, x1)) for x0, y0, x1, y1 in TileGrid(w, h, rows, cols, overlap).tiles]
+    return [cell_span(rect, STRIDE) for rect in TileGrid(w, h, rows, cols, overlap).tiles]
 
 
 def centre_cells(centres: np.ndarray, obs_size: tuple[int, int]) -> np.ndarray:

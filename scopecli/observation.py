@@ -35,6 +35,19 @@ class Letterbox:
         return xy * self.scale + np.array([self.pad_x, self.pad_y], dtype=np.float32)
 
 
+CELL = 8  # px of observation per cell of a policy's per-cell map (model D's stride)
+
+
+def cell_span(rect: tuple[float, float, float, float], cell: int = CELL) -> tuple[int, int, int, int]:
+    """The cells (y0, y1, x0, x1) whose centre lies inside `rect` (x0, y0, x1, y1 in
+    observation px), at least one: where an object whose centre is in the rect is scored."""
+    def span(a: float, b: float) -> tuple[int, int]:  # cells i with a <= (i + 0.5) * cell < b
+        first = max(0, int(np.ceil(a / cell - 0.5)))
+        return first, max(first + 1, int(np.ceil(b / cell - 0.5)))
+
+    return (*span(rect[1], rect[3]), *span(rect[0], rect[2]))
+
+
 def mark_size(obs_width: int) -> int:
     return max(1, round(MARK_SIZE_AT_640 * obs_width / 640))
 

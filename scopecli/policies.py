@@ -117,7 +117,10 @@ class Floor(Policy):
         return getattr(self.inner, name)
 
     def misfit(self, grid: TileGrid) -> str | None:
-        """Why the learned policy does not suit frames of this grid, or None."""
+        """Why the learned policy does not suit frames of this grid, or None (always None for
+        one that pools its cell map over any grid: it runs on the auto grid's native tiles)."""
+        if getattr(self.inner, "any_grid", False):
+            return None
         tw, th = grid.tile_size
         side = max(self.detector_input)
         if max(tw, th) < 0.8 * side:

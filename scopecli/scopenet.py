@@ -9,6 +9,7 @@ import onnxruntime as ort
 
 from scopecli.detector import execution_providers, shipped_model
 from scopecli.errors import ScopeError
+from scopecli.observation import CELL, Letterbox, cell_span
 from scopecli.policies import SKIP, Plan, Policy
 from scopecli.tiles import TileGrid, parse_grid, parse_size
 
@@ -38,7 +39,14 @@ def decide(logits: np.ndarray, threshold: float = SKIP_THRESHOLD) -> Plan:
 
 
 class ScopeNetPolicy(Policy):
-    """Greedy actions of a trained ScopeNet (see `decide`); LSTM state carried across frames."""
+    """Greedy actions of a trained ScopeNet (see `decide`); LSTM state carried across frames.
+
+    On the grid it was trained for, over frames of its observation's aspect, its own tile
+    choice. A model that also outputs its per-cell map (`cells`, model D) runs on any grid and
+    aspect: when it zooms, it takes the run's tile holding its best cell (the map pooled over
+    each tile's cells in the letterboxed observation, the same max-over-cells rule its own
+    tile logits are), so the tiles are the run's native ones, not upscaled fixed regions.
+    """
 
     name = "scopenet"
     needs_observation = True
@@ -73,15 +81,29 @@ class ScopeNetPolicy(Policy):
             raise ScopeError(f"{path}: bad ScopeNet metadata ({exc})") from None
         self.state_shape = [1, 1, int(names["h0"].shape[2])]
         self.path = path
+        self.any_grid = "cells" in outputs
+
+    def native(self, grid: TileGrid) -> bool:
+        """Whether `grid` is the one it was trained for, over frames that fill its observation."""
+        box = Letterbox.fit(grid.width, grid.height, self.obs_size)
+        return (grid.rows, grid.cols) == (self.rows, self.cols) and box.pad_x <= CELL and box.pad_y <= CELL
 
     def reset(self, grid: TileGrid) -> None:
-        if (grid.rows, grid.cols) != (self.rows, self.cols):
+        native = self.native(grid)
+        if not native and not self.any_grid:
             raise ScopeError(f"{self.path}: trained for a {self.rows}x{self.cols} grid, run with {grid.rows}x{grid.cols}")
         super().reset(grid)
+        box = Letterbox.fit(grid.width, grid.height, self.obs_size)
+        self.regions = None if native else [
+            cell_span((*box.points(np.array(t[:2], np.float32)), *box.points(np.array(t[2:], np.float32)))) for t in grid.tiles]
         self.h = np.zeros(self.state_shape, dtype=np.float32)
         self.c = np.zeros(self.state_shape, dtype=np.float32)
 
     def plan(self, frame_index: int, observation: np.ndarray | None) -> Plan:
         x = observation.transpose(2, 0, 1)[None].astype(np.float32) / 255.0
-        logits, self.h, self.c = self.session.run(["logits", "h1", "c1"], {"observation": x, "h0": self.h, "c0": self.c})
-        return decide(logits[0], self.threshold)
+        wanted = ["logits", "h1", "c1", *(["cells"] if self.regions is not None else [])]
+        logits, self.h, self.c, *cells = self.session.run(wanted, {"observation": x, "h0": self.h, "c0": self.c})
+        plan = decide(logits[0], self.threshold)
+        if plan and cells:
+            plan = (int(np.argmax([cells[0][0, y0:y1, x0:x1].max() for y0, y1, x0, x1 in self.regions])),)
+        return plan

@@ -17,10 +17,14 @@ from __future__ import annotations
 import contextlib
 import csv
 import dataclasses
+import json
+import shutil
+import tempfile
 import time
 from pathlib import Path
 
 import gymnasium as gym
+import cv2
 import numpy as np
 import torch
 from torch.distributions import Categorical
@@ -28,22 +32,58 @@ from tqdm import tqdm
 
 from scopecli import observation
 from scopecli.datasets import open_dataset
+from scopecli.detector import shipped_model
 from scopecli.env import ScopeEnv, build_stages
 from scopecli.errors import ScopeError
+from scopecli.ideal import SizeRecall
 from scopecli.model import ScopeNet, centre_cells, focal_loss
 from scopecli.runs import load_checkpoint, metrics_and_pyplot, save_checkpoint
 from scopecli.tiles import parse_grid, parse_size, tile_counts
 from scopecli.trainconfig import TrainConfig
 
+SHIPPED_TRUNK = "vehicles.pt"  # the shipped detector's weights: model D's default trunk
 
-def _make_env(cfg: TrainConfig):
+
+def _make_env(cfg: TrainConfig, recall: SizeRecall | None):
     """Runs in each sub-process: the cached stages are memory-mapped, not decoded again."""
 
     def thunk() -> gym.Env:
         stages = _stages(cfg)
-        return ScopeEnv(stages, cfg.reward, None if cfg.zoom_cost < 0 else cfg.zoom_cost, cfg.containment)
+        return ScopeEnv(stages, cfg.reward, None if cfg.zoom_cost < 0 else cfg.zoom_cost, cfg.containment, recall)
 
     return thunk
+
+
+ZOOM_RECALL_FRAMES = 8  # frames per training sequence on which the detector's recall is measured
+
+
+def zoom_recall(choice: str, seqs: list) -> SizeRecall | None:
+    """`--zoom-recall`: None (ideal zooms), or the named detector's recall by object size,
+    measured as `scope detect` runs it (auto-grid tiles, its own threshold) on frames evenly
+    spaced through each training sequence: the footage the policy learns on."""
+    if choice == "ideal":
+        return None
+    from scopecli.detector import OnnxDetector
+    from scopecli.evaluate import recall_by_size, tiled_detections
+    from scopecli.pipeline import GridSpec
+
+    path = shipped_model(option="--zoom-recall") if choice == "shipped" else Path(choice)
+    if not path.is_file():
+        raise ScopeError(f"--zoom-recall {choice}: no such detector model (or 'shipped', 'ideal')")
+    scoring, detector = OnnxDetector(path, conf=0.01), OnnxDetector(path)
+    truth, found, scales = [], [], []
+    for seq in seqs:
+        for i in np.unique(np.linspace(0, len(seq.truth) - 1, ZOOM_RECALL_FRAMES).round().astype(int)):
+            image = cv2.imread(str(seq.frames.files[i]), cv2.IMREAD_COLOR)
+            grid = GridSpec(tile=detector.size).build(image.shape[1], image.shape[0], seq.name, check=False)
+            truth.append(seq.truth[i])
+            found += tiled_detections(scoring, [image], detector.size)
+            scales.append(min(detector.size[0] / grid.tile_size[0], detector.size[1] / grid.tile_size[1]))
+    table = recall_by_size(truth, found, scales, detector.conf)
+    try:
+        return SizeRecall(table["edges_px"], table["recall"], max(detector.size), table["boxes"])
+    except ValueError as exc:
+        raise ScopeError(f"--zoom-recall {path}: cannot measure its recall on --data ({exc}); use 'ideal'") from None
 
 
 def _sequences(cfg: TrainConfig) -> list:
@@ -77,26 +117,31 @@ def train(cfg: TrainConfig, quiet: bool = False) -> Path:
     actions = 1 + rows * cols
     model = ScopeNet(actions, obs_size, cfg.model, grid=(rows, cols, cfg.overlap))
     if cfg.trunk or model.variant == "D":  # before the data: a wrong --trunk fails in seconds, not minutes
-        _load_trunk(model, Path(cfg.trunk) if cfg.trunk else None)
+        _load_trunk(model, Path(cfg.trunk) if cfg.trunk else shipped_model(SHIPPED_TRUNK, "--trunk"))
     seqs = _sequences(cfg)
+    recall = zoom_recall(cfg.zoom_recall, seqs)
+    if recall is not None:
+        (out / "zoom_recall.json").write_text(json.dumps(recall.table()) + "\n")
+    val = [s for d in cfg.val for s in open_dataset(d)]
     stages = _stages(cfg, seqs)  # decode once here; the workers memory-map the cache
     sequences = tuple(s.name for s in seqs)  # recorded in checkpoints and the exported model's metadata
     frozen = {id(p) for p in model.perception_parameters()} if cfg.freeze_perception else set()
     trained = [p for p in model.parameters() if id(p) not in frozen]
     optimizer = torch.optim.RMSprop(trained, lr=cfg.lr, alpha=cfg.alpha, eps=cfg.eps)
-    start, env_steps, wall = 0, 0, 0.0
+    start, env_steps, wall, best = 0, 0, 0.0, -np.inf
     if cfg.resume:
         ckpt = load_checkpoint(Path(cfg.resume), "--resume")
         model.load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])
         start, env_steps, wall = ckpt["update"], ckpt["env_steps"], ckpt["wall"]
+        best = ckpt.get("best_val_gain", -np.inf)
     elif cfg.perception_steps:
         wall = perception_warm_start(model, stages, cfg, np.random.default_rng(cfg.seed), quiet)
     if cfg.freeze_perception:
         for part in model.perception_modules():
             part.eval()  # batch norm keeps the statistics the warm start gathered
             part.requires_grad_(False)
-    envs = gym.vector.AsyncVectorEnv([_make_env(cfg) for _ in range(cfg.num_envs)],
+    envs = gym.vector.AsyncVectorEnv([_make_env(cfg, recall) for _ in range(cfg.num_envs)],
                                      autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
 
     N, T = cfg.num_envs, cfg.num_steps
@@ -209,7 +254,17 @@ def train(cfg: TrainConfig, quiet: bool = False) -> Path:
             bar.set_postfix(sps=row["steps_per_s"], r=row["reward_per_step"], skip=f"{probs[0]:.2f}")
             if (update + 1) % cfg.checkpoint_every == 0 or update + 1 == cfg.updates:
                 log.flush()
-                path = _save(out, model, optimizer, cfg, update + 1, env_steps, elapsed, obs_size, sequences)
+                saved = dict(model=model, optimizer=optimizer, cfg=cfg, update=update + 1, env_steps=env_steps, wall=elapsed,
+                             obs_size=obs_size, sequences=sequences)
+                path = _save(out, **saved, best=best)
+                if val:
+                    gain = validate(path, val, cfg)
+                    improved, best = gain > best, max(best, gain)
+                    path = _save(out, **saved, best=best, validation={"val_gain": gain})
+                    with open(out / "validation.csv", "a") as f:
+                        f.write(f"{update + 1},{gain:.4f}\n")
+                    if improved:
+                        shutil.copyfile(path, out / "checkpoints" / "best.pt")
     plot(metrics_file, out / "training.png")
     return path if cfg.updates > start else Path(cfg.resume)
 
@@ -263,10 +318,7 @@ def _perception_step(model: ScopeNet, optimizer: torch.optim.Optimizer, stages: 
     return loss.detach()
 
 
-def _load_trunk(model: ScopeNet, path: Path | None) -> None:
-    if path is None:
-        raise ScopeError("model D needs --trunk: a `scope train --target detector` checkpoint (its frozen trunk finds "
-                         "the vehicles)")
+def _load_trunk(model: ScopeNet, path: Path) -> None:
     if model.variant != "D":
         raise ScopeError(f"--trunk {path}: only model D has a detector trunk (this run trains model {model.variant})")
     ckpt = load_checkpoint(path, "--trunk", ("detector",))
@@ -288,11 +340,38 @@ def _diverged(update: int, what: str, out: Path) -> ScopeError:
                       f"resume from the last checkpoint in {out / 'checkpoints'} with a lower --lr")
 
 
+def validate(checkpoint: Path, seqs: list, cfg: TrainConfig) -> float:
+    """How much recall a checkpoint adds over a fixed schedule at the same compute: on each
+    validation sequence, its ideal-detector recall (the policy alone, no floor, at the
+    training containment) minus round-robin's at the key-frame ratio it used; the mean over
+    sequences. Measured through the exported ONNX model, as `scope eval` would."""
+    from scopecli.evaluate import ideal_recall
+    from scopecli.export import export
+    from scopecli.policies import RoundRobin
+    from scopecli.scopenet import ScopeNetPolicy
+    from scopecli.tiles import TileGrid
+
+    rows, cols = parse_grid(cfg.grid)
+    gains = []
+    with tempfile.TemporaryDirectory() as tmp:
+        model = Path(tmp) / "val.onnx"
+        export(checkpoint, model, samples=4)
+        for seq in seqs:
+            grid = TileGrid(seq.frames.width, seq.frames.height, rows, cols, cfg.overlap)
+            mine = ideal_recall(seq, lambda world: ScopeNetPolicy(model), grid, parse_size(cfg.obs_size), (cfg.containment,))
+            every = max(1, round(1 / max(mine.keyframe_ratio, 1e-6)))
+            fixed = ideal_recall(seq, lambda world: RoundRobin(every), grid, thresholds=(cfg.containment,))
+            gains.append(mine.recall[cfg.containment] - fixed.recall[cfg.containment])
+    return float(np.mean(gains))
+
+
 def _save(out: Path, model: ScopeNet, optimizer, cfg: TrainConfig, update: int, env_steps: int, wall: float,
-          obs_size: tuple[int, int], sequences: tuple[str, ...] = ()) -> Path:
+          obs_size: tuple[int, int], sequences: tuple[str, ...] = (), best: float = -np.inf,
+          validation: dict | None = None) -> Path:
     ckpt = {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "update": update, "env_steps": env_steps,
             "wall": wall, "config": dataclasses.asdict(cfg), "obs_size": obs_size, "variant": cfg.model,
-            "actions": model.policy.out_features, "date": time.strftime("%Y-%m-%d"), "sequences": list(sequences)}
+            "actions": model.policy.out_features, "date": time.strftime("%Y-%m-%d"), "sequences": list(sequences),
+            "best_val_gain": float(best), "validation": validation or {}}
     return save_checkpoint(out, f"update-{update:07d}", ckpt, {"update": update})
 
 

@@ -13,6 +13,8 @@ from __future__ import annotations
 import csv
 import dataclasses
 import math
+import shutil
+import tempfile
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -24,13 +26,19 @@ from torch.nn import functional as F
 from tqdm import tqdm
 
 from scopecli.augment import View, random_view
-from scopecli.datasets import open_dataset
+from scopecli.datasets import FrameTruth, open_dataset
 from scopecli.detnet import CLASSES, STRIDE, VehicleNet, centres
 from scopecli.errors import ScopeError
 from scopecli.runs import load_checkpoint, metrics_and_pyplot, save_checkpoint
 from scopecli.trainconfig import DetectorConfig
 
 ALIASES = {"minibus": "van", "vehicle": "car"}  # dataset names -> our classes; other categories are ignored
+# Categories that say "a vehicle, not a car" without saying which (HIT-UAV's other_vehicle:
+# trucks, buses, box vans, minibuses). Such a box trains whichever of van, truck and bus the
+# model already scores highest there: it teaches "vehicle, large" without forcing a class.
+NOT_A_CAR = {"other_vehicle", "other vehicle", "others"}
+IGNORE, ANY_LARGE = -1, -2
+LARGE = [CLASSES.index(c) for c in ("van", "truck", "bus")]
 CENTRE_RADIUS = 2.5  # cells: how far from a box's centre a cell may be and still be its positive
 
 
@@ -38,22 +46,25 @@ CENTRE_RADIUS = 2.5  # cells: how far from a box's centre a cell may be and stil
 class Labelled:
     image: np.ndarray
     xyxy: np.ndarray
-    labels: np.ndarray
+    labels: np.ndarray  # class ids, or ANY_LARGE
     ignore: np.ndarray
 
 
 def class_of(category: str) -> int:
     name = ALIASES.get(category.lower(), category.lower())
-    return CLASSES.index(name) if name in CLASSES else -1
+    if name in NOT_A_CAR:
+        return ANY_LARGE
+    return CLASSES.index(name) if name in CLASSES else IGNORE
 
 
-def load(cfg: DetectorConfig) -> list[list[Labelled]]:
-    """Per sequence, up to `frames_per_sequence` labelled frames; categories that are not
-    vehicles (cyclists, pedestrians) become ignore regions, not background."""
+def load(data: tuple[str, ...], megapixels: float) -> list[list[Labelled]]:
+    """Per sequence, frames evenly spaced up to `megapixels` of image data; categories that are
+    not vehicles (cyclists, pedestrians) become ignore regions, not background."""
     sequences = []
-    for root in cfg.data:
+    for root in data:
         for seq in open_dataset(root):
-            picks = np.unique(np.linspace(0, len(seq.truth) - 1, min(cfg.frames_per_sequence, len(seq.truth))).round().astype(int))
+            count = max(1, min(len(seq.truth), int(megapixels * 1e6 / (seq.frames.width * seq.frames.height))))
+            picks = np.unique(np.linspace(0, len(seq.truth) - 1, count).round().astype(int))
             frames = []
             for i in picks:
                 image = cv2.imread(str(seq.frames.files[i]), cv2.IMREAD_COLOR)
@@ -61,12 +72,31 @@ def load(cfg: DetectorConfig) -> list[list[Labelled]]:
                     raise ScopeError(f"{seq.frames.files[i]}: not a readable image")
                 t = seq.truth[i]
                 ids = np.array([class_of(str(c)) for c in t.category], np.int64)
-                frames.append(Labelled(image, t.xyxy[ids >= 0], ids[ids >= 0],
-                                       np.concatenate([t.xyxy[ids < 0], t.ignore]).astype(np.float32)))
+                frames.append(Labelled(image, t.xyxy[ids != IGNORE], ids[ids != IGNORE],
+                                       np.concatenate([t.xyxy[ids == IGNORE], t.ignore]).astype(np.float32)))
             sequences.append(frames)
-    if not sequences:
-        raise ScopeError("no annotated sequences in --data")
     return sequences
+
+
+def validate(checkpoint: Path, frames: list[tuple[np.ndarray, FrameTruth]], input_size: int) -> dict[str, float]:
+    """AP@0.5 of a checkpoint on the validation frames, through the exported ONNX model and
+    `scope detect`'s own detector and tiling (what is chosen is what ships), and the score
+    threshold of best F1 there: `scope export-onnx` writes it as the model's `scope.conf`."""
+    from scopecli.detector import OnnxDetector
+    from scopecli.evaluate import best_f1_threshold, coco_ap, tiled_detections
+    from scopecli.export import export
+
+    with tempfile.TemporaryDirectory() as tmp:
+        model = Path(tmp) / "val.onnx"
+        export(checkpoint, model, samples=4)
+        found = tiled_detections(OnnxDetector(model, conf=0.01), [image for image, _ in frames], (input_size, input_size))
+    truth = [t for _, t in frames]
+    conf, f1 = best_f1_threshold(truth, found)
+    return {"val_ap50": round(coco_ap(truth, found)["AP50"], 4), "conf": conf, "val_f1": round(f1, 4)}
+
+
+def _as_truth(f: Labelled) -> tuple[np.ndarray, FrameTruth]:
+    return f.image, FrameTruth(f.xyxy, np.arange(len(f.xyxy)), np.full(len(f.xyxy), "vehicle", dtype=object), f.ignore)
 
 
 def draw(sequences: list[list[Labelled]], cfg: DetectorConfig, rng: np.random.Generator) -> list[View]:
@@ -128,7 +158,14 @@ def loss_fn(logits: torch.Tensor, sides: torch.Tensor, views: list[View]) -> tup
             pred = torch.stack([cx[pos] - s[:, 0], cy[pos] - s[:, 1], cx[pos] + s[:, 2], cy[pos] + s[:, 3]], 1)
             iou, g = giou(pred, gt)
             box_total = box_total + (1 - g).sum()
-            target[pos.nonzero()[:, 0], labels[match[pos]]] = iou.detach().clamp(min=0.01)
+            cells, owner = pos.nonzero()[:, 0], match[pos]
+            cls = labels[owner].clone()
+            vague = cls == ANY_LARGE
+            if vague.any():  # per box: the large class its cells score highest together
+                large = torch.tensor(LARGE)
+                votes = logits.new_zeros(len(view.xyxy), len(LARGE)).index_add_(0, owner, logits[i, cells][:, large].detach())
+                cls[vague] = large[votes.argmax(1)][owner[vague]]
+            target[cells, cls] = iou.detach().clamp(min=0.01)
             positives += int(pos.sum())
         # quality focal loss: the score learns how good the box is; easy background fades out
         p = torch.sigmoid(logits[i])
@@ -151,7 +188,11 @@ def train(cfg: DetectorConfig, quiet: bool = False) -> Path:
     torch.manual_seed(cfg.seed)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    sequences = load(cfg)
+    sequences = load(cfg.data, cfg.megapixels_per_sequence)
+    if not sequences:
+        raise ScopeError("no annotated sequences in --data")
+    val = [_as_truth(f) for seq in load(cfg.val, cfg.megapixels_per_sequence) for f in seq]
+    best = -1.0
     model = VehicleNet(CLASSES, cfg.width)
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     total = cfg.epochs * cfg.steps_per_epoch
@@ -164,7 +205,7 @@ def train(cfg: DetectorConfig, quiet: bool = False) -> Path:
         model.load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])
         schedule.load_state_dict(ckpt["schedule"])
-        start, wall = ckpt["epoch"], ckpt["wall"]
+        start, wall, best = ckpt["epoch"], ckpt["wall"], ckpt.get("best_val_ap50", -1.0)
     rng = np.random.default_rng(cfg.seed + start)
     metrics_file = out / "metrics.csv"
     path = Path(cfg.resume) if cfg.resume else None
@@ -196,21 +237,30 @@ def train(cfg: DetectorConfig, quiet: bool = False) -> Path:
             wall += seconds
             row = {"epoch": epoch + 1, **{k: round(v, 5) for k, v in sums.items()},
                    "lr": f"{schedule.get_last_lr()[0]:.2e}", "views_per_s": round(cfg.batch * cfg.steps_per_epoch / seconds, 1)}
+            path = _save(out, model, optimizer, schedule, cfg, epoch + 1, wall, best)
+            if val:
+                measured = validate(path, val, cfg.input_size)
+                row["val_ap50"] = measured["val_ap50"]
+                improved, best = row["val_ap50"] > best, max(best, row["val_ap50"])
+                path = _save(out, model, optimizer, schedule, cfg, epoch + 1, wall, best, measured)
+                if improved:
+                    shutil.copyfile(path, out / "checkpoints" / "best.pt")
             if writer is None:
                 writer = csv.DictWriter(log, row.keys())
                 if metrics_file.stat().st_size == 0:
                     writer.writeheader()
             writer.writerow(row)
             log.flush()
-            path = _save(out, model, optimizer, schedule, cfg, epoch + 1, wall)
         bar.close()
     plot(metrics_file, out / "training.png")
     return path
 
 
-def _save(out: Path, model: VehicleNet, optimizer, schedule, cfg: DetectorConfig, epoch: int, wall: float) -> Path:
+def _save(out: Path, model: VehicleNet, optimizer, schedule, cfg: DetectorConfig, epoch: int, wall: float,
+          best: float, validation: dict | None = None) -> Path:
     ckpt = {"kind": "detector", "model": model.state_dict(), "optimizer": optimizer.state_dict(),
             "schedule": schedule.state_dict(), "epoch": epoch, "wall": wall, "config": dataclasses.asdict(cfg),
+            "best_val_ap50": best, "validation": validation or {},
             "classes": list(model.classes), "width": cfg.width, "input_size": cfg.input_size,
             "date": time.strftime("%Y-%m-%d")}
     return save_checkpoint(out, f"epoch-{epoch:04d}", ckpt, {"epoch": epoch})

@@ -64,9 +64,10 @@ def constant_model(path: Path, outputs: dict[str, np.ndarray], input_shape=(1, 3
 
 
 def scopenet_model(path: Path, bias: np.ndarray, channel_gain: np.ndarray, obs=(64, 36), grid="2x3",
-                   hidden: int = 8) -> Path:
+                   hidden: int = 8, cells: np.ndarray | None = None) -> Path:
     """A real ONNX policy with the ScopeNet interface: logits = bias + channel_gain @ channel means
-    of the observation; h1 = h0 + 1 (so carried state is visible), c1 = c0."""
+    of the observation; h1 = h0 + 1 (so carried state is visible), c1 = c0; with `cells`
+    (H/8, W/8), also that constant per-cell map, as model D exports it."""
     onnx = pytest.importorskip("onnx")
     from onnx import TensorProto, helper, numpy_helper
 
@@ -85,6 +86,10 @@ def scopenet_model(path: Path, bias: np.ndarray, channel_gain: np.ndarray, obs=(
              helper.make_node("MatMul", ["means", "gain"], ["mg"]), helper.make_node("Add", ["mg", "bias"], ["logits"]),
              helper.make_node("Identity", ["v"], ["value"]), helper.make_node("Add", ["h0", "one"], ["h1"]),
              helper.make_node("Identity", ["c0"], ["c1"])]
+    if cells is not None:
+        outputs.append(helper.make_tensor_value_info("cells", f, [1, *cells.shape]))
+        inits.append(numpy_helper.from_array(cells.astype(np.float32)[None], "cell_map"))
+        nodes.append(helper.make_node("Identity", ["cell_map"], ["cells"]))
     model = helper.make_model(helper.make_graph(nodes, "scopenet", inputs, outputs, inits),
                               opset_imports=[helper.make_opsetid("", 18)])
     model.ir_version = 8

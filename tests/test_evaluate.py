@@ -73,10 +73,10 @@ class Never(Policy):
 def test_ideal_recall_orders_policies_sensibly(tiny):
     (seq,) = open_dataset(tiny)
     grid = GridSpec(2, 3).build(480, 270, "tiny")
-    every = ideal_recall(seq, lambda tracked: make_eval_policy("tiles", seq, tracked, 0.25), grid)
+    every = ideal_recall(seq, lambda world: make_eval_policy("tiles", world, 0.25), grid)
     never = ideal_recall(seq, lambda tracked: Never(), grid)
-    oracle = ideal_recall(seq, lambda tracked: make_eval_policy("oracle", seq, tracked, 0.25), grid)
-    rr = ideal_recall(seq, lambda tracked: make_eval_policy("round-robin:4", seq, tracked, 0.25), grid)
+    oracle = ideal_recall(seq, lambda world: make_eval_policy("oracle", world, 0.25), grid)
+    rr = ideal_recall(seq, lambda world: make_eval_policy("round-robin:4", world, 0.25), grid)
     assert every.recall[0.5] == pytest.approx(1.0) and every.keyframe_ratio == 1.0
     assert never.recall[0.5] == 0.0 and never.keyframe_ratio == 0.0
     assert oracle.recall[1.0] >= rr.recall[1.0]
@@ -178,3 +178,16 @@ def test_eval_json_stays_valid_json_when_a_metric_is_undefined(tiny, tmp_path):
 
     report = json.loads((out / "eval.json").read_text(), parse_constant=refuse)
     assert report["pipeline"][0]["policy"] == "round-robin:4"
+
+
+def test_best_f1_threshold_counts_each_truth_once_and_skips_ignore_regions():
+    from scopecli.evaluate import best_f1_threshold
+
+    truth = FrameTruth(np.array([[0, 0, 10, 10], [50, 50, 60, 60]], np.float32), np.array([1, 2]),
+                       np.array(["car", "car"], dtype=object), np.array([[100, 100, 140, 140]], np.float32))
+    found = Detections(np.array([[0, 0, 10, 10], [1, 0, 10, 10], [50, 50, 60, 61], [20, 20, 30, 30], [105, 105, 120, 120]],
+                                np.float32), np.array([0.9, 0.8, 0.3, 0.2, 0.95]), np.zeros(5))
+    # >= 0.25: 2 hits, 1 false (the duplicate; the box in the ignore region is neither): F1 0.8
+    # >= 0.5: 1 hit, 1 false: 0.5; >= 0.85: 1 hit: 0.667; >= 0.1: the stray too: 0.667
+    conf, f1 = best_f1_threshold([truth], [found], np.array([0.1, 0.25, 0.5, 0.85]))
+    assert conf == 0.25 and f1 == pytest.approx(0.8)

@@ -199,3 +199,22 @@ def test_eval_puts_each_threshold_beside_round_robin_at_its_key_frame_ratio(tmp_
     names = [r["policy"] for r in rows]
     assert names[:4] == ["scopenet:0.1", "round-robin:100", "scopenet", "round-robin:1"]  # never / always zooms
     assert rows[0]["keyframe_ratio"] == 0 and rows[2]["keyframe_ratio"] == 1
+
+
+def test_a_policy_with_a_cell_map_runs_on_any_grid_and_zooms_where_its_best_cell_is(tmp_path):
+    # logits always zoom, into tile 0 of the trained 2x3 grid; the cell map's best cell is
+    # cell (row 2, column 4) of the 64x36 observation: x 32-40, y 16-24
+    cells = np.zeros((5, 8), np.float32)
+    cells[2, 4] = 5.0
+    path = scopenet_model(tmp_path / "p.onnx", np.array([0, 9, 0, 0, 0, 0, 0], np.float32), np.zeros((7, 3)), cells=cells)
+    floored, bare = make_policy("scopenet", path), make_policy("scopenet", path, max_look_gap=0)
+    assert bare.any_grid
+    strip = TileGrid(1284, 377, 1, 2)  # KIT's 3.4:1 frames on the auto grid: no fallback, the run's own tiles
+    assert floored.fit(strip) is strip and floored.fallback is None
+    obs = np.zeros((36, 64, 3), np.uint8)
+    bare.reset(strip)
+    assert bare(0, obs) == (1,)  # the right half holds the best cell
+    bare.reset(TileGrid(1080, 1920, 3, 2))  # portrait, letterboxed to x 22-42: middle row, right column
+    assert bare(0, obs) == (3,)
+    bare.reset(TileGrid(1920, 1080, 2, 3))  # where it was trained: its own tile choice
+    assert bare(0, obs) == (0,)

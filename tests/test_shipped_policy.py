@@ -33,6 +33,8 @@ def test_the_shipped_policy_is_the_default_and_loads_without_a_path():
     assert DEFAULT_POLICY == "scopenet"
     policy = make_policy("scopenet")
     assert (policy.rows, policy.cols) == (2, 3) and policy.obs_size == (640, 360)
+    strip = TileGrid(1284, 377, 1, 2)  # it exports its cell map: it runs on any grid, no fallback
+    assert policy.any_grid and policy.fit(strip) is strip and policy.fallback is None
 
 
 @pytest.fixture(scope="module")
@@ -47,7 +49,7 @@ def test_on_an_unseen_scene_it_tracks_more_than_round_robin_at_its_key_frame_rat
     grid = TileGrid(1920, 1080, 2, 3)
 
     def run(spec: str, ratio: float = 0.25):
-        return ev.ideal_recall(unseen, lambda tracked: ev.make_eval_policy(spec, unseen, tracked, ratio), grid,
+        return ev.ideal_recall(unseen, lambda world: ev.make_eval_policy(spec, world, ratio), grid,
                                thresholds=(0.5,))
 
     learned = run("scopenet")

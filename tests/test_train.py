@@ -19,6 +19,9 @@ from scopecli.synth import ProceduralScene, write_visdrone  # noqa: E402
 from scopecli.tiles import tile_counts  # noqa: E402
 
 TINY = ["--obs-size", "96x54", "--num-envs", "2", "--num-steps", "4", "-q"]
+# the thesis's model C, trained by A2C alone, zooms that never fail (the defaults train the shipped policy)
+THESIS = ["--model", "C", "--perception-steps", "0", "--imitation-updates", "0", "--no-freeze-perception",
+          "--zoom-recall", "ideal"]
 
 
 @pytest.fixture(scope="module")
@@ -32,7 +35,7 @@ def data(tmp_path_factory):
 @pytest.fixture(scope="module")
 def run(data, tmp_path_factory):
     out = tmp_path_factory.mktemp("run")
-    result = CliRunner().invoke(main, ["train", "--data", str(data), "--output", str(out), "--updates", "24",
+    result = CliRunner().invoke(main, ["train", *THESIS, "--data", str(data), "--output", str(out), "--updates", "24",
                                        "--checkpoint-every", "12", *TINY])
     assert result.exit_code == 0, result.output
     return out, json.loads(result.stdout.strip().splitlines()[-1])
@@ -53,7 +56,7 @@ def test_smoke_run_writes_checkpoints_metrics_and_plot(run):
 
 def test_resume_continues_from_the_checkpoint(run, data, tmp_path):
     out, record = run
-    result = CliRunner().invoke(main, ["train", "--data", str(data), "--output", str(out), "--updates", "30",
+    result = CliRunner().invoke(main, ["train", *THESIS, "--data", str(data), "--output", str(out), "--updates", "30",
                                        "--resume", record["checkpoint"], *TINY])
     assert result.exit_code == 0, result.output
     rows = list(csv.DictReader(open(out / "metrics.csv")))
@@ -93,14 +96,14 @@ def test_model_variants_have_the_interface_shapes(variant, aux, hidden):
 
 
 def test_nan_guard_stops_with_a_message_and_saves_nothing_broken(data, tmp_path):
-    result = CliRunner().invoke(main, ["train", "--data", str(data), "--output", str(tmp_path), "--updates", "40",
+    result = CliRunner().invoke(main, ["train", *THESIS, "--data", str(data), "--output", str(tmp_path), "--updates", "40",
                                        "--lr", "1e30", "--checkpoint-every", "1000", *TINY])
     assert result.exit_code == 2 and "training diverged at update" in result.stderr
     assert list((tmp_path / "checkpoints").iterdir()) == []
 
 
 def test_oracle_imitation_warm_start_runs_then_hands_over_to_a2c(data, tmp_path):
-    result = CliRunner().invoke(main, ["train", "--data", str(data), "--output", str(tmp_path), "--updates", "10",
+    result = CliRunner().invoke(main, ["train", *THESIS, "--data", str(data), "--output", str(tmp_path), "--updates", "10",
                                        "--imitation-updates", "6", "--checkpoint-every", "1000", *TINY])
     assert result.exit_code == 0, result.output
     rows = list(csv.DictReader(open(tmp_path / "metrics.csv")))
@@ -170,7 +173,7 @@ def test_model_d_keeps_the_detector_trunk_it_starts_from(data, tmp_path):
                                "--epochs", "1", "--steps-per-epoch", "2", "--batch", "2", "--view", "64", "-q"])
     assert det.exit_code == 0, det.output
     trunk = json.loads(det.stdout.strip().splitlines()[-1])["checkpoint"]
-    result = runner.invoke(main, ["train", "--data", str(data), "--output", str(tmp_path / "d"), "--model", "D",
+    result = runner.invoke(main, ["train", *THESIS, "--data", str(data), "--output", str(tmp_path / "d"), "--model", "D",
                                   "--trunk", trunk, "--perception-steps", "3", "--perception-batch", "2",
                                   "--freeze-perception", "--imitation-updates", "3", "--updates", "6",
                                   "--checkpoint-every", "3", *TINY])
@@ -197,12 +200,23 @@ def test_model_d_keeps_the_detector_trunk_it_starts_from(data, tmp_path):
 
 def test_trunk_is_refused_for_models_without_one(data, tmp_path):
     (tmp_path / "x.pt").write_bytes(b"not read: the model check comes first")
-    result = CliRunner().invoke(main, ["train", "--data", str(data), "--output", str(tmp_path), "--trunk", str(tmp_path / "x.pt"),
-                                       "--updates", "2", *TINY])
+    result = CliRunner().invoke(main, ["train", *THESIS, "--data", str(data), "--output", str(tmp_path), "--trunk",
+                                       str(tmp_path / "x.pt"), "--updates", "2", *TINY])
     assert result.exit_code == 2 and "x.pt: only model D has a detector trunk" in result.stderr
-    result = CliRunner().invoke(main, ["train", "--data", str(data), "--output", str(tmp_path), "--model", "D",
-                                       "--updates", "2", *TINY])
-    assert result.exit_code == 2 and "model D needs --trunk" in result.stderr
+
+
+def test_zoom_recall_is_the_detectors_own_on_the_training_frames(data, tmp_path):
+    from conftest import constant_model
+
+    result = CliRunner().invoke(main, ["train", *THESIS, "--zoom-recall", str(tmp_path / "gone.onnx"), "--data", str(data),
+                                       "--output", str(tmp_path / "r"), "--updates", "2", *TINY])
+    assert result.exit_code == 2 and "no such detector model" in result.stderr and result.stderr.count("\n") == 1
+    blind = constant_model(tmp_path / "blind.onnx", {"output0": np.zeros((1, 6, 84), np.float32)})  # finds nothing
+    result = CliRunner().invoke(main, ["train", *THESIS, "--zoom-recall", str(blind), "--data", str(data),
+                                       "--output", str(tmp_path / "b"), "--updates", "2", *TINY])
+    assert result.exit_code == 0, result.output
+    measured = json.loads((tmp_path / "b" / "zoom_recall.json").read_text())
+    assert measured["recall"] and set(measured["recall"]) == {0.0} and measured["input_px"] == 64
 
 
 def test_mark_cells_see_the_marks_the_observation_draws_and_nothing_else():
@@ -233,8 +247,9 @@ class _Payload:
 
 @pytest.mark.parametrize("command", [
     ["export-onnx", "{ckpt}", "-o", "{tmp}/out.onnx"],
-    ["train", "--data", "{data}", "--output", "{tmp}/r1", "--updates", "2", "--resume", "{ckpt}", *TINY],
-    ["train", "--data", "{data}", "--output", "{tmp}/r2", "--updates", "2", "--model", "D", "--trunk", "{ckpt}", *TINY],
+    ["train", *THESIS, "--data", "{data}", "--output", "{tmp}/r1", "--updates", "2", "--resume", "{ckpt}", *TINY],
+    ["train", *THESIS, "--data", "{data}", "--output", "{tmp}/r2", "--updates", "2", "--model", "D", "--trunk", "{ckpt}",
+     *TINY],
     ["train", "--target", "detector", "--data", "{data}", "--output", "{tmp}/r3", "--epochs", "1", "--resume", "{ckpt}", "-q"],
 ])
 def test_a_crafted_checkpoint_is_refused_and_never_runs(command, data, tmp_path):
@@ -256,3 +271,31 @@ def test_a_foreign_file_as_checkpoint_is_one_line(tmp_path):
     junk.write_text("hello")
     result = CliRunner().invoke(main, ["export-onnx", str(junk), "-o", str(tmp_path / "m.onnx")])
     assert result.exit_code == 2 and result.stderr.count("\n") == 1 and "notes.pt: not a scope train checkpoint" in result.stderr
+
+
+def test_val_scores_every_checkpoint_and_keeps_the_best(data, tmp_path):
+    result = CliRunner().invoke(main, ["train", *THESIS, "--data", str(data), "--val", str(data), "--output", str(tmp_path),
+                                       "--updates", "4", "--checkpoint-every", "2", *TINY])
+    assert result.exit_code == 0, result.output
+    rows = [line.split(",") for line in (tmp_path / "validation.csv").read_text().splitlines()]
+    assert [int(u) for u, _ in rows] == [2, 4] and all(-1 <= float(g) <= 1 for _, g in rows)
+    best = torch.load(tmp_path / "checkpoints" / "best.pt", weights_only=True)
+    first = max(rows, key=lambda r: float(r[1]))  # the earliest of the best
+    assert best["update"] == int(first[0]) and best["validation"]["val_gain"] == pytest.approx(float(first[1]), abs=1e-4)
+
+
+def test_the_defaults_train_the_shipped_policy_from_the_shipped_detector(data, tmp_path):
+    """`scope train --data DIR` alone: model D at 640x360, the shipped detector's weights as its
+    trunk and the shipped detector's recall for failing zooms (budgets cut for the test)."""
+    from scopecli.detector import shipped_model
+    from scopecli.runs import load_checkpoint
+
+    result = CliRunner().invoke(main, ["train", "--data", str(data), "--output", str(tmp_path), "--updates", "2",
+                                       "--imitation-updates", "1", "--perception-steps", "2", "--perception-batch", "2",
+                                       "--num-envs", "2", "--num-steps", "2", "-q"])
+    assert result.exit_code == 0, result.output
+    ckpt = load_checkpoint(json.loads(result.stdout.strip().splitlines()[-1])["checkpoint"], "checkpoint")
+    assert ckpt["variant"] == "D" and tuple(ckpt["obs_size"]) == (640, 360) and ckpt["actions"] == 7
+    assert ckpt["config"]["zoom_recall"] == "shipped" and ckpt["config"]["freeze_perception"]
+    trunk = load_checkpoint(shipped_model("vehicles.pt"), "--trunk", ("detector",))["model"]
+    assert all(torch.equal(ckpt["model"][f"trunk.{k}"], v) for k, v in trunk.items())

@@ -38,8 +38,10 @@ def test_installed_model_is_the_one_in_weights_export_and_matches_its_manifest()
     assert hashlib.sha256(path.read_bytes()).hexdigest() == manifest["sha256"]
     assert hashlib.sha256((WEIGHTS / manifest["file"]).read_bytes()).hexdigest() == manifest["sha256"]
     assert path.stat().st_size <= 10e6 and manifest["classes"] == ["car", "van", "truck", "bus"]
-    for part in ("KIT AIS", "CC-BY 3.0", "CC-BY-SA", "Yauhen Kharuzhy", "Minsk OSM"):
+    for part in ("KIT AIS", "CC-BY 3.0", "CC-BY-SA", "Yauhen Kharuzhy", "Minsk OSM", "HIT-UAV", "CC BY 4.0"):
         assert part in manifest["data"]["attribution"]
+    weights = shipped_model(manifest["weights"]["file"])  # model D's default trunk installs with it
+    assert hashlib.sha256(weights.read_bytes()).hexdigest() == manifest["weights"]["sha256"]
 
 
 def test_shipped_detector_decodes_through_the_normal_path():
@@ -111,21 +113,49 @@ def test_training_smoke_run_writes_a_model_that_loads(tmp_path):
     write_visdrone(data, "a", ProceduralScene(320, 240, 12, seed=3, size_range=(16, 30), roads=True, frames_hint=4), 4,
                    video=False)
     out = tmp_path / "run"
-    result = CliRunner().invoke(main, ["train", "--target", "detector", "--data", str(data), "--output", str(out),
-                                       "--epochs", "2", "--steps-per-epoch", "3", "--batch", "4", "--view", "128",
-                                       "--input-size", "320", "-q"])
+    result = CliRunner().invoke(main, ["train", "--target", "detector", "--data", str(data), "--val", str(data),
+                                       "--output", str(out), "--epochs", "2", "--steps-per-epoch", "3", "--batch", "4",
+                                       "--view", "128", "--input-size", "320", "-q"])
     assert result.exit_code == 0, result.output
     record = json.loads(result.stdout.strip().splitlines()[-1])
     assert record["checkpoint"].endswith("epoch-0002.pt") and (out / "training.png").is_file()
-    model = tmp_path / "det.onnx"
-    exported = CliRunner().invoke(main, ["export-onnx", record["checkpoint"], "-o", str(model)])
+    scores = [float(r.split(",")[-1]) for r in (out / "metrics.csv").read_text().splitlines()[1:]]
+    best = out / "checkpoints" / "best.pt"
+    assert len(scores) == 2 and best.is_file()
+    model, weights = tmp_path / "det.onnx", tmp_path / "det.pt"
+    exported = CliRunner().invoke(main, ["export-onnx", str(best), "-o", str(model), "--weights", str(weights)])
     assert exported.exit_code == 0, exported.output
     assert json.loads(exported.stdout)["agree"] == json.loads(exported.stdout)["checked"]
     det = OnnxDetector(model, conf=0.0)
     assert det.format == "ultralytics" and det.names == ["car", "van", "truck", "bus"] and det.size == (320, 320)
     assert len(det([np.zeros((100, 200, 3), np.uint8)])[0]) > 0
+    from scopecli.runs import load_checkpoint
+
+    trunk = load_checkpoint(weights, "--trunk", ("detector",))
+    assert "optimizer" not in trunk and trunk["validation"]["val_ap50"] == max(scores)
 
 
 def test_policy_only_options_are_refused_for_the_detector(tmp_path):
     result = CliRunner().invoke(main, ["train", "--target", "detector", "--data", str(tmp_path), "--updates", "5"])
     assert result.exit_code == 2 and "--updates: not a hyperparameter of --target detector" in result.stderr
+
+
+def test_a_box_labelled_only_not_a_car_trains_the_large_class_the_model_already_favours():
+    torch = pytest.importorskip("torch")
+    from scopecli.augment import View
+    from scopecli.detnet import CLASSES
+    from scopecli.train_detector import ANY_LARGE, class_of, loss_fn
+
+    assert class_of("other_vehicle") == ANY_LARGE and class_of("minibus") == CLASSES.index("van")
+    assert class_of("cyclist") == -1
+    view = View(np.zeros((64, 64, 3), np.uint8), np.array([[20, 20, 44, 36]], np.float32), np.array([ANY_LARGE]),
+                np.zeros((0, 4), np.float32))
+    for favoured in ("van", "truck", "bus"):
+        logits = torch.full((1, len(CLASSES), 8, 8), -3.0)
+        logits[0, CLASSES.index(favoured)] = -1.0  # the model leans to this class everywhere
+        logits.requires_grad_(True)
+        sides = torch.full((1, 4, 8, 8), 10.0)
+        loss, _ = loss_fn(logits, sides, [view])
+        loss.backward()
+        pulled = (logits.grad[0] < 0).flatten(1).any(1)  # a negative gradient raises that class's score
+        assert [CLASSES[i] for i in np.flatnonzero(pulled.numpy())] == [favoured]

@@ -18,14 +18,21 @@ import torch
 
 PROCEDURAL = "scope synth procedural scenes, seeds 1, 2, 3, 150 frames each, 1920x1080"
 DETECTOR_TRAIN = [PROCEDURAL, "scope synth fly-overs over dji/stills/DJI_0010.JPG and DJI_0012.JPG, 150 frames each, "
-                  "1920x1080", "kit-ais/MOS (20 frames)", "dji/DJI_0005 (26 frames)"]
+                  "1920x1080", "kit-ais/MOS frames MOS74-MOS89 (16)", "dji/DJI_0005 but frames 0187 and 0202-0204 (22)",
+                  "hit-uav/train, all altitudes but 110 m (915 thermal frames; 253 held in memory, evenly spaced)"]
+DETECTOR_VAL = ["kit-ais/MOS frames MOS90-MOS93 (4)", "dji/DJI_0005 frames 0187 and 0202-0204 (4)",
+                "hit-uav/train frames flown at 110 m (98 thermal frames)"]
 POLICY_TRAIN = [PROCEDURAL, "scope synth fly-overs over the dji/DJI_0005 frames 0018, 0090, 0147 and 0202, 150 frames "
-                "each, 1920x1080", "trunk: the vehicle detector's training checkpoint (data of vehicles.manifest.json), "
-                "frozen"]
+                "each, 1920x1080", "trunk: the shipped vehicle detector's weights (vehicles.pt), frozen; zooms fail "
+                "with its recall by size measured on these frames (vehicles.onnx)"]
+POLICY_VAL = ["scope synth procedural scene, seed 4, 150 frames",
+              "scope synth fly-overs over the dji/DJI_0005 frames 0118 and 0176, 150 frames each"]
 HELD_OUT = ["kit-ais/MunichStreet02", "dji/DJI-00760", "dji/stills/DJI_0019.JPG", "dji/stills/DJI_0020.JPG",
-            "scope synth procedural scenes, seeds 7 and 8"]
+            "hit-uav/val", "scope synth procedural scenes, seeds 7 and 8"]
 ATTRIBUTION = ("KIT AIS Data Set, CC-BY 3.0 (boxes by Yauhen Kharuzhy, jekhor/aerial-cars-dataset); "
-               "DJI images and boxes by Yauhen Kharuzhy and the Minsk OSM community, CC-BY-SA")
+               "DJI images and boxes by Yauhen Kharuzhy and the Minsk OSM community, CC-BY-SA; "
+               "HIT-UAV, CC BY 4.0 (J. Suo, T. Wang, X. Zhang, H. Chen, W. Zhou, W. Shi, Scientific Data 10, 227, "
+               "2023, doi:10.1038/s41597-023-02066-6; suojiashun/HIT-UAV-Infrared-Thermal-Dataset)")
 
 
 def detector_fields(ckpt: dict, args: argparse.Namespace) -> dict:
@@ -33,7 +40,10 @@ def detector_fields(ckpt: dict, args: argparse.Namespace) -> dict:
     return {"classes": ckpt["classes"],
             "input": f"images [batch, 3, {ckpt['input_size']}, {ckpt['input_size']}]: RGB / 255, letterboxed at the centre on grey 114",
             "output": "output0 [batch, 4 + classes, cells]: cx, cy, w, h in input pixels, then per-class scores (ultralytics layout)",
-            "train_data": DETECTOR_TRAIN, "epochs": ckpt["epoch"], "views": ckpt["epoch"] * cfg["steps_per_epoch"] * cfg["batch"],
+            "train_data": DETECTOR_TRAIN, "val_data": DETECTOR_VAL, "epochs": ckpt["epoch"],
+            "views": ckpt["epoch"] * cfg["steps_per_epoch"] * cfg["batch"], "validation": ckpt.get("validation", {}),
+            "weights": {"file": args.model.with_suffix(".pt").name, "what": "the weights alone (scope export-onnx --weights): "
+                        "model D's trunk", "sha256": hashlib.sha256(args.model.with_suffix(".pt").read_bytes()).hexdigest()},
             "metrics": json.loads(args.bench.read_text())}
 
 
@@ -44,7 +54,7 @@ def policy_fields(ckpt: dict, args: argparse.Namespace) -> dict:
             "input": f"observation [batch, 3, {h}, {w}]: BGR / 255, the frame downsampled with a 4x4 px mark at the "
                      "centre of each tracked box; h0, c0 [1, batch, hidden]: LSTM state",
             "output": "logits [batch, 1 + tiles] (skip, then each tile), value, h1, c1, counts (objects, tracked)",
-            "train_data": POLICY_TRAIN, "sequences": ckpt.get("sequences", []), "checkpoint": args.checkpoint.name,
+            "train_data": POLICY_TRAIN, "val_data": POLICY_VAL, "validation": ckpt.get("validation", {}), "sequences": ckpt.get("sequences", []), "checkpoint": args.checkpoint.name,
             "perception_steps": cfg["perception_steps"], "imitation_updates": cfg["imitation_updates"],
             "updates": ckpt["update"], "env_steps": ckpt["env_steps"],
             "metrics": {name: json.loads(Path(path).read_text()) for name, path in (e.split("=", 1) for e in args.eval)}}
@@ -71,10 +81,11 @@ def main() -> None:
         "wall_time_s": round(ckpt["wall"]),
         "hardware": "2 CPU cores, torch CPU build",
         "date": ckpt["date"],
-        "hyperparameters": {k: v for k, v in cfg.items() if k not in ("data", "output", "resume", "trunk")},
+        "hyperparameters": {k: v for k, v in cfg.items() if k not in ("data", "val", "output", "resume", "trunk")},
     }
-    manifest["data"] = {"train": manifest.pop("train_data"), "held_out": HELD_OUT,
-                        "split": "by sequence: no frame of a held-out sequence or still was seen in training",
+    manifest["data"] = {"train": manifest.pop("train_data"), "validation": manifest.pop("val_data"), "held_out": HELD_OUT,
+                        "split": "by source and sequence: no frame of a held-out sequence or still was seen in training; "
+                                 "the checkpoint was chosen on the validation split",
                         "attribution": ATTRIBUTION}
     target = args.model.with_name(args.model.stem + ".manifest.json")
     target.write_text(json.dumps(manifest, indent=1) + "\n")
