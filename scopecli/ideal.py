@@ -29,7 +29,7 @@ import numpy as np
 
 from scopecli import boxes
 from scopecli.datasets import FrameTruth
-from scopecli.tiles import Rect, tile_counts
+from scopecli.tiles import Rect, input_scale, tile_counts
 
 REGION_IOU = 0.5  # a caught ignore region carries to the next frame's region it overlaps this much
 
@@ -136,7 +136,7 @@ class SizeRecall:
     def finds(self, rect: Rect, rng: np.random.Generator) -> Callable[[np.ndarray], np.ndarray]:
         """For a zoom into `rect` (frame px): which boxes the detector finds, drawn at random
         by their size at its input (the tile letterboxed into it)."""
-        scale = min(self.input_px / (rect[2] - rect[0]), self.input_px / (rect[3] - rect[1]))
+        scale = input_scale(rect[2] - rect[0], rect[3] - rect[1], (self.input_px, self.input_px))
 
         def draw(xyxy: np.ndarray) -> np.ndarray:
             side = np.maximum(xyxy[:, 2] - xyxy[:, 0], xyxy[:, 3] - xyxy[:, 1]) * scale

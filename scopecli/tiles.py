@@ -27,6 +27,12 @@ def grid_for(width: int, height: int, tile: tuple[int, int]) -> tuple[int, int]:
     return (max(1, math.ceil(height / tile[1] - 0.25)), max(1, math.ceil(width / tile[0] - 0.25)))
 
 
+def input_scale(width: float, height: float, input_size: tuple[int, int]) -> float:
+    """How much the detector's letterbox resizes a `width` x `height` crop into its input:
+    what turns a vehicle's size in the frame into its size at the detector."""
+    return min(input_size[0] / width, input_size[1] / height)
+
+
 def parse_grid(text: str) -> tuple[int, int]:
     """'2x3' -> (rows, cols); 'auto' -> AUTO."""
     if text.strip().lower() == "auto":

@@ -38,7 +38,7 @@ from scopecli.errors import ScopeError
 from scopecli.ideal import SizeRecall
 from scopecli.model import ScopeNet, centre_cells, focal_loss
 from scopecli.runs import load_checkpoint, metrics_and_pyplot, save_checkpoint
-from scopecli.tiles import parse_grid, parse_size, tile_counts
+from scopecli.tiles import TileGrid, input_scale, parse_grid, parse_size, tile_counts
 from scopecli.trainconfig import TrainConfig
 
 SHIPPED_TRUNK = "vehicles.pt"  # the shipped detector's weights: model D's default trunk
@@ -78,7 +78,7 @@ def zoom_recall(choice: str, seqs: list) -> SizeRecall | None:
             grid = GridSpec(tile=detector.size).build(image.shape[1], image.shape[0], seq.name, check=False)
             truth.append(seq.truth[i])
             found += tiled_detections(scoring, [image], detector.size)
-            scales.append(min(detector.size[0] / grid.tile_size[0], detector.size[1] / grid.tile_size[1]))
+            scales.append(input_scale(*grid.tile_size, detector.size))
     table = recall_by_size(truth, found, scales, detector.conf)
     try:
         return SizeRecall(table["edges_px"], table["recall"], max(detector.size), table["boxes"])
@@ -349,7 +349,6 @@ def validate(checkpoint: Path, seqs: list, cfg: TrainConfig) -> float:
     from scopecli.export import export
     from scopecli.policies import RoundRobin
     from scopecli.scopenet import ScopeNetPolicy
-    from scopecli.tiles import TileGrid
 
     rows, cols = parse_grid(cfg.grid)
     gains = []
