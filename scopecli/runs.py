@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import json
 import pickle
+import shutil
 from pathlib import Path
 
 import torch
@@ -22,6 +23,14 @@ def save_checkpoint(out: Path, name: str, ckpt: dict, progress: dict[str, int]) 
     tmp.replace(path)
     (out / "last.json").write_text(json.dumps({"checkpoint": str(path), **progress}) + "\n")
     return path
+
+
+def keep_best(out: Path, path: Path, score: float, best: float) -> float:
+    """Copy the checkpoint at `path` to `out/checkpoints/best.pt` when its validation `score`
+    beats `best` (the first of equals stays); returns the best score so far."""
+    if score > best:
+        shutil.copyfile(path, out / "checkpoints" / "best.pt")
+    return max(best, score)
 
 
 KINDS = {"policy": "a `scope train` (policy)", "detector": "a `scope train --target detector`"}

@@ -83,17 +83,13 @@ class ScopeNetPolicy(Policy):
         self.path = path
         self.any_grid = "cells" in outputs
 
-    def native(self, grid: TileGrid) -> bool:
-        """Whether `grid` is the one it was trained for, over frames that fill its observation."""
-        box = Letterbox.fit(grid.width, grid.height, self.obs_size)
-        return (grid.rows, grid.cols) == (self.rows, self.cols) and box.pad_x <= CELL and box.pad_y <= CELL
-
     def reset(self, grid: TileGrid) -> None:
-        native = self.native(grid)
+        box = Letterbox.fit(grid.width, grid.height, self.obs_size)
+        # its own grid, over frames that fill its observation: its own tile choice
+        native = (grid.rows, grid.cols) == (self.rows, self.cols) and box.pad_x <= CELL and box.pad_y <= CELL
         if not native and not self.any_grid:
             raise ScopeError(f"{self.path}: trained for a {self.rows}x{self.cols} grid, run with {grid.rows}x{grid.cols}")
         super().reset(grid)
-        box = Letterbox.fit(grid.width, grid.height, self.obs_size)
         self.regions = None if native else [
             cell_span((*box.points(np.array(t[:2], np.float32)), *box.points(np.array(t[2:], np.float32)))) for t in grid.tiles]
         self.h = np.zeros(self.state_shape, dtype=np.float32)

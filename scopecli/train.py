@@ -18,13 +18,12 @@ import contextlib
 import csv
 import dataclasses
 import json
-import shutil
 import tempfile
 import time
 from pathlib import Path
 
-import gymnasium as gym
 import cv2
+import gymnasium as gym
 import numpy as np
 import torch
 from torch.distributions import Categorical
@@ -37,7 +36,7 @@ from scopecli.env import ScopeEnv, build_stages
 from scopecli.errors import ScopeError
 from scopecli.ideal import SizeRecall
 from scopecli.model import ScopeNet, centre_cells, focal_loss
-from scopecli.runs import load_checkpoint, metrics_and_pyplot, save_checkpoint
+from scopecli.runs import keep_best, load_checkpoint, metrics_and_pyplot, save_checkpoint
 from scopecli.tiles import TileGrid, input_scale, parse_grid, parse_size, tile_counts
 from scopecli.trainconfig import TrainConfig
 
@@ -70,14 +69,14 @@ def zoom_recall(choice: str, seqs: list) -> SizeRecall | None:
     path = shipped_model(option="--zoom-recall") if choice == "shipped" else Path(choice)
     if not path.is_file():
         raise ScopeError(f"--zoom-recall {choice}: no such detector model (or 'shipped', 'ideal')")
-    scoring, detector = OnnxDetector(path, conf=0.01), OnnxDetector(path)
+    detector = OnnxDetector(path)
     truth, found, scales = [], [], []
     for seq in seqs:
         for i in np.unique(np.linspace(0, len(seq.truth) - 1, ZOOM_RECALL_FRAMES).round().astype(int)):
             image = cv2.imread(str(seq.frames.files[i]), cv2.IMREAD_COLOR)
             grid = GridSpec(tile=detector.size).build(image.shape[1], image.shape[0], seq.name, check=False)
             truth.append(seq.truth[i])
-            found += tiled_detections(scoring, [image], detector.size)
+            found += tiled_detections(detector, [image], detector.size)
             scales.append(input_scale(*grid.tile_size, detector.size))
     table = recall_by_size(truth, found, scales, detector.conf)
     try:
@@ -259,12 +258,10 @@ def train(cfg: TrainConfig, quiet: bool = False) -> Path:
                 path = _save(out, **saved, best=best)
                 if val:
                     gain = validate(path, val, cfg)
-                    improved, best = gain > best, max(best, gain)
-                    path = _save(out, **saved, best=best, validation={"val_gain": gain})
+                    path = _save(out, **saved, best=max(best, gain), validation={"val_gain": gain})
+                    best = keep_best(out, path, gain, best)
                     with open(out / "validation.csv", "a") as f:
                         f.write(f"{update + 1},{gain:.4f}\n")
-                    if improved:
-                        shutil.copyfile(path, out / "checkpoints" / "best.pt")
     plot(metrics_file, out / "training.png")
     return path if cfg.updates > start else Path(cfg.resume)
 

@@ -13,7 +13,6 @@ from __future__ import annotations
 import csv
 import dataclasses
 import math
-import shutil
 import tempfile
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -29,7 +28,7 @@ from scopecli.augment import View, random_view
 from scopecli.datasets import FrameTruth, open_dataset
 from scopecli.detnet import CLASSES, STRIDE, VehicleNet, centres
 from scopecli.errors import ScopeError
-from scopecli.runs import load_checkpoint, metrics_and_pyplot, save_checkpoint
+from scopecli.runs import keep_best, load_checkpoint, metrics_and_pyplot, save_checkpoint
 from scopecli.trainconfig import DetectorConfig
 
 ALIASES = {"minibus": "van", "vehicle": "car"}  # dataset names -> our classes; other categories are ignored
@@ -241,10 +240,8 @@ def train(cfg: DetectorConfig, quiet: bool = False) -> Path:
             if val:
                 measured = validate(path, val, cfg.input_size)
                 row["val_ap50"] = measured["val_ap50"]
-                improved, best = row["val_ap50"] > best, max(best, row["val_ap50"])
-                path = _save(out, model, optimizer, schedule, cfg, epoch + 1, wall, best, measured)
-                if improved:
-                    shutil.copyfile(path, out / "checkpoints" / "best.pt")
+                path = _save(out, model, optimizer, schedule, cfg, epoch + 1, wall, max(best, row["val_ap50"]), measured)
+                best = keep_best(out, path, row["val_ap50"], best)
             if writer is None:
                 writer = csv.DictWriter(log, row.keys())
                 if metrics_file.stat().st_size == 0:
@@ -267,7 +264,7 @@ def _save(out: Path, model: VehicleNet, optimizer, schedule, cfg: DetectorConfig
 
 
 def plot(metrics: Path, target: Path) -> None:
-    """Losses per epoch."""
+    """Losses per epoch, and with --val the validation AP."""
     rows, plt = metrics_and_pyplot(metrics)
     if not rows:
         return
@@ -277,7 +274,12 @@ def plot(metrics: Path, target: Path) -> None:
         ax.plot(epochs, [float(r[k]) for r in rows], label=k)
     ax.set(xlabel="epoch", ylabel="loss", yscale="log")
     ax.grid(alpha=0.3)
-    ax.legend()
+    ax.legend(loc="upper left")
+    if rows[0].get("val_ap50"):  # with --val: what the best checkpoint is chosen by
+        val = ax.twinx()
+        val.plot(epochs, [float(r["val_ap50"]) for r in rows], color="black", linestyle="--", label="val AP@0.5")
+        val.set(ylabel="validation AP@0.5", ylim=(0, 1))
+        val.legend(loc="upper right")
     fig.tight_layout()
     fig.savefig(target)
     plt.close(fig)
