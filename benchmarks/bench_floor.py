@@ -11,7 +11,10 @@ ideal`, recall of object-frames at containment 0.5). Part 2: the shipped detecto
 real tracker (AP@0.5) on every sequence. Data attribution: KIT AIS Data Set (CC-BY 3.0);
 DJI images by Yauhen Kharuzhy and the Minsk OSM community (CC-BY-SA).
 
-    python benchmarks/bench_floor.py [--frames 150] [--gaps 0,12,24,48,96]
+    python benchmarks/bench_floor.py [--frames 150] [--gaps 0,12,default,48,96]
+
+(`default`: no --max-look-gap, the default of 4 frames per tile: 24 on the 2x3 grid, 8 on
+KIT's 1x2 and 4 on MOS's single tile.)
 """
 
 from __future__ import annotations
@@ -57,9 +60,13 @@ def sequences(root: Path, frames: int) -> dict[str, dict[str, Path]]:
     return out
 
 
-def ideal(folder: Path, gap: int, tmp: Path) -> dict[str, dict]:
+def _gap(gap: str) -> list[str]:
+    return [] if gap == "default" else ["--max-look-gap", gap]
+
+
+def ideal(folder: Path, gap: str, tmp: Path) -> dict[str, dict]:
     out = tmp / "eval"
-    scope("eval", "--data", str(folder), "--detector", "ideal", "--policy", "scopenet", "--max-look-gap", str(gap),
+    scope("eval", "--data", str(folder), "--detector", "ideal", "--policy", "scopenet", *_gap(gap),
           "--containment", "0.5", "-q", "-o", str(out))
     return {r["policy"].split(":")[0]: r for r in json.loads((out / "eval.json").read_text())["ideal_recall"]}
 
@@ -67,16 +74,18 @@ def ideal(folder: Path, gap: int, tmp: Path) -> dict[str, dict]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=150, help="frames per synthetic sequence")
-    parser.add_argument("--gaps", default="0,12,24,48,96", help="gaps to compare (0: no floor)")
+    parser.add_argument("--gaps", default="0,12,default,48,96", help="gaps to compare (0: no floor; default: the default)")
     args = parser.parse_args()
     if not CARS.exists():
         sys.exit(f"needs {CARS} (../shared beside the checkout)")
-    gaps = [int(g) for g in args.gaps.split(",")]
+    gaps = args.gaps.split(",")
+    if any(g != "default" and not g.isdigit() for g in gaps):
+        parser.error(f"--gaps {args.gaps!r}: comma-separated frame counts or 'default'")
     with tempfile.TemporaryDirectory() as tmp:
         splits = sequences(Path(tmp), args.frames)
         print("## The policy alone, ideal detector and tracker: recall@0.5 (key-frames) / round-robin's recall "
               "at the same key-frames\n")
-        print("| split | sequence | " + " | ".join(f"gap {g or 'off'}" for g in gaps) + " | oracle |")
+        print("| split | sequence | " + " | ".join(f"gap {'off' if g == '0' else g}" for g in gaps) + " | oracle |")
         print("|---|---|" + "---|" * (len(gaps) + 1))
         for split, seqs in splits.items():
             for name, folder in seqs.items():
@@ -88,7 +97,7 @@ def main() -> None:
                 print(f"| {split} | {name} | " + " | ".join(cells)
                       + f" | {rows['oracle']['recall@0.5']:.3f} ({rows['oracle']['keyframe_ratio']:.2f}) |", flush=True)
         print("\n## Shipped detector, real tracker: AP@0.5 (detector calls per frame)\n")
-        policies = [f"scopenet gap {g or 'off'}" for g in gaps] + ["round-robin:4", "full-frame", "tiles"]
+        policies = [f"scopenet gap {'off' if g == '0' else g}" for g in gaps] + ["round-robin:4", "full-frame", "tiles"]
         print("| split | sequence | " + " | ".join(policies) + " |")
         print("|---|---|" + "---|" * len(policies))
         for split, seqs in splits.items():
@@ -96,13 +105,13 @@ def main() -> None:
                 cells = []
                 for gap in gaps:
                     cells.append(_ap(folder, ["scopenet"], Path(tmp), gap)["scopenet"])
-                fixed = _ap(folder, ["round-robin:4", "full-frame", "tiles"], Path(tmp), 0)
+                fixed = _ap(folder, ["round-robin:4", "full-frame", "tiles"], Path(tmp), "0")
                 print(f"| {split} | {name} | " + " | ".join(cells + list(fixed.values())) + " |", flush=True)
 
 
-def _ap(folder: Path, policies: list[str], tmp: Path, gap: int) -> dict[str, str]:
+def _ap(folder: Path, policies: list[str], tmp: Path, gap: str) -> dict[str, str]:
     out = tmp / "eval-ap"
-    scope("eval", "--data", str(folder), "--no-ideal-recall", "--max-look-gap", str(gap), "-q", "-o", str(out),
+    scope("eval", "--data", str(folder), "--no-ideal-recall", *_gap(gap), "-q", "-o", str(out),
           *[a for p in policies for a in ("--policy", p)])
     rows = json.loads((out / "eval.json").read_text())["pipeline"]
     return {r["policy"]: f"{r['AP50']:.3f} ({r['detector_calls_per_frame']:.2f})" for r in rows}

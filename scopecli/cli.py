@@ -17,7 +17,7 @@ from scopecli.decoders import FAMILIES
 from scopecli.detector import OnnxDetector, shipped_model
 from scopecli.errors import ScopeError
 from scopecli.motion import TRACKERS, check_opencv, make_motion
-from scopecli.policies import DEFAULT_LOOK_GAP, POLICY_NAMES, make_policy
+from scopecli.policies import POLICY_NAMES, make_policy
 from scopecli.scopenet import shipped_policy
 from scopecli.source import expand_inputs
 from scopecli.tiles import parse_grid, parse_size
@@ -176,9 +176,10 @@ DETECTOR_OPTIONS = [
 VIEW_OPTIONS = [
     click.option("--policy-model", type=click.Path(exists=True, dir_okay=False, path_type=Path),
                  help="ScopeNet ONNX model for --policy scopenet [default: the shipped one, if any]."),
-    click.option("--max-look-gap", type=click.IntRange(0), default=DEFAULT_LOOK_GAP, show_default=True,
+    click.option("--max-look-gap", type=click.IntRange(0),
                  help="scopenet's floor: look at any tile unvisited for this many frames, and use round-robin:4 on "
-                      "frames the policy was not made for (0: no floor, the policy alone)."),
+                      "frames the policy was not made for (0: no floor, the policy alone) [default: 4 frames per "
+                      "tile, 24 on 2x3, so that a policy that stops zooming becomes round-robin:4]."),
     click.option("--grid", type=GRID, default="auto", show_default=True,
                  help="Zoom grid, ROWSxCOLS; auto: tiles of about the detector's input at full resolution (2x3 on 1080p). "
                       "scopenet uses the grid it was trained for."),

@@ -102,12 +102,16 @@ class Floor(Policy):
        policy asked for: measured, a floor that replaced the policy's zoom lost recall where
        the policy works. Tiles start staggered, so a policy that never zooms becomes
        round-robin with a key-frame every gap/tiles frames; one that looks around by itself
-       is never overruled. The gap is at least the number of tiles.
+       is never overruled. The gap is at least the number of tiles. By default it is
+       `LOOK_EVERY` frames per tile of the run's grid (24 on 2x3, 96 on 4K's 4x6, 8 on
+       1x2), so on every grid a policy that stops zooming becomes round-robin:4, not a
+       schedule that grows with the tile count (24 frames on 24 tiles would be a look on
+       every frame).
 
     The learned policy's own attributes (model path, grid, observation size) read through.
     """
 
-    def __init__(self, inner: Policy, gap: int, detector_input: tuple[int, int] = (640, 640)) -> None:
+    def __init__(self, inner: Policy, gap: int | None, detector_input: tuple[int, int] = (640, 640)) -> None:
         self.inner, self.gap, self.name, self.detector_input = inner, gap, inner.name, detector_input
         self.needs_observation, self.uses_tiles = inner.needs_observation, inner.uses_tiles
 
@@ -152,7 +156,7 @@ class Floor(Policy):
             return
         self.inner.reset(grid)
         n = len(grid)
-        self.effective_gap = max(self.gap, n)
+        self.effective_gap = max(self.gap or LOOK_EVERY * n, n)
         # tile k is first due at frame k * gap / n
         self.last_look = np.array([k * self.effective_gap // n - self.effective_gap for k in range(n)])
 
@@ -191,16 +195,18 @@ def _every(spec: str, text: str | None, default: int | None) -> int:
 
 
 POLICY_NAMES = ("scopenet[:P]", "full-frame", "tiles", "tiles+full", "interval:N", "round-robin[:N]")
-# Frames. With the 2x3 grid, a policy that never zooms then becomes round-robin:4, the fixed
-# schedule it replaced: chosen on validation sequences as the largest gap that keeps the
-# weakest one at round-robin:4's recall (benchmarks/bench_floor.py; README, "The floor").
-DEFAULT_LOOK_GAP = 24
+# The default look gap, in frames per tile of the grid: a policy that never zooms then becomes
+# round-robin:4, the fixed schedule it replaced. Chosen on validation sequences (2x3 grid) as
+# the largest gap, 24 frames, that keeps the weakest one at round-robin:4's recall
+# (benchmarks/bench_floor.py; README, "The floor").
+LOOK_EVERY = 4
 
 
 def make_policy(spec: str, model: str | Path | None = None, providers: list[str] | None = None,
-                max_look_gap: int = DEFAULT_LOOK_GAP, detector_input: tuple[int, int] = (640, 640)) -> Policy:
+                max_look_gap: int | None = None, detector_input: tuple[int, int] = (640, 640)) -> Policy:
     """Build a policy from its command-line name (see POLICY_NAMES); a learned one stands on
-    a `Floor` with this look gap (0: no floor, the learned policy alone)."""
+    a `Floor` with this look gap in frames (None: `LOOK_EVERY` per tile; 0: no floor, the
+    learned policy alone)."""
     name, _, arg = spec.partition(":")
     arg = arg or None
     if name == "scopenet":
@@ -210,7 +216,7 @@ def make_policy(spec: str, model: str | Path | None = None, providers: list[str]
         if model is None:
             raise ScopeError("policy 'scopenet' needs a model: pass --policy-model policy.onnx (none ships with this installation)")
         learned = ScopeNetPolicy(model, providers, _threshold(spec, arg) if arg else SKIP_THRESHOLD)
-        return Floor(learned, max_look_gap, detector_input) if max_look_gap else learned
+        return learned if max_look_gap == 0 else Floor(learned, max_look_gap, detector_input)
     if name == "full-frame" and arg is None:
         return FullFrame()
     if name == "tiles" and arg is None:

@@ -120,6 +120,18 @@ def test_look_floor_turns_a_policy_that_never_zooms_into_round_robin():
     assert sum(bool(p) for p in plans) == 240 // 4 and _longest_gap(plans) <= 24
 
 
+@pytest.mark.parametrize("size,grid", [((1024, 540), (1, 2)), ((1920, 1080), (2, 3)), ((3840, 2160), (4, 6))])
+def test_the_default_floor_is_round_robin_4_on_every_grid(size, grid):
+    from scopecli.policies import Floor
+
+    floor = Floor(_Scripted([]), gap=None)
+    floor.reset(TileGrid(*size, *grid))
+    tiles = grid[0] * grid[1]
+    plans = [floor(i, None) for i in range(8 * tiles)]
+    assert sum(bool(p) for p in plans) == 2 * tiles  # a look every 4th frame, not more on a finer grid
+    assert _longest_gap(plans, tiles) <= 4 * tiles
+
+
 def test_look_floor_breaks_a_fixation_on_one_tile():
     plans = _looks(_Scripted([(0,)] * 240))
     assert _longest_gap(plans) <= 24
@@ -133,14 +145,14 @@ def test_look_floor_never_overrules_a_policy_that_looks_around():
 
 
 def test_scopenet_stands_on_the_floor_and_gap_0_runs_it_alone(tmp_path):
-    from scopecli.policies import DEFAULT_LOOK_GAP, Floor
+    from scopecli.policies import LOOK_EVERY, Floor
 
     path = scopenet_model(tmp_path / "p.onnx", np.array([9, 0, 0, 0, 0, 0, 0], np.float32), np.zeros((7, 3), np.float32))
     floored, bare = make_policy("scopenet", path), make_policy("scopenet", path, max_look_gap=0)
     assert isinstance(floored, Floor) and isinstance(bare, ScopeNetPolicy)
     assert floored.obs_size == (64, 36) and floored.path == path  # metadata reads through
     obs = np.zeros((36, 64, 3), np.uint8)
-    for policy, looks in ((floored, 96 * 6 // DEFAULT_LOOK_GAP), (bare, 0)):  # an always-skip model
+    for policy, looks in ((floored, 96 // LOOK_EVERY), (bare, 0)):  # an always-skip model
         grid = policy.fit(TileGrid(1920, 1080))
         policy.reset(grid)
         assert sum(bool(policy(i, obs)) for i in range(96)) == looks
