@@ -1,7 +1,15 @@
-"""`scope detect` policies side by side on a 1080p clip, and peak memory against clip length.
+"""`scope detect` side by side: the default pipeline on 1080p and 4K, policies on a 1080p
+clip, and peak memory against clip length.
 
-One run, one table. The clip is a procedural scene (`scopecli.synth`) with 100 vehicles.
-Two groups of rows:
+Part 1, the default (shipped policy and detector, all writers on), as a user runs it: `scope
+detect` in a subprocess on `scope synth` clips, 1080p with 100 vehicles and 4K with 200,
+each row `--repeats` times, interleaved, medians. fps and ms per stage come from the
+summary, CPU ms per frame from the process (start-up included). With `--baseline DIR` (a
+checkout of another version, e.g. `git worktree add /tmp/base v0.9`), its `scope detect`
+runs beside, in the same run. A GPU row runs when onnxruntime has the CUDA provider.
+In-process, the same 1080p clip with and without the work done ahead on the decode thread.
+
+Part 2, policies with YOLOX-Nano, in-process. Two groups of rows:
 - "yolox": the real YOLOX-Nano on the crops, its own boxes to the tracker;
 - "yolox cost, true boxes": YOLOX-Nano still runs on every crop (same compute), but the boxes
   handed to the tracker are the true ones inside the crop, so the tracker really carries
@@ -9,21 +17,26 @@ Two groups of rows:
 All writers are on. "overhead" is decode + observation + policy + tracking + writing per
 frame. Fixed schedules need no observation; the "+obs" row renders it anyway, to count it.
 
-    python benchmarks/bench_detect.py [--frames 300] [--memory]
+    python benchmarks/bench_detect.py [--frames 300] [--repeats 3] [--baseline DIR] [--memory]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import resource
 import subprocess
 import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
+import onnxruntime as ort
 
 from scopecli import pipeline
-from scopecli.detector import OnnxDetector
+from scopecli.datasets import FrameTruth
+from scopecli.detector import OnnxDetector, shipped_model
 from scopecli.evaluate import IdealDetector, Recording
 from scopecli.motion import make_motion
 from scopecli.policies import make_policy
@@ -61,50 +74,138 @@ def run_row(clip: Path, spec: str, detector: OnnxDetector, truth: list | None, o
             "detect": ms["detect"], "overhead": overhead, **{k: ms[k] for k in ("decode", "observe", "track", "write")}}
 
 
+def cli_row(clip: Path, out: Path, args: list[str], checkout: Path | None = None) -> dict:
+    """One `scope detect` process (of `checkout`, else this one) on the clip: its summary's
+    fps and ms per stage, tracks per frame from its MOT file, and its CPU time per frame."""
+    env = dict(os.environ, PYTHONPATH=str(checkout)) if checkout else None
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    # run from the clip's folder: `python -m` puts the working directory first on the path,
+    # and from a checkout that would be this version whatever PYTHONPATH says
+    subprocess.run([sys.executable, "-m", "scopecli.cli", "detect", str(clip), "-o", str(out), "-q", *args],
+                   check=True, stdout=subprocess.DEVNULL, env=env, cwd=clip.parent)
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    summary = json.loads((out / f"{clip.stem}.summary.json").read_text())
+    mot = np.loadtxt(out / f"{clip.stem}.mot.txt", delimiter=",", ndmin=2)
+    cpu = (after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime) / summary["frames"] * 1000
+    return {"fps": summary["fps"], "cpu": cpu, "calls": summary["detector_calls_per_frame"], "grid": summary["grid"],
+            "tracks": len(mot) / summary["frames"], **summary["ms_per_frame"]}
+
+
+def default_pipeline(tmp: Path, frames: int, repeats: int, baseline: Path | None) -> None:
+    clips = {}
+    for label, size, objects in (("1080p", "1920x1080", 100), ("4K", "3840x2160", 200)):
+        subprocess.run([sys.executable, "-m", "scopecli.cli", "synth", str(tmp / label), "--seed", "11", "--size", size,
+                        "--objects", str(objects), "--frames", str(frames), "--name", label],
+                       check=True, stdout=subprocess.DEVNULL)
+        clips[label] = tmp / label / f"{label}.mp4"
+    rows = [("1080p", "default", [], None), ("4K", "default", [], None),
+            ("4K", "default, full-size video (--video-width 0)", ["--video-width", "0"], None)]
+    if baseline:
+        rows += [(label, f"baseline ({baseline.name})", [], baseline) for label in clips]
+    if "CUDAExecutionProvider" in ort.get_available_providers():
+        rows += [(label, "default, GPU (CUDA provider)", ["--providers", "CUDAExecutionProvider,CPUExecutionProvider"],
+                  None) for label in clips]
+    else:
+        print("GPU rows skipped: this onnxruntime has no CUDA execution provider "
+              f"(it has {', '.join(ort.get_available_providers())})\n")
+    results: dict[int, list[dict]] = {i: [] for i in range(len(rows))}
+    for r in range(repeats):  # interleaved: machine noise spreads over every row alike
+        for i, (label, _, args, checkout) in enumerate(rows):
+            out = tmp / f"out-{i}-{r}"
+            results[i].append(cli_row(clips[label], out, args, checkout))
+    print(f"Default `scope detect` (shipped policy and detector, all writers on), {frames} frames, medians of "
+          f"{repeats} interleaved runs; ms per stage are the main thread's\n")
+    print("| clip | run | fps | CPU ms / frame | grid | detector calls / frame | tracks / frame | policy | detect | "
+          "track | observe | decode wait | write wait |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for i, (label, name, _, _) in enumerate(rows):
+        m = {k: float(np.median([x[k] for x in results[i]])) for k in results[i][0] if k != "grid"}
+        print(f"| {label} | {name} | {m['fps']:.1f} | {m['cpu']:.0f} | {results[i][0]['grid']} | {m['calls']:.2f} | "
+              f"{m['tracks']:.0f} | {m['policy']:.1f} | {m['detect']:.1f} | {m['track']:.1f} | {m['observe']:.1f} | "
+              f"{m['decode']:.1f} | {m['write']:.1f} |", flush=True)
+    print()
+    for label, clip in clips.items():
+        ahead(label, clip, tmp, repeats)
+
+
+def ahead(label: str, clip: Path, tmp: Path, repeats: int) -> None:
+    """The same pipeline in-process, with the frame-only work on the decode thread or not."""
+    detector = OnnxDetector(shipped_model())
+    fps: dict[int, list[float]] = {3: [], 0: []}
+    for r in range(repeats):
+        for depth in fps:
+            source = VideoSource(clip)
+            out = tmp / f"ahead-{label}-{depth}-{r}"
+            out.mkdir()
+            targets = {k: out / f"clip{s}" for k, s in OUTPUT_SUFFIXES.items() if k != "summary"}
+            writers = open_writers(targets, detector.names, "clip", source.width, source.height, source.fps, 1920)
+            stats = pipeline.run(source, "clip", make_policy("scopenet", detector_input=detector.size), detector,
+                                 Tracker(make_motion("flow")), writers, pipeline.GridSpec(tile=detector.size), ahead=depth)
+            writers.commit()
+            fps[depth].append(stats.summary()["fps"])
+    print(f"In-process, {label}: frame-only work (grey image, policy view) on the decode thread {np.median(fps[3]):.1f} "
+          f"fps; all on the main thread {np.median(fps[0]):.1f} fps (ratio {np.median(fps[3]) / np.median(fps[0]):.2f})",
+          flush=True)
+
+
 def peak_rss_mb(clip: Path, out: Path) -> float:
-    """Peak resident memory of one `scope detect` process over the clip (round-robin:4, all writers)."""
+    """Peak resident memory of one default `scope detect` process over the clip (all writers)."""
     code = ("import resource, subprocess, sys; subprocess.run(sys.argv[1:], check=True, stdout=subprocess.DEVNULL); "
             "print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)")
-    cmd = [sys.executable, "-c", code, sys.executable, "-m", "scopecli.cli", "detect", str(clip), "-o", str(out),
-           "--detector", str(YOLOX), "--policy", "round-robin:4", "-q"]
+    cmd = [sys.executable, "-c", code, sys.executable, "-m", "scopecli.cli", "detect", str(clip), "-o", str(out), "-q"]
     return int(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout.strip()) / 1024
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=300)
+    parser.add_argument("--repeats", type=int, default=3, help="runs of each default-pipeline row (medians)")
+    parser.add_argument("--baseline", type=Path, help="a checkout of another version, run beside the default")
+    parser.add_argument("--skip-policies", action="store_true", help="only the default pipeline (part 1)")
     parser.add_argument("--memory", action="store_true", help="also compare peak RSS on a 30 s and a 5 min clip")
     args = parser.parse_args()
-    if not YOLOX.exists():
-        sys.exit(f"needs {YOLOX} (../shared beside the checkout)")
+    if not args.skip_policies and not YOLOX.exists():
+        sys.exit(f"needs {YOLOX} (../shared beside the checkout), or --skip-policies")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        clip = tmp / "clip.mp4"
-        scene = ProceduralScene(1920, 1080, n_objects=110, seed=5, size_range=(24, 48), speed=1.5, pan=(1.0, 0.5))
-        truth = write_video(str(clip), scene, args.frames)
-        detector = OnnxDetector(YOLOX, conf=0.25)
-        rows = [run_row(clip, p, detector, None, tmp) for p in ("full-frame", "tiles", "interval:5", "round-robin", "round-robin:4")]
-        rows += [run_row(clip, p, detector, truth, tmp) for p in ("tiles", "interval:5", "round-robin", "round-robin:4")]
-        rows.append(run_row(clip, "round-robin:4", detector, truth, tmp, observe=True))
-        print(f"1920x1080, {args.frames} frames, {np.mean([len(t.xyxy) for t in truth]):.0f} vehicles in view; "
-              "YOLOX-Nano 416; 2 cores; all writers on\n")
-        print("| boxes | policy | fps | detector calls / frame | tracks / frame | detect ms | overhead ms | "
-              "decode | observe | track | write |")
-        print("|---|---|---|---|---|---|---|---|---|---|---|")
-        for i, r in enumerate(rows):
-            kind = "yolox" if i < 5 else "yolox cost, true boxes"
-            print(f"| {kind} | {r['policy']} | {r['fps']:.1f} | {r['calls']:.2f} | {r['tracks']:.0f} | {r['detect']:.1f} | "
-                  f"{r['overhead']:.1f} | {r['decode']:.1f} | {r['observe']:.1f} | {r['track']:.1f} | {r['write']:.1f} |")
+        default_pipeline(tmp, args.frames, args.repeats, args.baseline)
+        if not args.skip_policies:
+            policies(tmp, args.frames)
         if args.memory:
-            print("\n| clip | frames | peak RSS MB |\n|---|---|---|")
-            results = {}
-            for label, frames in (("30 s", 900), ("5 min", 9000)):
-                long_clip = tmp / f"mem_{frames}.mp4"
-                write_video(str(long_clip), ProceduralScene(1920, 1080, n_objects=100, seed=6, speed=0.2, pan=(0.0, 0.0)), frames)
-                results[label] = peak_rss_mb(long_clip, tmp / f"mem_{frames}")
-                long_clip.unlink()
-                print(f"| {label} | {frames} | {results[label]:.0f} |")
-            print(f"\ndifference: {results['5 min'] - results['30 s']:.0f} MB")
+            memory(tmp)
+
+
+def policies(tmp: Path, frames: int) -> None:
+    """Part 2: policies with YOLOX-Nano, in-process."""
+    clip = tmp / "clip.mp4"
+    scene = ProceduralScene(1920, 1080, n_objects=110, seed=5, size_range=(24, 48), speed=1.5, pan=(1.0, 0.5))
+    truth = [FrameTruth(f.xyxy, f.ids, f.category) for f in write_video(str(clip), scene, frames)]
+    detector = OnnxDetector(YOLOX, conf=0.25)
+    rows = [run_row(clip, p, detector, None, tmp) for p in ("full-frame", "tiles", "interval:5", "round-robin", "round-robin:4")]
+    rows += [run_row(clip, p, detector, truth, tmp) for p in ("tiles", "interval:5", "round-robin", "round-robin:4")]
+    rows.append(run_row(clip, "round-robin:4", detector, truth, tmp, observe=True))
+    print(f"1920x1080, {frames} frames, {np.mean([len(t.xyxy) for t in truth]):.0f} vehicles in view; "
+          "YOLOX-Nano 416; 2 cores; all writers on\n")
+    print("| boxes | policy | fps | detector calls / frame | tracks / frame | detect ms | overhead ms | "
+          "decode | observe | track | write |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for i, r in enumerate(rows):
+        kind = "yolox" if i < 5 else "yolox cost, true boxes"
+        print(f"| {kind} | {r['policy']} | {r['fps']:.1f} | {r['calls']:.2f} | {r['tracks']:.0f} | {r['detect']:.1f} | "
+              f"{r['overhead']:.1f} | {r['decode']:.1f} | {r['observe']:.1f} | {r['track']:.1f} | {r['write']:.1f} |")
+
+
+def memory(tmp: Path) -> None:
+    """Peak RSS of the default run on a 30 s and a 5 min 1080p clip."""
+    print("\n| clip | frames | peak RSS MB |\n|---|---|---|")
+    results = {}
+    for label, frames in (("30 s", 900), ("5 min", 9000)):
+        long_clip = tmp / f"mem_{frames}.mp4"
+        write_video(str(long_clip), ProceduralScene(1920, 1080, n_objects=100, seed=6, speed=0.2, pan=(0.0, 0.0)), frames)
+        results[label] = peak_rss_mb(long_clip, tmp / f"mem_{frames}")
+        long_clip.unlink()
+        print(f"| {label} | {frames} | {results[label]:.0f} |")
+    print(f"\ndifference: {results['5 min'] - results['30 s']:.0f} MB")
 
 
 if __name__ == "__main__":

@@ -1,8 +1,9 @@
 """Tracker cost per 1080p frame against the number of tracked objects, on one core.
 
 Every tracker gets the true boxes on the first frame, then tracks alone. Prints a Markdown
-table: median ms per frame and per object, and the share of objects still covered (IoU 0.5)
-on the last frame.
+table: median ms per frame (all of it, and the part left on the pipeline's main thread once
+the motion model's `prepare` runs ahead on the decode thread) and per object, and the share
+of objects still covered (IoU 0.5) on the last frame.
 
     python benchmarks/bench_tracker.py [--frames 60] [--counts 25,50,100,200]
 """
@@ -30,16 +31,20 @@ def measure(name: str, count: int, frames: int, seed: int = 0) -> dict[str, floa
     first = rendered[0]
     tracker.advance(first.image)
     tracker.update(Detections(first.xyxy, np.ones(len(first.xyxy)), np.zeros(len(first.xyxy))), [])
-    times = []
+    times, main = [], []
     for frame in rendered[1:]:
         t = time.perf_counter()
-        tracker.advance(frame.image)
+        prepared = tracker.motion.prepare(frame.image)
+        t_main = time.perf_counter()
+        tracker.advance(frame.image, prepared)
         out = tracker.update(None)
         times.append(time.perf_counter() - t)
+        main.append(time.perf_counter() - t_main)
     last = rendered[-1]
     covered = (boxes.iou(last.xyxy, out.xyxy).max(1) >= 0.5).mean() if len(out) else 0.0
     ms = float(np.median(times) * 1000)
-    return {"objects": len(first.xyxy), "ms": ms, "ms_per_object": ms / max(len(first.xyxy), 1), "covered": covered}
+    return {"objects": len(first.xyxy), "ms": ms, "main": float(np.median(main) * 1000),
+            "ms_per_object": ms / max(len(first.xyxy), 1), "covered": covered}
 
 
 def main() -> None:
@@ -52,11 +57,12 @@ def main() -> None:
     cv2.setNumThreads(1)
     rows = [("flow", n, args.frames) for n in map(int, args.counts.split(","))]
     rows += [("kcf", args.slow_count, 20), ("csrt", args.slow_count, 20)]
-    print("| tracker | objects | frames | ms / frame (median) | ms / object | covered at end |")
-    print("|---|---|---|---|---|---|")
+    print("| tracker | objects | frames | ms / frame (median) | of it on the main thread | ms / object | covered at end |")
+    print("|---|---|---|---|---|---|---|")
     for name, count, frames in rows:
         r = measure(name, count, frames)
-        print(f"| {name} | {r['objects']} | {frames} | {r['ms']:.2f} | {r['ms_per_object']:.3f} | {r['covered']:.0%} |")
+        print(f"| {name} | {r['objects']} | {frames} | {r['ms']:.2f} | {r['main']:.2f} | {r['ms_per_object']:.3f} | "
+              f"{r['covered']:.0%} |")
 
 
 if __name__ == "__main__":

@@ -60,6 +60,7 @@ class Stages:
     grid: pipeline.GridSpec
     obs_size: tuple[int, int]
     fps: float | None = None
+    video_width: int | None = None  # the annotated video's largest width (None: the frames')
 
 
 @dataclass
@@ -195,7 +196,8 @@ class Batch:
         bar = tqdm(total=source.count, desc=source.name, unit="frame", file=sys.stderr, disable=self.quiet, leave=False)
         writers = None
         try:
-            writers = open_writers(targets, self.stages.names, source.name, source.width, source.height, source.fps)
+            writers = open_writers(targets, self.stages.names, source.name, source.width, source.height, source.fps,
+                                   self.stages.video_width)
 
             def progress(s: pipeline.RunStats) -> None:
                 self.interrupt.check()  # a signal stops the run here, between frames

@@ -171,7 +171,9 @@ DETECTOR_OPTIONS = [
     click.option("--classes", help="Keep only these classes, by name: car,truck,bus."),
     click.option("--class-map", help="Rename classes, merging them: truck=vehicle,car=vehicle."),
     click.option("--providers", help="onnxruntime execution providers, in order (default: CUDA where available, else CPU)."),
-    click.option("--threads", type=click.IntRange(0), default=0, help="Detector threads (0: onnxruntime's choice)."),
+    click.option("--threads", type=click.IntRange(0), default=0,
+                 help="onnxruntime intra-op threads of the detector and the policy (0: the detector one per core, "
+                      "the policy one: it runs on every frame beside the decode and writer threads)."),
 ]
 VIEW_OPTIONS = [
     click.option("--policy-model", type=click.Path(exists=True, dir_okay=False, path_type=Path),
@@ -208,7 +210,7 @@ def build_detector(o: dict, path: Path | None) -> OnnxDetector:
 def _policy_options(o: dict, detector_input: tuple[int, int]) -> dict[str, object]:
     """The keyword arguments of `make_policy` that come from options and the detector."""
     return {"model": o["policy_model"], "providers": _csv(o["providers"]), "max_look_gap": o["max_look_gap"],
-            "detector_input": detector_input}
+            "detector_input": detector_input, "threads": o["threads"]}
 
 
 def build_tracker(o: dict) -> Tracker:
@@ -262,6 +264,9 @@ def _unused_policy_model(o: dict, learned: bool) -> None:
 @click.option("--visdrone/--no-visdrone", default=True, help="Write <name>.visdrone.txt.")
 @click.option("--coco/--no-coco", default=True, help="Write <name>.coco.json.")
 @click.option("--video/--no-video", default=True, help="Write the annotated <name>.mp4.")
+@click.option("--video-width", type=click.IntRange(0), default=1920, show_default=True,
+              help="Largest width of the annotated video: wider frames are scaled down for it (4K encodes 4x "
+                   "slower than 1080p); the box files keep full resolution. 0: the frames' own size.")
 @click.option("--summary/--no-summary", default=True, help="Write <name>.summary.json.")
 @click.option("--skip-existing", is_flag=True,
               help="Skip inputs whose outputs are complete for the same input, models and options (see the summary).")
@@ -322,7 +327,7 @@ def _detect_batch(ctx: click.Context, inputs: list[str], output: Path, quiet: bo
                     grid=grid.label, overlap=grid.overlap, obs_size=f"{obs_size[0]}x{obs_size[1]}",
                     conf=detector.conf)
     stages = batch.Stages(detector, detector.names, lambda: make_policy(o["policy"], **policy_options),
-                          lambda: build_tracker(o), grid, obs_size, o["fps"])
+                          lambda: build_tracker(o), grid, obs_size, o["fps"], o["video_width"] or None)
     _prepare_output(output)
     interrupt.check()
     runner = batch.Batch(output, stages, [k for k in OUTPUT_SUFFIXES if o[k]], settings, o["skip_existing"], quiet,

@@ -138,7 +138,7 @@ class OnnxDetector:
     ) -> None:
         path = Path(path)
         self.path, self.nms_iou, self.max_det = path, nms_iou, max_det
-        self.session = _open_session(path, providers, threads)
+        self.session = open_session(path, providers, threads)
         inp = _image_input(self.session, path)
         meta = self.session.get_modelmeta().custom_metadata_map
         # a model may carry the threshold its scores were calibrated for (scope.conf)
@@ -207,15 +207,19 @@ def execution_providers(requested: list[str] | None, model: Path) -> list[str]:
     return requested
 
 
-def _open_session(path: Path, providers: list[str] | None, threads: int) -> ort.InferenceSession:
+def open_session(path: Path, providers: list[str] | None, threads: int, what: str = "detector") -> ort.InferenceSession:
+    """An onnxruntime session as the pipeline runs them (detector and policy alike): `threads`
+    intra-op threads (0: onnxruntime's choice, one per core), operators run in sequence, and
+    no spinning. Idle pool threads spinning after each call would steal the cores that
+    decoding, tracking and encoding run on between calls: measured on 2 cores, the default
+    1080p run went from 29 to 41 fps when the policy's session stopped spinning."""
     if not path.is_file():
-        raise ScopeError(f"{path}: detector model not found")
+        raise ScopeError(f"{path}: {what} model not found")
     options = ort.SessionOptions()
     if threads:
         options.intra_op_num_threads = threads
+    options.inter_op_num_threads = 1
     options.log_severity_level = 3
-    # Idle pool threads spinning after each call would steal the cores that decoding,
-    # tracking and encoding run on between the (sparse) detector calls.
     options.add_session_config_entry("session.intra_op.allow_spinning", "0")
     chosen = execution_providers(providers, path)
     try:

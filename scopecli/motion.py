@@ -23,8 +23,14 @@ from scopecli.errors import ScopeError
 
 
 class MotionModel(Protocol):
-    def advance(self, frame: np.ndarray, ids: np.ndarray, xyxy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Boxes (as of the previous frame) moved to `frame`, and a mask of boxes still seen."""
+    def prepare(self, frame: np.ndarray) -> object:
+        """The part of the work on `frame` that needs nothing but the frame (no state): the
+        pipeline runs it on the decode thread, frames ahead, and hands it to `advance`."""
+
+    def advance(self, frame: np.ndarray, ids: np.ndarray, xyxy: np.ndarray,
+                prepared: object = None) -> tuple[np.ndarray, np.ndarray]:
+        """Boxes (as of the previous frame) moved to `frame`, and a mask of boxes still seen;
+        `prepared` is `prepare(frame)`, or None to do that here."""
 
     def anchor(self, frame: np.ndarray, ids: np.ndarray, xyxy: np.ndarray) -> None:
         """These boxes were just (re)set from detections on `frame`."""
@@ -49,15 +55,18 @@ class FlowMotion:
         self.lk = dict(winSize=(window, window), maxLevel=levels,
                        criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.03))
         self.prev: np.ndarray | None = None
-        self.scale = 1.0
         self.camera = np.eye(2, 3, dtype=np.float32)  # last frame-to-frame motion, work pixels
 
-    def _gray(self, frame: np.ndarray) -> np.ndarray:
+    def _scale(self, width: int) -> float:
+        return min(1.0, self.work_width / width)
+
+    def prepare(self, frame: np.ndarray) -> np.ndarray:
+        """The grey image the flow runs on, at most `work_width` wide."""
         gray = cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY) if frame.ndim == 3 else frame
-        self.scale = min(1.0, self.work_width / gray.shape[1])
-        if self.scale == 1.0:
+        scale = self._scale(gray.shape[1])
+        if scale == 1.0:
             return gray
-        size = (round(gray.shape[1] * self.scale), round(gray.shape[0] * self.scale))
+        size = (round(gray.shape[1] * scale), round(gray.shape[0] * scale))
         return cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
 
     def _box_points(self, xyxy: np.ndarray) -> np.ndarray:
@@ -75,13 +84,15 @@ class FlowMotion:
         ys, xs = np.mgrid[0:9, 0:16]
         return np.stack([(xs.ravel() + 0.5) * w / 16, (ys.ravel() + 0.5) * h / 9], 1)
 
-    def advance(self, frame: np.ndarray, ids: np.ndarray, xyxy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        gray = self._gray(frame)
+    def advance(self, frame: np.ndarray, ids: np.ndarray, xyxy: np.ndarray,
+                prepared: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        gray = self.prepare(frame) if prepared is None else prepared
+        scale = self._scale(frame.shape[1])
         prev, self.prev = self.prev, gray
         ok = np.ones(len(xyxy), dtype=bool)
         if prev is None or prev.shape != gray.shape:
             return xyxy, ok
-        work = xyxy * self.scale
+        work = xyxy * scale
         bg = self._background_points(gray.shape)
         start = np.concatenate([bg, self._box_points(work)]).astype(np.float32)[:, None]
         fwd, st_f, _ = cv2.calcOpticalFlowPyrLK(prev, gray, start, None, **self.lk)
@@ -98,11 +109,11 @@ class FlowMotion:
         centres = (work[:, :2] + work[:, 2:]) / 2
         camera_shift = centres @ self.camera[:, :2].T + self.camera[:, 2] - centres
         disp[n_good == 0] = 0.0  # all-NaN rows: replaced by camera motion below anyway
-        own = np.nanmedian(disp, axis=1)
+        own = _median_of_valid(disp)
         shift = np.where(ok[:, None], own, camera_shift)
         zoom = float(np.sqrt(abs(np.linalg.det(self.camera[:, :2]))))
         half = (work[:, 2:] - work[:, :2]) / 2 * zoom
-        moved = np.concatenate([centres + shift - half, centres + shift + half], 1) / self.scale
+        moved = np.concatenate([centres + shift - half, centres + shift + half], 1) / scale
         return moved.astype(np.float32), ok
 
     @staticmethod
@@ -121,6 +132,16 @@ class FlowMotion:
         """Nothing per object to free."""
 
 
+def _median_of_valid(disp: np.ndarray) -> np.ndarray:
+    """Per object, the median displacement of its points that tracked (NaN rows: the points
+    that did not; every object has at least one): `np.nanmedian(disp, axis=1)`, exactly, at a
+    tenth of its cost for 100 objects (it goes through masked arrays)."""
+    ordered = np.sort(disp, axis=1)  # NaN last
+    n = (~np.isnan(disp[..., 0])).sum(1)
+    rows = np.arange(len(disp))
+    return (ordered[rows, (n - 1) // 2] + ordered[rows, n // 2]) / 2
+
+
 _OPENCV_TRACKERS = {
     "csrt": lambda: cv2.TrackerCSRT_create(),
     "kcf": lambda: cv2.TrackerKCF_create(),
@@ -134,7 +155,11 @@ class OpenCVMotion:
         self.create = _OPENCV_TRACKERS[kind]
         self.trackers: dict[int, cv2.Tracker] = {}
 
-    def advance(self, frame: np.ndarray, ids: np.ndarray, xyxy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def prepare(self, frame: np.ndarray) -> None:
+        """Nothing: each tracker reads the frame itself."""
+
+    def advance(self, frame: np.ndarray, ids: np.ndarray, xyxy: np.ndarray,
+                prepared: object = None) -> tuple[np.ndarray, np.ndarray]:
         out = xyxy.copy()
         ok = np.ones(len(ids), dtype=bool)
         for i, tid in enumerate(ids):

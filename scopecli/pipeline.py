@@ -12,6 +12,7 @@ import threading
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
+from typing import TypeVar
 
 import numpy as np
 
@@ -25,6 +26,7 @@ from scopecli.writers import FrameResult, Writer
 
 STAGES = ("decode", "observe", "policy", "detect", "track", "write")
 Detector = Callable[[list[np.ndarray]], list[Detections]]
+T = TypeVar("T")
 
 
 @dataclass
@@ -117,8 +119,19 @@ class _Clock:
         self.t = now
 
 
-def prefetch(frames: Iterable[np.ndarray], depth: int = 3) -> Iterator[np.ndarray]:
-    """Decode on a thread, a few frames ahead (video decoders release the GIL).
+def _close(source: Iterator) -> None:
+    close = getattr(source, "close", None)
+    if close is not None:
+        with contextlib.suppress(Exception):  # the consumer has what it needs; the source goes
+            close()
+
+
+def prefetch(frames: Iterable[np.ndarray], depth: int = 3,
+             prepare: Callable[[np.ndarray], T] = lambda frame: frame) -> Iterator[T]:
+    """Decode on a thread, a few frames ahead, and `prepare` each frame there too (the work
+    that needs only the frame: video decoders and OpenCV release the GIL, so it runs on the
+    other core while the main thread tracks and plans). `depth` 0: all of it inline, on the
+    consumer's thread, frame by frame (the same items, in the same order).
 
     An error raised by the source is re-raised here after the frames before it, so a decode
     failure midway still ends the run where it happened. However the consumer stops (done,
@@ -126,6 +139,13 @@ def prefetch(frames: Iterable[np.ndarray], depth: int = 3) -> Iterator[np.ndarra
     a decoder still alive at interpreter exit aborts the process (SIGABRT, "terminate called
     without an active exception").
     """
+    if depth == 0:
+        source = iter(frames)
+        try:
+            yield from map(prepare, source)
+        finally:
+            _close(source)
+        return
     q: queue.Queue = queue.Queue(maxsize=depth)
     stop = threading.Event()
     done = object()
@@ -143,16 +163,13 @@ def prefetch(frames: Iterable[np.ndarray], depth: int = 3) -> Iterator[np.ndarra
         source = iter(frames)
         try:
             for frame in source:
-                if not put(frame):
+                if not put(prepare(frame)):
                     return
             put(done)
         except BaseException as exc:  # handed to the consumer
             put(exc)
         finally:
-            close = getattr(source, "close", None)
-            if close is not None:
-                with contextlib.suppress(Exception):  # the consumer has what it needs; the source goes
-                    close()
+            _close(source)
 
     thread = threading.Thread(target=read, daemon=True, name="scope-decode")
     thread.start()
@@ -177,26 +194,43 @@ def run(
     obs_size: tuple[int, int] = (640, 360),
     on_frame: Callable[[RunStats], None] | None = None,
     stats: RunStats | None = None,
+    ahead: int = 3,
 ) -> RunStats:
     """Process every frame; `stats` (pass your own to keep it when a decode error ends the
     run midway) counts what was done. `writers` gets every frame's result; the caller commits
-    or aborts it. Times per stage are the main thread's: decoding and writing run on their
-    own threads, so "decode" and "write" count only the waits for them."""
+    or aborts it.
+
+    Two cores' worth of work: the decode thread, `ahead` frames in front (0: none, all on
+    this thread), also does what needs only the frame (the tracker's grey work image, the
+    policy's downsampled view); this thread does what depends on the last frame's tracks
+    (track, observe, plan, detect); writer threads annotate and encode. The outputs do not
+    depend on `ahead`. Times per stage are this thread's, so "decode" and "write" count only
+    the waits for the other threads."""
     stats = stats or RunStats()
     start = time.perf_counter()
     grid: TileGrid | None = None
     clock = _Clock(stats)
-    with contextlib.closing(prefetch(frames)) as stream:
-        for index, frame in enumerate(stream):
+
+    def prepare(frame: np.ndarray) -> tuple[np.ndarray, object, tuple | None]:
+        # needs_observation may still change at the first frame's reset (a fallback): a view
+        # made for nothing is dropped, a missing one is made below
+        view = observation.downsample(frame, obs_size) if policy.needs_observation else None
+        return frame, tracker.motion.prepare(frame), view
+
+    with contextlib.closing(prefetch(frames, ahead, prepare)) as stream:
+        for index, (frame, motion_input, view) in enumerate(stream):
             clock.lap("decode")
             if grid is None:
                 grid = policy.fit(grid_spec.build(frame.shape[1], frame.shape[0], name, check=policy.uses_tiles))
                 stats.grid = f"{grid.rows}x{grid.cols}"
                 stats.fallback = policy.fallback.name if policy.fallback is not None else ""
                 policy.reset(grid)
-            tracks = tracker.advance(frame)
+            tracks = tracker.advance(frame, motion_input)
             clock.lap("track")
-            obs = observation.render(frame, tracks.xyxy, obs_size) if policy.needs_observation else None
+            obs = None
+            if policy.needs_observation:
+                small, box = view or observation.downsample(frame, obs_size)
+                obs = observation.draw_marks(small, tracks.xyxy, box)
             clock.lap("observe")
             plan = policy(index, obs)
             clock.lap("policy")

@@ -203,10 +203,10 @@ LOOK_EVERY = 4
 
 
 def make_policy(spec: str, model: str | Path | None = None, providers: list[str] | None = None,
-                max_look_gap: int | None = None, detector_input: tuple[int, int] = (640, 640)) -> Policy:
+                max_look_gap: int | None = None, detector_input: tuple[int, int] = (640, 640), threads: int = 0) -> Policy:
     """Build a policy from its command-line name (see POLICY_NAMES); a learned one stands on
     a `Floor` with this look gap in frames (None: `LOOK_EVERY` per tile; 0: no floor, the
-    learned policy alone)."""
+    learned policy alone) and its onnxruntime `threads` (0: `scopenet.POLICY_THREADS`)."""
     name, _, arg = spec.partition(":")
     arg = arg or None
     if name == "scopenet":
@@ -215,7 +215,7 @@ def make_policy(spec: str, model: str | Path | None = None, providers: list[str]
         model = model or shipped_policy()
         if model is None:
             raise ScopeError("policy 'scopenet' needs a model: pass --policy-model policy.onnx (none ships with this installation)")
-        learned = ScopeNetPolicy(model, providers, _threshold(spec, arg) if arg else SKIP_THRESHOLD)
+        learned = ScopeNetPolicy(model, providers, _threshold(spec, arg) if arg else SKIP_THRESHOLD, threads)
         return learned if max_look_gap == 0 else Floor(learned, max_look_gap, detector_input)
     if name == "full-frame" and arg is None:
         return FullFrame()

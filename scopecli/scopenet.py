@@ -5,9 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import onnxruntime as ort
 
-from scopecli.detector import execution_providers, shipped_model
+from scopecli.detector import open_session, shipped_model
 from scopecli.errors import ScopeError
 from scopecli.observation import CELL, Letterbox, cell_span
 from scopecli.policies import SKIP, Plan, Policy
@@ -25,6 +24,10 @@ def shipped_policy() -> Path | None:
 
 
 SKIP_THRESHOLD = 0.5  # the default of `decide`, and of `scopenet:P`
+# The policy runs on every frame, on the main thread, while the decode and writer threads keep
+# the other cores busy: a pool of its own would only wait for them. Measured on 2 cores (1080p,
+# 100 vehicles): 1 thread 44 fps, 2 threads 39-42 (benchmarks/bench_detect.py).
+POLICY_THREADS = 1
 
 
 def decide(logits: np.ndarray, threshold: float = SKIP_THRESHOLD) -> Plan:
@@ -51,18 +54,13 @@ class ScopeNetPolicy(Policy):
     name = "scopenet"
     needs_observation = True
 
-    def __init__(self, path: str | Path, providers: list[str] | None = None, threshold: float = SKIP_THRESHOLD) -> None:
+    def __init__(self, path: str | Path, providers: list[str] | None = None, threshold: float = SKIP_THRESHOLD,
+                 threads: int = 0) -> None:
         path = Path(path)
         self.threshold = threshold
         if threshold != SKIP_THRESHOLD:
             self.name = f"scopenet:{threshold:g}"
-        if not path.is_file():
-            raise ScopeError(f"{path}: policy model not found")
-        chosen = execution_providers(providers, path)
-        try:
-            self.session = ort.InferenceSession(str(path), providers=chosen)
-        except Exception as exc:
-            raise ScopeError(f"{path}: not a loadable ONNX model ({str(exc).splitlines()[0][:200]})") from None
+        self.session = open_session(path, providers, threads or POLICY_THREADS, "policy")
         meta = self.session.get_modelmeta().custom_metadata_map
         names = {i.name: i for i in self.session.get_inputs()}
         outputs = [o.name for o in self.session.get_outputs()]

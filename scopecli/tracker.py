@@ -49,10 +49,11 @@ class Tracker:
         self.motion.forget(self.tracks.tracker_id[~mask])
         self.tracks, self.misses, self.lost = self.tracks[mask], self.misses[mask], self.lost[mask]
 
-    def advance(self, frame: np.ndarray) -> Detections:
-        """Move all tracks to `frame`; end those lost or gone out of view. Returns live tracks."""
+    def advance(self, frame: np.ndarray, prepared: object = None) -> Detections:
+        """Move all tracks to `frame`; end those lost or gone out of view. Returns live tracks.
+        `prepared`: the motion model's `prepare(frame)`, if it was done ahead."""
         self.frame = frame
-        moved, seen = self.motion.advance(frame, self.tracks.tracker_id, self.tracks.xyxy)
+        moved, seen = self.motion.advance(frame, self.tracks.tracker_id, self.tracks.xyxy, prepared)
         self.tracks.xyxy = moved
         self.lost = np.where(seen, 0, self.lost + 1)
         h, w = frame.shape[:2]

@@ -238,14 +238,18 @@ def _colour(track_id: int) -> tuple[int, int, int]:
     return tuple(int(v) for v in rng.integers(64, 256, 3))
 
 
-def annotate(result: FrameResult, names: list[str]) -> np.ndarray:
-    """Draw tracks (box, id, class), the regions the detector saw, and a key-frame badge."""
-    image = result.image
+def annotate(result: FrameResult, names: list[str], size: tuple[int, int] | None = None) -> np.ndarray:
+    """Draw tracks (box, id, class), the regions the detector saw, and a key-frame badge, on
+    the frame itself or, with `size` (width, height), on a copy scaled to it."""
+    image, k = result.image, 1.0
+    if size is not None and size != (image.shape[1], image.shape[0]):
+        k = size[0] / image.shape[1]
+        image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
     scale = max(1, round(image.shape[1] / 1280))
-    for x0, y0, x1, y1 in result.regions:
+    for x0, y0, x1, y1 in (np.asarray(result.regions, np.float64).reshape(-1, 4) * k).round().astype(int):
         cv2.rectangle(image, (x0, y0), (x1 - 1, y1 - 1), (0, 215, 255), 2 * scale)
     t = result.tracks
-    for tid, (x0, y0, x1, y1), cls in zip(t.tracker_id, t.xyxy.astype(int), t.class_id):
+    for tid, (x0, y0, x1, y1), cls in zip(t.tracker_id, (t.xyxy * k).astype(int), t.class_id):
         colour = _colour(int(tid))
         cv2.rectangle(image, (x0, y0), (x1, y1), colour, scale)
         label = f"{tid} {names[cls]}" if 0 <= cls < len(names) else str(tid)
@@ -255,6 +259,14 @@ def annotate(result: FrameResult, names: list[str]) -> np.ndarray:
     cv2.putText(image, f"{badge} {result.index + 1}", (5 * scale, 19 * scale), cv2.FONT_HERSHEY_SIMPLEX,
                 0.6 * scale, colour, scale + 1)
     return image
+
+
+def video_size(width: int, height: int, max_width: int | None) -> tuple[int, int]:
+    """The annotated video's size: the frames', or scaled down to `max_width` (even sides, as
+    the encoder's 4:2:0 colour needs)."""
+    if not max_width or width <= max_width:
+        return width, height
+    return max_width // 2 * 2, max(2, round(height * max_width / width / 2) * 2)
 
 
 class VideoEncoderError(ScopeError):
@@ -273,17 +285,20 @@ def mp4_encoder(path: Path, fps: float, width: int, height: int, bitrate: int | 
 
 
 class VideoWriter:
-    """Annotated mp4. The encoder reports no write errors, so `finish` reads the file back:
-    a video cut short by a full disk has no index and does not open."""
+    """Annotated mp4, at most `max_width` wide (None: the frames' size). The encoder reports
+    no write errors, so `finish` reads the file back: a video cut short by a full disk has no
+    index and does not open."""
 
-    def __init__(self, target: Path, names: list[str], width: int, height: int, fps: float) -> None:
+    def __init__(self, target: Path, names: list[str], width: int, height: int, fps: float,
+                 max_width: int | None = None) -> None:
         self.target, self.names = target, names
         self.temp = temporary_name(target)
         self.frames = 0
-        self.writer = mp4_encoder(self.temp, fps, width, height)
+        self.size = video_size(width, height, max_width)
+        self.writer = mp4_encoder(self.temp, fps, *self.size)
 
     def write(self, result: FrameResult) -> None:
-        self.writer.write(annotate(result, self.names))
+        self.writer.write(annotate(result, self.names, self.size))
         self.frames += 1
 
     def finish(self) -> list[tuple[Path, Path]]:
@@ -373,16 +388,16 @@ OUTPUT_SUFFIXES = {"mot": ".mot.txt", "visdrone": ".visdrone.txt", "coco": ".coc
 
 
 def open_writers(targets: dict[str, Path], names: list[str], name: str, width: int, height: int,
-                 fps: float) -> BackgroundWriters:
+                 fps: float, video_width: int | None = None) -> BackgroundWriters:
     """The per-frame writers for these targets, on a background thread (the summary is
-    written once, at the end, by the caller). Where the video encoder cannot take these
+    written once, at the end, by the caller); the video at most `video_width` wide. Where the video encoder cannot take these
     frames (MPEG-4 part 2 stops below 8192 px a side), the video is left out with a warning
     and the box files are still written; `targets` loses its "video" entry then."""
     makers = {
         "mot": lambda p: MotWriter(p),
         "visdrone": lambda p: VisDroneWriter(p, names),
         "coco": lambda p: CocoWriter(p, names, width, height, name),
-        "video": lambda p: VideoWriter(p, names, width, height, fps),
+        "video": lambda p: VideoWriter(p, names, width, height, fps, video_width),
     }
     writers: list[Writer] = []
     try:

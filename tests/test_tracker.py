@@ -116,3 +116,16 @@ def test_a_track_whose_centre_leaves_the_frame_ends():
     t.update(Detections([[280, 10, 330, 30], [50, 50, 80, 80]], [0.9, 0.9], [0, 0]), [])
     t.advance(TEXTURED)
     assert t.update(None).tracker_id.tolist() == [2]
+
+
+def test_the_median_of_the_points_that_tracked_is_numpys_nanmedian():
+    from scopecli.motion import _median_of_valid
+
+    rng = np.random.default_rng(4)
+    disp = rng.normal(0, 3, (200, 9, 2)).astype(np.float32)
+    lost = rng.random((200, 9)) < 0.4
+    lost[0], lost[1, 1:] = False, True  # all nine points, and a single one
+    lost[2, 0] = True  # leave 8: an even count, the mean of the middle two
+    disp[lost] = np.nan
+    disp[lost.all(1)] = 0.0  # as the flow does: no row is all NaN
+    np.testing.assert_array_equal(_median_of_valid(disp), np.nanmedian(disp, axis=1))

@@ -99,6 +99,21 @@ def test_annotated_video_has_every_frame_and_draws_the_tracks(tmp_path):
     assert frames[1][60, 99].max() < 60  # no region on a skipped frame
 
 
+def test_a_video_wider_than_its_width_limit_is_scaled_with_its_marks(tmp_path):
+    import cv2
+
+    path = tmp_path / "a.mp4"
+    write_all(VideoWriter(path, NAMES, 200, 120, 10, max_width=100))
+    cap = cv2.VideoCapture(str(path))
+    assert (cap.get(cv2.CAP_PROP_FRAME_WIDTH), cap.get(cv2.CAP_PROP_FRAME_HEIGHT)) == (100, 60)
+    frame = cap.read()[1]
+    # the region (0, 0, 100, 120) outlined at half size: its right edge at x 49, not 99
+    assert frame[30, 49].max() > 100 and frame[30, 75].max() < 60
+    narrow = VideoWriter(tmp_path / "b.mp4", NAMES, 200, 120, 10, max_width=400)
+    assert narrow.size == (200, 120)  # never scaled up
+    narrow.abort()
+
+
 def test_a_failing_writer_surfaces_its_error_and_leaves_no_files(tmp_path):
     from scopecli.writers import BackgroundWriters
 

@@ -1,0 +1,44 @@
+"""The frame loop on a real video: work done ahead on the decode thread changes no output."""
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from scopecli import pipeline
+from scopecli.detector import OnnxDetector, shipped_model
+from scopecli.motion import FlowMotion
+from scopecli.policies import make_policy
+from scopecli.source import VideoSource
+from scopecli.synth import ProceduralScene, write_video
+from scopecli.tracker import Tracker
+from scopecli.writers import OUTPUT_SUFFIXES, open_writers
+
+
+def _run(clip: Path, out: Path, ahead: int) -> tuple[pipeline.RunStats, dict[str, Path]]:
+    source = VideoSource(clip)
+    out.mkdir()
+    detector = OnnxDetector(shipped_model())
+    targets = {k: out / f"clip{s}" for k, s in OUTPUT_SUFFIXES.items() if k != "summary"}
+    writers = open_writers(targets, detector.names, "clip", source.width, source.height, source.fps)
+    stats = pipeline.run(source, "clip", make_policy("scopenet", detector_input=detector.size), detector,
+                         Tracker(FlowMotion()), writers, pipeline.GridSpec(tile=detector.size), ahead=ahead)
+    writers.commit()
+    return stats, targets
+
+
+def test_work_ahead_on_the_decode_thread_gives_the_sequential_run_byte_for_byte(tmp_path):
+    # 1280x720 is wider than the flow's 960 px work image, so the grey image made ahead is a
+    # resized one; the shipped policy and detector run on the auto 1x2 grid
+    clip = tmp_path / "clip.mp4"
+    write_video(str(clip), ProceduralScene(1280, 720, n_objects=40, seed=3, size_range=(24, 40), roads=True,
+                                           frames_hint=60), 60)
+    sequential, files = _run(clip, tmp_path / "inline", ahead=0)
+    overlapped, ahead_files = _run(clip, tmp_path / "ahead", ahead=3)
+    assert sequential.keyframes > 5 and sequential.detector_calls == overlapped.detector_calls
+    tracked = np.loadtxt(files["mot"], delimiter=",", ndmin=2)
+    assert len(np.unique(tracked[:, 1])) >= 10  # it tracks vehicles: the comparison is not of empty files
+    for kind in ("mot", "visdrone", "coco"):
+        assert files[kind].read_bytes() == ahead_files[kind].read_bytes(), kind
+    frames = [cv2.VideoCapture(str(p)).get(cv2.CAP_PROP_FRAME_COUNT) for p in (files["video"], ahead_files["video"])]
+    assert frames == [60, 60]
