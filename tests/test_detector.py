@@ -172,3 +172,26 @@ def test_labels_that_do_not_match_the_model_are_refused(tmp_path):
     labels.write_text("car\ntruck\n")
     with pytest.raises(ScopeError, match="scores 3 classes but --labels .*two.txt names 2"):
         OnnxDetector(path, labels=labels)
+
+
+@pytest.mark.parametrize("family", ["yolox", "ultralytics", "fastestdet"])
+def test_the_input_tensor_holds_the_letterboxed_pixels_in_the_family_order_and_scale(family):
+    from scopecli.decoders import FAMILIES
+    from scopecli.detector import prepare
+
+    rng = np.random.default_rng(1)
+    image = rng.integers(0, 256, (40, 80, 3), dtype=np.uint8)  # BGR, twice as wide as high
+    spec = FAMILIES[family]
+    tensor, placed = prepare(image, (80, 80), spec)  # 80 px across: padded to 80 high, or stretched
+    if spec.letterbox == "stretch":
+        import cv2
+
+        image, rows = cv2.resize(image, (80, 80), interpolation=cv2.INTER_LINEAR), slice(0, 80)
+    else:
+        rows = slice(int(placed.pad_y), int(placed.pad_y) + 40)
+    channels = image[:, :, ::-1] if spec.rgb else image
+    expected = channels.transpose(2, 0, 1).astype(np.float64) * spec.scale
+    assert tensor.dtype == np.float32 and tensor.shape == (3, 80, 80)
+    np.testing.assert_allclose(tensor[:, rows], expected, rtol=1e-6)
+    if spec.letterbox != "stretch":
+        np.testing.assert_allclose(tensor[:, : int(placed.pad_y)], 114 * spec.scale, rtol=1e-6)  # grey bars
