@@ -1,7 +1,8 @@
 """What the policy sees: the frame downsampled whole, with a mark on every tracked object.
 
-`scope detect` and the training environment both call `render`, so a policy sees in
-deployment exactly what it saw in training.
+`scope detect`, `scope eval` and the training environment all build it from `downsample`
+and `draw_marks` (`render` is the two in one; `scope detect` downsamples on its decode
+thread), so a policy sees in deployment exactly what it saw in training.
 """
 
 from __future__ import annotations
