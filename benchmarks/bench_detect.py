@@ -48,13 +48,21 @@ from scopecli.writers import OUTPUT_SUFFIXES, open_writers
 YOLOX = Path(__file__).resolve().parents[2] / "shared" / "models" / "yolox_nano" / "yolox_nano.onnx"
 
 
-def run_row(clip: Path, spec: str, detector: OnnxDetector, truth: list | None, out: Path, observe: bool = False) -> dict:
+def in_process(clip: Path, out: Path, name: str, policy, detector, tracker: Tracker, grid: pipeline.GridSpec,
+               names: list[str], ahead: int = 3, video_width: int | None = None) -> pipeline.RunStats:
+    """One clip through the pipeline in this process, all writers on (into `out`)."""
     source = VideoSource(clip)
+    targets = {k: out / f"{name}{s}" for k, s in OUTPUT_SUFFIXES.items() if k != "summary"}
+    writers = open_writers(targets, names, name, source.width, source.height, source.fps, video_width)
+    stats = pipeline.run(source, name, policy, detector, tracker, writers, grid, ahead=ahead)
+    writers.commit()
+    return stats
+
+
+def run_row(clip: Path, spec: str, detector: OnnxDetector, truth: list | None, out: Path, observe: bool = False) -> dict:
     policy = Recording(make_policy(spec), observe)
     det = detector if truth is None else IdealDetector(truth, policy, cost=detector)
     name = f"{spec.replace(':', '_')}{'_obs' if observe else ''}{'_truth' if truth else ''}"
-    targets = {k: out / f"{name}{s}" for k, s in OUTPUT_SUFFIXES.items() if k != "summary"}
-    writers = open_writers(targets, detector.names, name, source.width, source.height, source.fps)
     tracks = []
     tracker = Tracker(make_motion("flow"))
     original_update = tracker.update
@@ -65,9 +73,7 @@ def run_row(clip: Path, spec: str, detector: OnnxDetector, truth: list | None, o
         return result
 
     tracker.update = counting_update
-    stats = pipeline.run(source, name, policy, det, tracker, writers, pipeline.GridSpec())
-    writers.commit()
-    s = stats.summary()
+    s = in_process(clip, out, name, policy, det, tracker, pipeline.GridSpec(), detector.names).summary()
     ms = s["ms_per_frame"]
     overhead = sum(ms[k] for k in ("decode", "observe", "policy", "track", "write"))
     return {"policy": policy.name, "fps": s["fps"], "calls": s["detector_calls_per_frame"], "tracks": np.mean(tracks),
@@ -134,14 +140,11 @@ def ahead(label: str, clip: Path, tmp: Path, repeats: int) -> None:
     fps: dict[int, list[float]] = {3: [], 0: []}
     for r in range(repeats):
         for depth in fps:
-            source = VideoSource(clip)
             out = tmp / f"ahead-{label}-{depth}-{r}"
             out.mkdir()
-            targets = {k: out / f"clip{s}" for k, s in OUTPUT_SUFFIXES.items() if k != "summary"}
-            writers = open_writers(targets, detector.names, "clip", source.width, source.height, source.fps, 1920)
-            stats = pipeline.run(source, "clip", make_policy("scopenet", detector_input=detector.size), detector,
-                                 Tracker(make_motion("flow")), writers, pipeline.GridSpec(tile=detector.size), ahead=depth)
-            writers.commit()
+            stats = in_process(clip, out, "clip", make_policy("scopenet", detector_input=detector.size), detector,
+                               Tracker(make_motion("flow")), pipeline.GridSpec(tile=detector.size), detector.names,
+                               ahead=depth, video_width=1920)
             fps[depth].append(stats.summary()["fps"])
     print(f"In-process, {label}: frame-only work (grey image, policy view) on the decode thread {np.median(fps[3]):.1f} "
           f"fps; all on the main thread {np.median(fps[0]):.1f} fps (ratio {np.median(fps[3]) / np.median(fps[0]):.2f})",

@@ -60,7 +60,7 @@ class Stages:
     grid: pipeline.GridSpec
     obs_size: tuple[int, int]
     fps: float | None = None
-    video_width: int | None = None  # the annotated video's largest width (None: the frames')
+    video_width: int | None = None  # the annotated video's largest width (None or 0: the frames')
 
 
 @dataclass

@@ -327,7 +327,7 @@ def _detect_batch(ctx: click.Context, inputs: list[str], output: Path, quiet: bo
                     grid=grid.label, overlap=grid.overlap, obs_size=f"{obs_size[0]}x{obs_size[1]}",
                     conf=detector.conf)
     stages = batch.Stages(detector, detector.names, lambda: make_policy(o["policy"], **policy_options),
-                          lambda: build_tracker(o), grid, obs_size, o["fps"], o["video_width"] or None)
+                          lambda: build_tracker(o), grid, obs_size, o["fps"], o["video_width"])
     _prepare_output(output)
     interrupt.check()
     runner = batch.Batch(output, stages, [k for k in OUTPUT_SUFFIXES if o[k]], settings, o["skip_existing"], quiet,

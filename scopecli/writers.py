@@ -285,7 +285,7 @@ def mp4_encoder(path: Path, fps: float, width: int, height: int, bitrate: int | 
 
 
 class VideoWriter:
-    """Annotated mp4, at most `max_width` wide (None: the frames' size). The encoder reports
+    """Annotated mp4, at most `max_width` wide (None or 0: the frames' size). The encoder reports
     no write errors, so `finish` reads the file back: a video cut short by a full disk has no
     index and does not open."""
 
