@@ -35,15 +35,16 @@ import numpy as np
 import onnxruntime as ort
 
 from scopecli import pipeline
-from scopecli.datasets import FrameTruth
-from scopecli.detector import OnnxDetector, shipped_model
-from scopecli.evaluate import IdealDetector, Recording
-from scopecli.motion import make_motion
-from scopecli.policies import make_policy
-from scopecli.source import VideoSource
-from scopecli.synth import ProceduralScene, write_video
-from scopecli.tracker import Tracker
-from scopecli.writers import OUTPUT_SUFFIXES, open_writers
+from scopecli.core.shipped import shipped_model
+from scopecli.data.synth import ProceduralScene, write_video
+from scopecli.detectors.ideal import IdealDetector
+from scopecli.detectors.onnx import OnnxDetector
+from scopecli.policies.base import Recording
+from scopecli.policies.registry import make_policy
+from scopecli.sources.frames import VideoSource
+from scopecli.tracking.motion import make_motion
+from scopecli.tracking.tracker import Tracker
+from scopecli.writers import WRITERS, Clip, open_writers
 
 YOLOX = Path(__file__).resolve().parents[2] / "shared" / "models" / "yolox_nano" / "yolox_nano.onnx"
 
@@ -52,8 +53,8 @@ def in_process(clip: Path, out: Path, name: str, policy, detector, tracker: Trac
                names: list[str], ahead: int = 3, video_width: int | None = None) -> pipeline.RunStats:
     """One clip through the pipeline in this process, all writers on (into `out`)."""
     source = VideoSource(clip)
-    targets = {k: out / f"{name}{s}" for k, s in OUTPUT_SUFFIXES.items() if k != "summary"}
-    writers = open_writers(targets, names, name, source.width, source.height, source.fps, video_width)
+    targets = {k: out / f"{name}{w.suffix}" for k, w in WRITERS.items()}
+    writers = open_writers(targets, Clip(name, names, source.width, source.height, source.fps, video_width))
     stats = pipeline.run(source, name, policy, detector, tracker, writers, grid, ahead=ahead)
     writers.commit()
     return stats
@@ -182,7 +183,7 @@ def policies(tmp: Path, frames: int) -> None:
     """Part 2: policies with YOLOX-Nano, in-process."""
     clip = tmp / "clip.mp4"
     scene = ProceduralScene(1920, 1080, n_objects=110, seed=5, size_range=(24, 48), speed=1.5, pan=(1.0, 0.5))
-    truth = [FrameTruth(f.xyxy, f.ids, f.category) for f in write_video(str(clip), scene, frames)]
+    truth = write_video(str(clip), scene, frames)
     detector = OnnxDetector(YOLOX, conf=0.25)
     rows = [run_row(clip, p, detector, None, tmp) for p in ("full-frame", "tiles", "interval:5", "round-robin", "round-robin:4")]
     rows += [run_row(clip, p, detector, truth, tmp) for p in ("tiles", "interval:5", "round-robin", "round-robin:4")]

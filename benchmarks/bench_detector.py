@@ -25,9 +25,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from scopecli.datasets import FrameTruth, open_dataset
-from scopecli.detector import OnnxDetector
-from scopecli.evaluate import coco_ap
+from scopecli.core.truth import FrameTruth
+from scopecli.data.datasets import open_dataset
+from scopecli.detectors.onnx import OnnxDetector
+from scopecli.evaluate.metrics import coco_ap
 from scopecli.pipeline import GridSpec, detect_regions
 
 REPO = Path(__file__).resolve().parents[1]

@@ -43,7 +43,7 @@ def main() -> None:
     args = parser.parse_args()
     if not YOLOX.exists():
         sys.exit(f"needs {YOLOX} (../shared beside the checkout)")
-    from scopecli.scopenet import shipped_policy
+    from scopecli.policies.scopenet import shipped_policy
 
     policy = shipped_policy()
     policies = [*POLICIES, *(["scopenet"] if policy else [])]

@@ -23,11 +23,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from scopecli.augment import darken
-from scopecli.datasets import FrameTruth, open_dataset
-from scopecli.detections import Detections
-from scopecli.detector import OnnxDetector
-from scopecli.evaluate import coco_ap, tiled_detections
+from scopecli.core.detections import Detections
+from scopecli.core.truth import FrameTruth
+from scopecli.data.datasets import open_dataset
+from scopecli.detectors.onnx import OnnxDetector
+from scopecli.evaluate.metrics import coco_ap, tiled_detections
+from scopecli.training.augment import darken
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO.parent / "shared" / "data"

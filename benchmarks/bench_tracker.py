@@ -17,11 +17,11 @@ import time
 import cv2
 import numpy as np
 
-from scopecli import boxes
-from scopecli.detections import Detections
-from scopecli.motion import make_motion
-from scopecli.synth import ProceduralScene
-from scopecli.tracker import Tracker
+from scopecli.core import boxes
+from scopecli.core.detections import Detections
+from scopecli.data.synth import ProceduralScene
+from scopecli.tracking.motion import make_motion
+from scopecli.tracking.tracker import Tracker
 
 
 def measure(name: str, count: int, frames: int, seed: int = 0) -> dict[str, float]:
@@ -30,7 +30,7 @@ def measure(name: str, count: int, frames: int, seed: int = 0) -> dict[str, floa
     tracker = Tracker(make_motion(name), max_lost=frames)
     first = rendered[0]
     tracker.advance(first.image)
-    tracker.update(Detections(first.xyxy, np.ones(len(first.xyxy)), np.zeros(len(first.xyxy))), [])
+    tracker.update(Detections(first.truth.xyxy, np.ones(len(first.truth)), np.zeros(len(first.truth))), [])
     times, main = [], []
     for frame in rendered[1:]:
         t = time.perf_counter()
@@ -41,10 +41,10 @@ def measure(name: str, count: int, frames: int, seed: int = 0) -> dict[str, floa
         times.append(time.perf_counter() - t)
         main.append(time.perf_counter() - t_main)
     last = rendered[-1]
-    covered = (boxes.iou(last.xyxy, out.xyxy).max(1) >= 0.5).mean() if len(out) else 0.0
+    covered = (boxes.iou(last.truth.xyxy, out.xyxy).max(1) >= 0.5).mean() if len(out) else 0.0
     ms = float(np.median(times) * 1000)
-    return {"objects": len(first.xyxy), "ms": ms, "main": float(np.median(main) * 1000),
-            "ms_per_object": ms / max(len(first.xyxy), 1), "covered": covered}
+    return {"objects": len(first.truth), "ms": ms, "main": float(np.median(main) * 1000),
+            "ms_per_object": ms / max(len(first.truth), 1), "covered": covered}
 
 
 def main() -> None:

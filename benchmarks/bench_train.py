@@ -23,14 +23,14 @@ import numpy as np
 import onnxruntime as ort
 import torch
 
-from scopecli.env import ScopeEnv, build_stages
-from scopecli.datasets import open_dataset
-from scopecli.detnet import VehicleNet
-from scopecli.export import export
-from scopecli.model import ScopeNet
-from scopecli.synth import ProceduralScene, write_visdrone
-from scopecli.train import _save, train
-from scopecli.trainconfig import TrainConfig
+from scopecli.data.datasets import open_dataset
+from scopecli.data.synth import ProceduralScene, write_visdrone
+from scopecli.training.detector_net import VehicleNet
+from scopecli.training.env import ScopeEnv, build_stages
+from scopecli.training.export import export
+from scopecli.training.hyperparameters import TrainConfig
+from scopecli.training.policy_net import ScopeNet
+from scopecli.training.train_policy import _save, train
 
 
 def env_only(data: Path, size: tuple[int, int], steps: int = 400) -> float:

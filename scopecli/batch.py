@@ -37,15 +37,18 @@ from pathlib import Path
 from tqdm import tqdm
 
 from scopecli import pipeline
-from scopecli.errors import DecodeError, ScopeError
-from scopecli.policies import Policy
-from scopecli.source import open_source, source_name
-from scopecli.tracker import Tracker
-from scopecli.writers import OUTPUT_SUFFIXES, PARTIAL, open_writers
+from scopecli.core.errors import DecodeError, ScopeError
+from scopecli.core.files import PARTIAL
+from scopecli.policies.base import Policy
+from scopecli.sources.frames import open_source, source_name
+from scopecli.tracking.tracker import Tracker
+from scopecli.writers import WRITERS, Clip, open_writers
 
 log = logging.getLogger("scope")
 
 SUMMARY = "summary"
+# every output's file name: the input's name plus this
+OUTPUT_SUFFIXES = {**{k: w.suffix for k, w in WRITERS.items()}, SUMMARY: ".summary.json"}
 
 
 @dataclass
@@ -196,8 +199,9 @@ class Batch:
         bar = tqdm(total=source.count, desc=source.name, unit="frame", file=sys.stderr, disable=self.quiet, leave=False)
         writers = None
         try:
-            writers = open_writers(targets, self.stages.names, source.name, source.width, source.height, source.fps,
-                                   self.stages.video_width)
+            clip = Clip(source.name, self.stages.names, source.width, source.height, source.fps,
+                        self.stages.video_width)
+            writers = open_writers(targets, clip)
 
             def progress(s: pipeline.RunStats) -> None:
                 self.interrupt.check()  # a signal stops the run here, between frames

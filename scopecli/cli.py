@@ -2,27 +2,32 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import sys
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import click
 from tqdm import tqdm
 
-from scopecli import __version__, batch, config, pipeline
-from scopecli.decoders import FAMILIES
-from scopecli.detector import OnnxDetector, shipped_model
-from scopecli.errors import ScopeError
-from scopecli.motion import TRACKERS, check_opencv, make_motion
-from scopecli.policies import POLICY_NAMES, make_policy
-from scopecli.scopenet import shipped_policy
-from scopecli.source import expand_inputs
-from scopecli.tiles import parse_grid, parse_size
-from scopecli.tracker import Tracker
-from scopecli.writers import OUTPUT_SUFFIXES, write_atomic
+from scopecli import __version__, batch, configfile, pipeline
+from scopecli.core.defaults import DETECTOR_INPUT, OBS_SIZE_TEXT
+from scopecli.core.errors import ScopeError
+from scopecli.core.grid import parse_grid, parse_size
+from scopecli.core.shipped import shipped_model
+from scopecli.detectors.decoders import FAMILIES
+from scopecli.detectors.onnx import OnnxDetector
+from scopecli.policies.base import Policy
+from scopecli.policies.registry import POLICY_NAMES, Spec, make_policy
+from scopecli.policies.scopenet import shipped_policy
+from scopecli.sources.frames import expand_inputs
+from scopecli.tracking.motion import TRACKERS, check_opencv, make_motion
+from scopecli.tracking.tracker import Tracker
+from scopecli.training import hyperparameters
+from scopecli.writers import WRITERS
 
 # The shipped learned policy where this installation has it (it ships with the package); the
 # fixed schedule it beats at the same compute otherwise.
@@ -53,13 +58,17 @@ def _setup_logging(quiet: bool) -> None:
 
 
 class ScopeGroup(click.Group):
-    """Click, with every usage error as one line (`scope: ...`, exit 2) like scope's own errors,
-    instead of Click's three-line usage block."""
+    """Click, with every error as one line (`scope: ...`): usage errors and scope's own
+    (`ScopeError`, exit 2 unless raised inside `exiting_with`), instead of Click's three-line
+    usage block or a traceback."""
 
     def main(self, args: list[str] | None = None, prog_name: str | None = None, complete_var: str | None = None,
              standalone_mode: bool = True, **extra: object) -> int:
         try:
             code = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        except ScopeError as exc:
+            click.echo(f"scope: {exc}", err=True)
+            code = getattr(exc, "exit_code", EXIT_USAGE)
         except click.UsageError as exc:
             where = f" (see '{exc.ctx.command_path} --help')" if exc.ctx is not None else ""
             click.echo(f"scope: {exc.format_message()}{where}", err=True)
@@ -74,6 +83,16 @@ class ScopeGroup(click.Group):
         if standalone_mode:
             sys.exit(code)
         return code
+
+
+@contextlib.contextmanager
+def exiting_with(code: int) -> Iterator[None]:
+    """Scope errors raised inside exit with `code` (the default is EXIT_USAGE)."""
+    try:
+        yield
+    except ScopeError as exc:
+        exc.exit_code = code
+        raise
 
 
 class _Size(click.ParamType):
@@ -100,17 +119,20 @@ GRID = _Size("grid", parse_grid, 0)  # parse_grid refuses empty grids; (0, 0) is
 
 def _load_config(ctx: click.Context, param: click.Parameter, value: str | None) -> str | None:
     if value:
-        try:
-            ctx.default_map = {**(ctx.default_map or {}), **config.load(Path(value), ctx.command)}
-        except ScopeError as exc:
-            click.echo(f"scope: {exc}", err=True)
-            ctx.exit(EXIT_USAGE)
+        ctx.default_map = {**(ctx.default_map or {}), **configfile.load(Path(value), ctx.command)}
     return value
 
 
 def _csv(value: str | None) -> list[str] | None:
     items = [v.strip() for v in (value or "").split(",") if v.strip()]
     return items or None
+
+
+def _thresholds(value: str) -> list[float]:
+    try:
+        return [float(c) for c in _csv(value) or []]
+    except ValueError:
+        raise ScopeError(f"--containment {value!r} is not a comma-separated list of numbers") from None
 
 
 def _class_map(value: str | None) -> dict[str, str]:
@@ -186,16 +208,18 @@ VIEW_OPTIONS = [
                  help="Zoom grid, ROWSxCOLS; auto: tiles of about the detector's input at full resolution (2x3 on 1080p). "
                       "scopenet uses the grid it was trained for."),
     click.option("--overlap", type=click.FloatRange(0, 0.9), default=0.0, show_default=True, help="Tile overlap fraction."),
-    click.option("--obs-size", type=SIZE, default="640x360", show_default=True, help="Policy observation size, WIDTHxHEIGHT."),
+    click.option("--obs-size", type=SIZE, default=OBS_SIZE_TEXT, show_default=True, help="Policy observation size, WIDTHxHEIGHT."),
 ]
+# one --NAME/--no-NAME flag per registered writer
+OUTPUT_OPTIONS = [click.option(f"--{name}/--no-{name}", default=True, help=w.help) for name, w in WRITERS.items()]
 TRACKER_OPTIONS = [
     click.option("--tracker", type=click.Choice(TRACKERS), default="flow", show_default=True,
                  help="flow: fast multi-object optical flow; csrt, kcf: OpenCV per-object trackers."),
-    click.option("--match-iou", type=click.FloatRange(0, 1), default=0.3, show_default=True,
+    click.option("--match-iou", type=click.FloatRange(0, 1), default=Tracker.MATCH_IOU, show_default=True,
                  help="Least IoU for a detection to continue a track."),
-    click.option("--max-misses", type=click.IntRange(1), default=2, show_default=True,
+    click.option("--max-misses", type=click.IntRange(1), default=Tracker.MAX_MISSES, show_default=True,
                  help="Looks in a row that miss a track before it ends."),
-    click.option("--max-lost", type=click.IntRange(0), default=30, show_default=True,
+    click.option("--max-lost", type=click.IntRange(0), default=Tracker.MAX_LOST, show_default=True,
                  help="Frames in a row the tracker may lose an object before its track ends."),
 ]
 
@@ -260,10 +284,7 @@ def _unused_policy_model(o: dict, learned: bool) -> None:
 @_with(VIEW_OPTIONS)
 @_with(TRACKER_OPTIONS)
 @click.option("--fps", type=click.FloatRange(min=0, min_open=True), help="Frame rate of image folders (default 30).")
-@click.option("--mot/--no-mot", default=True, help="Write <name>.mot.txt.")
-@click.option("--visdrone/--no-visdrone", default=True, help="Write <name>.visdrone.txt.")
-@click.option("--coco/--no-coco", default=True, help="Write <name>.coco.json.")
-@click.option("--video/--no-video", default=True, help="Write the annotated <name>.mp4.")
+@_with(OUTPUT_OPTIONS)
 @click.option("--video-width", type=click.IntRange(0), default=1920, show_default=True,
               help="Largest width of the annotated video: wider frames are scaled down for it (4K encodes 4x "
                    "slower than 1080p); the box files keep full resolution. 0: the frames' own size.")
@@ -284,9 +305,6 @@ def detect(ctx: click.Context, inputs: tuple[str, ...], output: Path, quiet: boo
     with batch.Interrupt().installed() as interrupt:
         try:
             runner, items = _detect_batch(ctx, list(inputs), output, quiet, o, interrupt)
-        except ScopeError as exc:
-            click.echo(f"scope: {exc}", err=True)
-            ctx.exit(EXIT_USAGE)
         except KeyboardInterrupt:
             click.echo("scope: interrupted", err=True)
             ctx.exit(EXIT_INTERRUPTED)
@@ -303,7 +321,7 @@ def detect(ctx: click.Context, inputs: tuple[str, ...], output: Path, quiet: boo
 
 
 # Options that do not change what `detect` writes, left out of the settings a summary records.
-_NOT_SETTINGS = {"detector", "policy_model", "labels", "providers", "threads", "skip_existing", *OUTPUT_SUFFIXES}
+_NOT_SETTINGS = {"detector", "policy_model", "labels", "providers", "threads", "skip_existing", *batch.OUTPUT_SUFFIXES}
 
 
 def _detect_batch(ctx: click.Context, inputs: list[str], output: Path, quiet: bool, o: dict,
@@ -326,11 +344,16 @@ def _detect_batch(ctx: click.Context, inputs: list[str], output: Path, quiet: bo
     settings.update({k: v for k, v in sorted(o.items()) if k not in _NOT_SETTINGS},
                     grid=grid.label, overlap=grid.overlap, obs_size=f"{obs_size[0]}x{obs_size[1]}",
                     conf=detector.conf)
-    stages = batch.Stages(detector, detector.names, lambda: make_policy(o["policy"], **policy_options),
-                          lambda: build_tracker(o), grid, obs_size, o["fps"], o["video_width"])
+    built = [policy]  # the first input runs the policy built here; the others get fresh ones
+
+    def fresh_policy() -> Policy:
+        return built.pop() if built else make_policy(o["policy"], **policy_options)
+
+    stages = batch.Stages(detector, detector.names, fresh_policy, lambda: build_tracker(o), grid, obs_size, o["fps"],
+                          o["video_width"])
     _prepare_output(output)
     interrupt.check()
-    runner = batch.Batch(output, stages, [k for k in OUTPUT_SUFFIXES if o[k]], settings, o["skip_existing"], quiet,
+    runner = batch.Batch(output, stages, [k for k in batch.OUTPUT_SUFFIXES if o[k]], settings, o["skip_existing"], quiet,
                          interrupt)
     return runner, runner.plan(paths)
 
@@ -369,46 +392,22 @@ def synth(output: Path, name: str | None, seed: int, frames: int, size: tuple[in
     OUTPUT gets sequences/<name>/0000001.jpg..., annotations/<name>.txt and <name>.mp4;
     every command that reads data (eval, train) reads it.
     """
-    from scopecli import synth as synthetic
+    from scopecli.data import synth as synthetic
 
     _setup_logging(False)
-    ctx = click.get_current_context()
-    try:
-        width, height = size
-        if background is not None:
-            scene = _flyover(background, labels, names, width, height, seed, frames, altitude_change, roll)
-            name = name or f"flyover-{background.stem}-{seed}"
-        elif labels is not None:
-            raise ScopeError("--labels needs --background (the photo they label)")
-        else:
-            scene = synthetic.ProceduralScene(width, height, objects, seed, size_range=(24, 56), speed=speed,
-                                              pan=(2.0, 1.0), roads=True, trees=4.0, altitude_change=altitude_change,
-                                              roll_degrees=roll, frames_hint=frames)
-            name = name or f"procedural-{seed}"
-        _prepare_output(output)
-        seq = synthetic.write_visdrone(output, name, scene, frames, fps, video, bitrate=bitrate * 1000 if bitrate else None)
-    except ScopeError as exc:
-        click.echo(f"scope: {exc}", err=True)
-        ctx.exit(EXIT_USAGE)
+    width, height = size
+    if background is not None:
+        scene = synthetic.fly_over_photo(background, labels, names, width, height, seed, frames, altitude_change, roll)
+        name = name or f"flyover-{background.stem}-{seed}"
+    elif labels is not None:
+        raise ScopeError("--labels needs --background (the photo they label)")
+    else:
+        scene = synthetic.roads(width, height, objects, seed, frames, speed, altitude_change, roll)
+        name = name or f"procedural-{seed}"
+    _prepare_output(output)
+    seq = synthetic.write_visdrone(output, name, scene, frames, fps, video, bitrate=bitrate * 1000 if bitrate else None)
     click.echo(json.dumps({"sequence": str(seq), "annotations": str(output / "annotations" / f"{name}.txt"),
                            "frames": frames, "size": [width, height]}))
-
-
-def _flyover(background: Path, labels: Path | None, names: Path | None, width: int, height: int, seed: int,
-             frames: int, altitude_change: float, roll: float):
-    import cv2
-
-    from scopecli.datasets import find_names, read_labels_file
-    from scopecli.synth import FlyOver
-
-    image = cv2.imread(str(background), cv2.IMREAD_COLOR)
-    if image is None:
-        raise ScopeError(f"{background}: not a readable image")
-    if labels is None:
-        raise ScopeError("--background needs --labels (YOLO boxes of the photo)")
-    class_names = [l.strip() for l in names.read_text().splitlines() if l.strip()] if names else find_names(labels.parent)
-    xyxy, category = read_labels_file(labels, image.shape[1], image.shape[0], class_names)
-    return FlyOver(image, xyxy, list(category), width, height, seed, frames, altitude_change, roll)
 
 
 EVAL_EXAMPLES = """
@@ -418,7 +417,7 @@ Examples:
   scope eval --data visdrone/ --detector ideal --policy scopenet --policy-model policy.onnx --policy oracle
   scope eval --data data/ --detector model.onnx -o results/ --policy tiles --policy interval:5
 """
-IDEAL_TILE = (640, 640)  # the ideal detector has no input size: tiles sized as for the shipped one
+IDEAL_TILE = DETECTOR_INPUT  # the ideal detector has no input size: tiles sized as for the shipped one
 DEFAULT_EVAL_POLICIES = ("full-frame", "tiles", "interval:5", "round-robin:4", *(["scopenet"] if shipped_policy() else []),
                          "oracle")
 
@@ -450,43 +449,40 @@ def evaluate(ctx: click.Context, data: tuple[Path, ...], detector: str, policies
     of each policy alone with an ideal detector and tracker, against round-robin and random
     at the same key-frame ratio and the oracle. Tracking always uses the real tracker.
     """
-    from scopecli import evaluate as ev
-    from scopecli.datasets import open_dataset
+    from scopecli.data.datasets import open_dataset
+    from scopecli.evaluate import report
+    from scopecli.evaluate import runs as ev
 
     _setup_logging(quiet)
-    try:
-        _need("pycocotools", "motmetrics", "matplotlib", extra="eval")
-        seqs = [s.select(_csv(categories)) for d in data for s in open_dataset(d)]
-        specs = list(policies or DEFAULT_EVAL_POLICIES)
-        det = None if detector == "ideal" else build_detector(o, Path(detector) if detector else None)
-        probe = next((s for s in specs if s.startswith("scopenet")), None)
-        policy_options = _policy_options(o, det.size if det is not None else IDEAL_TILE)
-        view_policy = make_policy(probe, **policy_options) if probe else None
-        for spec in specs:  # fail early on a bad name
-            if spec.partition(":")[0] not in ("oracle", "random"):
-                make_policy(spec, **policy_options)
-        tile = det.size if det is not None else IDEAL_TILE
-        learned_grid, obs_size = view_settings(ctx, o, view_policy, tile, strict_grid=False)
-        _unused_policy_model(o, view_policy is not None)
-        fixed_grid = pipeline.GridSpec(*o["grid"], o["overlap"], tile)
+    _need("pycocotools", "motmetrics", "matplotlib", extra="eval")
+    seqs = [s.select(_csv(categories)) for d in data for s in open_dataset(d)]
+    specs = list(policies or DEFAULT_EVAL_POLICIES)
+    det = None if detector == "ideal" else build_detector(o, Path(detector) if detector else None)
+    tile = det.size if det is not None else IDEAL_TILE
+    policy_options = _policy_options(o, tile)
+    probe = next((s for s in specs if Spec.parse(s).learned), None)
+    view_policy = make_policy(probe, **policy_options) if probe else None
+    for spec in specs:  # fail early on a bad name
+        if spec != probe:
+            make_policy(spec, **policy_options, view=None)
+    learned_grid, obs_size = view_settings(ctx, o, view_policy, tile, strict_grid=False)
+    _unused_policy_model(o, view_policy is not None)
+    fixed_grid = pipeline.GridSpec(*o["grid"], o["overlap"], tile)
 
-        def grid_of(spec: str) -> pipeline.GridSpec:
-            """Each policy on its own grid, as `scope detect` would run it."""
-            return learned_grid if spec.startswith("scopenet") else fixed_grid
+    def grid_of(spec: str) -> pipeline.GridSpec:
+        """Each policy on its own grid, as `scope detect` would run it."""
+        return learned_grid if Spec.parse(spec).learned else fixed_grid
 
-        if (warning := check_opencv(o["tracker"])) is not None:
-            log.warning(warning)
-        thresholds = [float(c) for c in _csv(containment) or []]
-        if output is not None:
-            _prepare_output(output)
-    except (ScopeError, ValueError) as exc:
-        click.echo(f"scope: {exc}", err=True)
-        ctx.exit(EXIT_USAGE)
+    if (warning := check_opencv(o["tracker"])) is not None:
+        log.warning(warning)
+    thresholds = _thresholds(containment)
+    if output is not None:
+        _prepare_output(output)
     notes = [f"{s.name}: no track ids in the labels; ids assigned by IoU association of consecutive frames"
              for s in seqs if s.ids_assigned]
     frames = sum(len(s.truth) for s in seqs)
     log.info(f"{len(seqs)} sequences, {frames} frames, {sum(len(t.xyxy) for s in seqs for t in s.truth)} boxes")
-    try:
+    with exiting_with(EXIT_INPUT_FAILED):
         rows = []
         for spec in specs:
             run = ev.run_policy(seqs, spec, det, lambda: build_tracker(o), grid_of(spec), obs_size,
@@ -494,66 +490,16 @@ def evaluate(ctx: click.Context, data: tuple[Path, ...], detector: str, policies
             rows.append(ev.score(run, seqs))
             log.info(f"{run.name}: AP@0.5 {rows[-1]['AP50']:.3f}, {run.stats.summary()['fps']} fps")
         recall = ev.recall_rows(seqs, specs, grid_of, obs_size, thresholds, policy_options) if ideal_recall else []
-    except ScopeError as exc:
-        click.echo(f"scope: {exc}", err=True)
-        ctx.exit(EXIT_INPUT_FAILED)
     detector_name = "ideal detector" if det is None else det.path.name
-    text = [f"Pipeline ({detector_name}, {o['tracker']} tracker, {frames} frames in {len(seqs)} sequences):", "",
-            ev.markdown(rows, ev.PIPELINE_COLUMNS)]
-    if recall:
-        text += ["", "Policy alone, ideal detector and ideal tracker (recall of object-frames):", "",
-                 ev.markdown(recall, ev.recall_columns(thresholds))]
-    text += [f"\nNote: {n}" for n in notes]
-    click.echo("\n".join(text))
+    click.echo(report.text(rows, recall, thresholds, notes,
+                           f"{detector_name}, {o['tracker']} tracker, {frames} frames in {len(seqs)} sequences"))
     if output is not None:
-        _save_eval(output, rows, recall, thresholds, notes)
-
-
-def _save_eval(output: Path, rows: list[dict], recall: list[dict], thresholds: list[float], notes: list[str]) -> None:
-    import csv
-    import io
-
-    from scopecli import evaluate as ev
-
-    def csv_text(table: list[dict]) -> str:
-        buffer = io.StringIO()
-        keys = [k for k in table[0] if k != "pr"]
-        writer = csv.DictWriter(buffer, keys, extrasaction="ignore")
-        writer.writeheader()
-        writer.writerows(table)
-        return buffer.getvalue()
-
-    plain = [{k: v for k, v in r.items() if k != "pr"} for r in rows]
-    write_atomic(output / "pipeline.csv", csv_text(plain))
-    if recall:
-        write_atomic(output / "ideal_recall.csv", csv_text(recall))
-        ev.plot_recall(recall, thresholds, output / "ideal_recall.png")
-    report = ev.json_safe({"pipeline": plain, "ideal_recall": recall, "notes": notes})
-    write_atomic(output / "eval.json", json.dumps(report, indent=2, allow_nan=False) + "\n")
-    for r in rows:
-        ev.plot_pr(r, output / f"pr_{r['policy'].replace(':', '_').replace('+', '_')}.png")
-
-
-TARGETS = {"scopenet": "TrainConfig", "detector": "DetectorConfig"}
-
-
-def _train_fields() -> dict[str, dict[str, object]]:
-    """Hyperparameter name -> {target: its field}: both dataclasses are the single source."""
-    import dataclasses
-
-    from scopecli import trainconfig
-
-    fields: dict[str, dict[str, object]] = {}
-    for target, cls in TARGETS.items():
-        for fld in dataclasses.fields(getattr(trainconfig, cls)):
-            fields.setdefault(fld.name, {})[target] = fld
-    return fields
-
+        report.save(output, rows, recall, thresholds, notes)
 
 def _train_options(f: object) -> object:
     """One option per hyperparameter of either target. Options default to None so that each
     target's own dataclass default applies; the help says which target uses what."""
-    for name, per_target in reversed(list(_train_fields().items())):
+    for name, per_target in reversed(list(hyperparameters.fields_by_target().items())):
         fld = next(iter(per_target.values()))
         default, text = fld.default, fld.metadata["help"]
         if len(per_target) == 1:
@@ -587,7 +533,7 @@ Examples:
 
 @main.command(epilog=TRAIN_EXAMPLES)
 @CONFIG
-@click.option("--target", type=click.Choice(list(TARGETS)), default="scopenet", show_default=True,
+@click.option("--target", type=click.Choice(list(hyperparameters.TARGETS)), default="scopenet", show_default=True,
               help="What to train: the ScopeNet policy (A2C) or the aerial-vehicle detector.")
 @_train_options
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
@@ -599,27 +545,21 @@ def train(ctx: click.Context, target: str, quiet: bool, **options: object) -> No
     Prints the final checkpoint as JSON on stdout; metrics.csv and training.png go to --output.
     """
     _setup_logging(quiet)
-    try:
-        _need("torch", "gymnasium", extra="train")
-        from scopecli import trainconfig
-
-        fields = _train_fields()
-        given = {k: v for k, v in options.items() if v is not None and v != ()}
-        foreign = sorted(k for k in given if target not in fields[k])
-        if foreign:
-            names = ", ".join("--" + k.replace("_", "-") for k in foreign)
-            raise ScopeError(f"{names}: not a hyperparameter of --target {target}")
-        if not given.get("data"):
-            raise ScopeError("no --data given (annotated sequences to train on)")
-        cfg = getattr(trainconfig, TARGETS[target])(**{k: tuple(v) if isinstance(v, tuple) else v for k, v in given.items()})
-        if target == "detector":
-            from scopecli import train_detector as trainer
-        else:
-            from scopecli import train as trainer
-        checkpoint = trainer.train(cfg, quiet)
-    except ScopeError as exc:
-        click.echo(f"scope: {exc}", err=True)
-        ctx.exit(EXIT_USAGE)
+    _need("torch", "gymnasium", extra="train")
+    fields = hyperparameters.fields_by_target()
+    given = {k: v for k, v in options.items() if v is not None and v != ()}
+    foreign = sorted(k for k in given if target not in fields[k])
+    if foreign:
+        names = ", ".join("--" + k.replace("_", "-") for k in foreign)
+        raise ScopeError(f"{names}: not a hyperparameter of --target {target}")
+    if not given.get("data"):
+        raise ScopeError("no --data given (annotated sequences to train on)")
+    cfg = hyperparameters.TARGETS[target](**{k: tuple(v) if isinstance(v, tuple) else v for k, v in given.items()})
+    if target == "detector":
+        from scopecli.training import train_detector as trainer
+    else:
+        from scopecli.training import train_policy as trainer
+    checkpoint = trainer.train(cfg, quiet)
     click.echo(json.dumps({"checkpoint": str(checkpoint), "metrics": str(Path(cfg.output) / "metrics.csv")}))
 
 
@@ -636,16 +576,12 @@ def export_onnx(ctx: click.Context, checkpoint: Path, output: Path, fp16: bool, 
 
     Checks that onnxruntime and torch agree; prints the parity as JSON.
     """
-    try:
-        _need("torch", "onnx", extra="train")
-        from scopecli.export import export, write_weights
+    _need("torch", "onnx", extra="train")
+    from scopecli.training.export import export, write_weights
 
-        parity = export(checkpoint, output, fp16)
-        if weights is not None:
-            write_weights(checkpoint, weights)
-    except ScopeError as exc:
-        click.echo(f"scope: {exc}", err=True)
-        ctx.exit(EXIT_USAGE)
+    parity = export(checkpoint, output, fp16)
+    if weights is not None:
+        write_weights(checkpoint, weights)
     click.echo(json.dumps({"model": str(output), "agree": parity.agree, "checked": parity.total,
                            "max_abs_diff": parity.max_abs_diff}))
 

@@ -16,13 +16,16 @@ from typing import TypeVar
 
 import numpy as np
 
-from scopecli import boxes, observation
-from scopecli.detections import Detections
-from scopecli.errors import ScopeError
-from scopecli.policies import Policy
-from scopecli.tiles import Rect, TileGrid, grid_for, region
-from scopecli.tracker import Tracker
-from scopecli.writers import FrameResult, Writer
+from scopecli.core import boxes
+from scopecli.core.defaults import DETECTOR_INPUT, OBS_SIZE
+from scopecli.core.detections import Detections
+from scopecli.core.errors import ScopeError
+from scopecli.core.grid import Rect, TileGrid, grid_for, region
+from scopecli.core.result import FrameResult
+from scopecli.policies import observation
+from scopecli.policies.base import Policy
+from scopecli.tracking.tracker import Tracker
+from scopecli.writers.base import Writer
 
 STAGES = ("decode", "observe", "policy", "detect", "track", "write")
 Detector = Callable[[list[np.ndarray]], list[Detections]]
@@ -32,12 +35,12 @@ T = TypeVar("T")
 @dataclass
 class GridSpec:
     """The zoom grid of a run. rows = cols = 0 (`--grid auto`): sized per input from its frame
-    and the detector's input (`tiles.grid_for`)."""
+    and the detector's input (`core.grid.grid_for`)."""
 
     rows: int = 0
     cols: int = 0
     overlap: float = 0.0
-    tile: tuple[int, int] = (640, 640)  # the detector's input, width x height
+    tile: tuple[int, int] = DETECTOR_INPUT  # the detector's input, width x height
     min_tile: int = 32  # tiles smaller than this (px) are refused: nothing to zoom into
 
     @property
@@ -191,7 +194,7 @@ def run(
     tracker: Tracker,
     writers: Writer,
     grid_spec: GridSpec,
-    obs_size: tuple[int, int] = (640, 360),
+    obs_size: tuple[int, int] = OBS_SIZE,
     on_frame: Callable[[RunStats], None] | None = None,
     stats: RunStats | None = None,
     ahead: int = 3,

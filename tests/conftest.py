@@ -3,13 +3,14 @@ real video files written by the tests."""
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+SHARED = Path(os.environ.get("SCOPE_SHARED", Path(__file__).resolve().parents[1].parent / "shared"))
 YOLOX = SHARED / "models" / "yolox_nano" / "yolox_nano.onnx"
 FASTESTDET = SHARED / "models" / "fastestdet" / "FastestDet.onnx"
 KIT_MOS = SHARED / "data" / "aerial-cars" / "kit-ais" / "MOS"

@@ -16,9 +16,9 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from scopecli import writers
 from scopecli.batch import sweep_partials
 from scopecli.cli import main
+from scopecli.core import files
 from scopecli.pipeline import prefetch
 
 from conftest import constant_model, write_video
@@ -192,7 +192,7 @@ def test_a_full_disk_fails_one_input_cleanly_and_the_batch_goes_on(tmp_path, det
     if out is None:  # no tmpfs here: the disk fills at a chosen byte instead
         out, extra = tmp_path / "out", ["--no-video"]
         out.mkdir()
-        monkeypatch.setattr(writers, "open", _FullDisk(20_000), raising=False)
+        monkeypatch.setattr(files, "open", _FullDisk(20_000), raising=False)
         big = write_video(tmp_path / "big.mp4", frames=200)
     result = CliRunner().invoke(main, ["detect", str(big), str(small), "-o", str(out), "--policy", "tiles",
                                        "--detector", str(detector), "-q", *extra])

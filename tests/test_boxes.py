@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from scopecli import boxes
-from scopecli.detections import Detections
+from scopecli.core import boxes
+from scopecli.core.detections import Detections
 
 
 def dets(xyxy, conf, cls=None):

@@ -6,9 +6,9 @@ import cv2
 import numpy as np
 import pytest
 
-from scopecli.datasets import open_dataset, read_mot, read_yolo
-from scopecli.errors import ScopeError
-from scopecli.synth import FlyOver, ProceduralScene, write_visdrone
+from scopecli.core.errors import ScopeError
+from scopecli.data.datasets import open_dataset, read_mot, read_yolo
+from scopecli.data.synth import FlyOver, ProceduralScene, write_visdrone
 
 from conftest import KIT_MOS, need
 
@@ -132,7 +132,7 @@ def test_synth_round_trips_through_the_visdrone_reader(tmp_path):
                                 roll_degrees=3, frames_hint=10)
     write_visdrone(tmp_path, "p", scene, 10, video=False)
     (seq,) = open_dataset(tmp_path)
-    for t, truth in zip(seq.truth, reference.frames(10)):
+    for t, (_, truth) in zip(seq.truth, reference.frames(10)):
         order = np.argsort(t.ids)
         np.testing.assert_array_equal(t.ids[order], np.sort(truth.ids))
         np.testing.assert_allclose(t.xyxy[order], truth.xyxy[np.argsort(truth.ids)], atol=0.01)
@@ -149,12 +149,12 @@ def test_flyover_boxes_land_on_the_object_in_every_frame():
     seen = 0
     for i, frame in enumerate(fly.frames(40)):
         red = (frame.image[:, :, 2] > 200) & (frame.image[:, :, 1] < 60)
-        if not len(frame.xyxy):  # out of view, or less than half of it in view: not labelled
+        if not len(frame.truth):  # out of view, or less than half of it in view: not labelled
             full_area = 60 * 30 * abs(np.linalg.det(fly.camera.matrix(i)[:, :2]))
             assert red.sum() < 0.55 * full_area
             continue
         seen += 1
-        x0, y0, x1, y1 = frame.xyxy[0]
+        x0, y0, x1, y1 = frame.truth.xyxy[0]
         ys, xs = np.nonzero(red)
         # the drawn object fills its box: the red pixels' extent matches the box to 2 px
         np.testing.assert_allclose([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1], [x0, y0, x1, y1], atol=2.5)

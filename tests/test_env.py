@@ -5,10 +5,10 @@ import pytest
 
 pytest.importorskip("gymnasium")
 
-from scopecli import observation  # noqa: E402
-from scopecli.datasets import FrameTruth  # noqa: E402
-from scopecli.env import ScopeEnv, Stage  # noqa: E402
-from scopecli.tiles import TileGrid  # noqa: E402
+from scopecli.core.grid import TileGrid  # noqa: E402
+from scopecli.core.truth import FrameTruth  # noqa: E402
+from scopecli.policies import observation  # noqa: E402
+from scopecli.training.env import ScopeEnv, Stage  # noqa: E402
 
 # a 300x100 frame, 1x3 grid of 100x100 tiles; object 1 in tile 0, object 2 in tile 2
 A = [10, 10, 30, 30]

@@ -7,12 +7,14 @@ import pytest
 from click.testing import CliRunner
 
 from scopecli.cli import main
-from scopecli.datasets import FrameTruth, open_dataset
-from scopecli.detections import Detections
-from scopecli.evaluate import coco_ap, ideal_recall, make_eval_policy, mot_metrics
+from scopecli.core.detections import Detections
+from scopecli.core.truth import FrameTruth
+from scopecli.data.datasets import open_dataset
+from scopecli.data.synth import ProceduralScene, write_visdrone
+from scopecli.evaluate.metrics import coco_ap, mot_metrics
+from scopecli.evaluate.runs import ideal_recall, make_eval_policy
 from scopecli.pipeline import GridSpec
-from scopecli.policies import Policy, SKIP
-from scopecli.synth import ProceduralScene, write_visdrone
+from scopecli.policies.base import Policy, SKIP
 
 TWO = np.array([[0, 0, 10, 10], [20, 20, 30, 30]], np.float32)
 
@@ -141,7 +143,7 @@ def test_ideal_recall_feeds_a_learned_policy_observations_with_marks(tmp_path):
     import cv2
 
     from conftest import scopenet_model
-    from scopecli.scopenet import ScopeNetPolicy
+    from scopecli.policies.scopenet import ScopeNetPolicy
 
     seq_dir = tmp_path / "sequences" / "grey"  # lossless neutral grey: only marks move blue - green
     seq_dir.mkdir(parents=True)
@@ -181,7 +183,7 @@ def test_eval_json_stays_valid_json_when_a_metric_is_undefined(tiny, tmp_path):
 
 
 def test_best_f1_threshold_counts_each_truth_once_and_skips_ignore_regions():
-    from scopecli.evaluate import best_f1_threshold
+    from scopecli.evaluate.metrics import best_f1_threshold
 
     truth = FrameTruth(np.array([[0, 0, 10, 10], [50, 50, 60, 60]], np.float32), np.array([1, 2]),
                        np.array(["car", "car"], dtype=object), np.array([[100, 100, 140, 140]], np.float32))

@@ -9,18 +9,45 @@ import numpy as np
 
 import pytest
 
-from scopecli import boxes, cli, config
-from scopecli.datasets import open_dataset
-from scopecli.synth import ProceduralScene, write_video
+from scopecli import cli
+from scopecli import configfile
+from scopecli.core import boxes
+from scopecli.data.datasets import open_dataset
+from scopecli.data.synth import ProceduralScene, write_video
 
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
 
-@pytest.mark.parametrize("path", sorted((EXAMPLES / "configs").glob("*.yaml")), ids=lambda p: p.name)
-def test_every_example_config_is_valid_for_detect(path):
-    options = config.load(path, cli.detect)
-    assert options["policy"]
+# what each shipped config asks for, written out by hand, and the key-frame share its policy
+# gives on a 20-frame 1080p clip (the floor makes scopenet look at least every 24th frame per tile)
+CONFIGS = {
+    "full-frame.yaml": ({"policy": "full-frame"}, lambda r: r == 1.0),
+    "interval.yaml": ({"policy": "interval:5"}, lambda r: r == 0.2),
+    "round-robin.yaml": ({"policy": "round-robin:4", "grid": "auto", "tracker": "flow"}, lambda r: r == 0.25),
+    "scopenet.yaml": ({"policy": "scopenet"}, lambda r: 0 < r < 1),
+    "tiles.yaml": ({"policy": "tiles", "grid": "auto", "overlap": 0.1}, lambda r: r == 1.0),
+}
+
+
+def test_every_shipped_config_is_listed_here():
+    assert sorted(p.name for p in (EXAMPLES / "configs").glob("*.yaml")) == sorted(CONFIGS)
+
+
+@pytest.mark.parametrize("name", sorted(CONFIGS))
+def test_every_example_config_runs_detect_as_written(name, tmp_path, detector):
+    from click.testing import CliRunner
+
+    expected, ratio = CONFIGS[name]
+    assert configfile.load(EXAMPLES / "configs" / name, cli.detect) == expected
+    clip = tmp_path / "clip.mp4"
+    write_video(str(clip), ProceduralScene(1920, 1080, 8, seed=1), 20)
+    result = CliRunner().invoke(cli.main, ["detect", str(clip), "-o", str(tmp_path / "out"), "--config",
+                                           str(EXAMPLES / "configs" / name), "--detector", str(detector), "-q",
+                                           "--no-video", "--no-coco", "--no-visdrone"])
+    assert result.exit_code == 0, result.output
+    record = json.loads(result.stdout)
+    assert {k: record["settings"][k] for k in expected} == expected and ratio(record["keyframe_ratio"])
 
 
 def test_folder_example_processes_every_video_and_resumes(tmp_path, detector):  # noqa: F811

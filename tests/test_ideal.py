@@ -3,11 +3,14 @@
 import numpy as np
 import pytest
 
-from scopecli.datasets import FrameTruth
-from scopecli.evaluate import IdealDetector, OraclePolicy, Recording, ideal_recall
-from scopecli.ideal import IdealTracker
-from scopecli.policies import RoundRobin
-from scopecli.tiles import TileGrid
+from scopecli.core.grid import TileGrid
+from scopecli.core.truth import FrameTruth
+from scopecli.data.ideal import IdealTracker
+from scopecli.detectors.ideal import IdealDetector
+from scopecli.evaluate.runs import ideal_recall
+from scopecli.policies.base import Recording
+from scopecli.policies.baselines import OraclePolicy
+from scopecli.policies.schedules import RoundRobin
 
 # a 300x100 frame cut into three 100x100 tiles
 TILES = TileGrid(300, 100, 1, 3)
@@ -51,8 +54,8 @@ def test_a_zoom_onto_an_ignore_region_is_neither_a_catch_nor_a_miss_and_stays_ma
 
 def test_the_environment_charges_no_zoom_cost_for_an_ignore_region():
     pytest.importorskip("gymnasium")
-    from scopecli import observation
-    from scopecli.env import ScopeEnv, Stage
+    from scopecli.policies import observation
+    from scopecli.training.env import ScopeEnv, Stage
 
     frames = [truth([CAR], [1], [PARKING])] * 3
     stage = Stage("s", np.full((3, 36, 108, 3), 90, np.uint8), frames, TILES, observation.Letterbox.fit(300, 100, (108, 36)))
@@ -92,7 +95,7 @@ def test_the_ideal_detector_answers_ignore_regions_and_crops_keep_them():
 
 
 def test_size_recall_reads_a_measured_table_and_scales_boxes_to_the_detector_input():
-    from scopecli.ideal import SizeRecall
+    from scopecli.data.ideal import SizeRecall
 
     recall = SizeRecall([0, 8, 16, 32, 64], [None, 0.0, 0.5, 1.0, 0.0], input_px=640, boxes=[0, 30, 30, 30, 3])
     assert recall(np.array([4, 10, 20, 500])).tolist() == [0.0, 0.0, 0.5, 1.0]  # unmeasured or 3 boxes: the nearest bin
@@ -105,9 +108,9 @@ def test_size_recall_reads_a_measured_table_and_scales_boxes_to_the_detector_inp
 
 def test_in_training_a_zoom_can_miss_and_the_oracle_then_looks_again():
     pytest.importorskip("gymnasium")
-    from scopecli import observation
-    from scopecli.env import ScopeEnv, Stage
-    from scopecli.ideal import SizeRecall
+    from scopecli.policies import observation
+    from scopecli.training.env import ScopeEnv, Stage
+    from scopecli.data.ideal import SizeRecall
 
     frames = [truth([CAR], [1])] * 6
     stage = Stage("s", np.full((6, 36, 108, 3), 90, np.uint8), frames, TILES, observation.Letterbox.fit(300, 100, (108, 36)))

@@ -10,9 +10,9 @@ import cv2
 import numpy as np
 from click.testing import CliRunner
 
-from scopecli import boxes
 from scopecli.cli import main
-from scopecli.synth import ProceduralScene, write_video
+from scopecli.core import boxes
+from scopecli.data.synth import ProceduralScene, write_video
 
 from conftest import KIT_MOS, YOLOX, need
 

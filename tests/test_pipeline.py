@@ -6,21 +6,22 @@ import cv2
 import numpy as np
 
 from scopecli import pipeline
-from scopecli.detector import OnnxDetector, shipped_model
-from scopecli.motion import FlowMotion
-from scopecli.policies import make_policy
-from scopecli.source import VideoSource
-from scopecli.synth import ProceduralScene, write_video
-from scopecli.tracker import Tracker
-from scopecli.writers import OUTPUT_SUFFIXES, open_writers
+from scopecli.core.shipped import shipped_model
+from scopecli.data.synth import ProceduralScene, write_video
+from scopecli.detectors.onnx import OnnxDetector
+from scopecli.policies.registry import make_policy
+from scopecli.sources.frames import VideoSource
+from scopecli.tracking.motion import FlowMotion
+from scopecli.tracking.tracker import Tracker
+from scopecli.writers import WRITERS, Clip, open_writers
 
 
 def _run(clip: Path, out: Path, ahead: int) -> tuple[pipeline.RunStats, dict[str, Path]]:
     source = VideoSource(clip)
     out.mkdir()
     detector = OnnxDetector(shipped_model())
-    targets = {k: out / f"clip{s}" for k, s in OUTPUT_SUFFIXES.items() if k != "summary"}
-    writers = open_writers(targets, detector.names, "clip", source.width, source.height, source.fps)
+    targets = {k: out / f"clip{w.suffix}" for k, w in WRITERS.items()}
+    writers = open_writers(targets, Clip("clip", detector.names, source.width, source.height, source.fps))
     stats = pipeline.run(source, "clip", make_policy("scopenet", detector_input=detector.size), detector,
                          Tracker(FlowMotion()), writers, pipeline.GridSpec(tile=detector.size), ahead=ahead)
     writers.commit()

@@ -1,11 +1,12 @@
 import numpy as np
 import pytest
 
-from scopecli import observation
-from scopecli.errors import ScopeError
-from scopecli.policies import SKIP, make_policy
-from scopecli.scopenet import ScopeNetPolicy
-from scopecli.tiles import FULL_FRAME, TileGrid
+from scopecli.core.errors import ScopeError
+from scopecli.core.grid import FULL_FRAME, TileGrid
+from scopecli.policies import observation
+from scopecli.policies.base import SKIP
+from scopecli.policies.registry import make_policy
+from scopecli.policies.scopenet import ScopeNetPolicy
 
 from conftest import scopenet_model
 
@@ -31,6 +32,7 @@ def test_fixed_schedules():
     rr = make_policy("round-robin:2")
     rr.reset(grid)
     assert [rr(i, None) for i in range(6)] == [(0,), SKIP, (1,), SKIP, (2,), SKIP]
+    assert [rr(i, None) for i in range(0, 24, 2)] == [(k % 6,) for k in range(12)]  # every tile, twice, in turn
     every = make_policy("interval:3")
     every.reset(grid)
     assert [len(every(i, None)) for i in range(4)] == [6, 0, 0, 6]
@@ -38,6 +40,34 @@ def test_fixed_schedules():
     both.reset(grid)
     assert both(0, None)[-1] == FULL_FRAME
     assert make_policy("full-frame")(5, None) == (FULL_FRAME,)
+
+
+@pytest.mark.parametrize("spec", ["full-frame", "tiles", "tiles+full", "interval:5", "round-robin", "round-robin:4"])
+def test_a_policy_is_named_as_it_was_asked_for(spec):
+    assert make_policy(spec).name == spec  # the name summaries and eval tables show
+
+
+def test_round_robin_without_an_interval_looks_on_every_frame():
+    rr = make_policy("round-robin")
+    rr.reset(TileGrid(1920, 1080))
+    assert [rr(i, None) for i in range(7)] == [(0,), (1,), (2,), (3,), (4,), (5,), (0,)]
+
+
+@pytest.mark.parametrize("spec,message", [
+    ("tile", "unknown policy 'tile'; choose one of scopenet[:P], full-frame, tiles, tiles+full, interval:N, round-robin[:N]"),
+    ("oracle", "unknown policy 'oracle'"),  # eval-only baselines need the ground truth
+    ("interval", "policy 'interval' needs a frame interval, e.g. interval:5"),
+    ("interval:0", "policy 'interval:0': the interval must be a positive integer"),
+    ("round-robin:x", "policy 'round-robin:x': the interval must be a positive integer"),
+    ("scopenet:2", "policy 'scopenet:2': the skip threshold must be a probability between 0 and 1, e.g. scopenet:0.7"),
+    ("scopenet:1", "policy 'scopenet:1': the skip threshold must be a probability between 0 and 1"),
+    ("tiles:3", "policy 'tiles:3' takes no argument; choose one of scopenet[:P], full-frame, tiles, tiles+full, "
+                "interval:N, round-robin[:N]"),
+])
+def test_bad_policy_specs_say_what_is_wrong(spec, message):
+    with pytest.raises(ScopeError) as caught:
+        make_policy(spec, model=__file__)
+    assert str(caught.value).startswith(message)
 
 
 @pytest.mark.parametrize("spec", ["tile", "interval", "interval:0", "round-robin:x"])
@@ -74,7 +104,7 @@ def test_scopenet_refuses_another_grid_and_non_policy_models(tmp_path):
 
 
 def test_scopenet_decides_skip_or_zoom_first_then_the_tile():
-    from scopecli.scopenet import decide
+    from scopecli.policies.scopenet import decide
 
     # skip 0.3 beats every single tile (0.7 spread over six), yet a zoom is what the policy wants
     logits = np.log(np.array([0.3, 0.05, 0.05, 0.4, 0.1, 0.05, 0.05]))
@@ -98,7 +128,7 @@ class _Scripted:
 
 
 def _looks(policy, frames=240):
-    from scopecli.policies import Floor
+    from scopecli.policies.floor import Floor
 
     floor = Floor(policy, gap=24)
     floor.reset(TileGrid(1920, 1080))
@@ -122,7 +152,7 @@ def test_look_floor_turns_a_policy_that_never_zooms_into_round_robin():
 
 @pytest.mark.parametrize("size,grid", [((1024, 540), (1, 2)), ((1920, 1080), (2, 3)), ((3840, 2160), (4, 6))])
 def test_the_default_floor_is_round_robin_4_on_every_grid(size, grid):
-    from scopecli.policies import Floor
+    from scopecli.policies.floor import Floor
 
     floor = Floor(_Scripted([]), gap=None)
     floor.reset(TileGrid(*size, *grid))
@@ -145,17 +175,36 @@ def test_look_floor_never_overrules_a_policy_that_looks_around():
 
 
 def test_scopenet_stands_on_the_floor_and_gap_0_runs_it_alone(tmp_path):
-    from scopecli.policies import LOOK_EVERY, Floor
+    from scopecli.policies.floor import LOOK_EVERY, Floor
 
     path = scopenet_model(tmp_path / "p.onnx", np.array([9, 0, 0, 0, 0, 0, 0], np.float32), np.zeros((7, 3), np.float32))
     floored, bare = make_policy("scopenet", path), make_policy("scopenet", path, max_look_gap=0)
     assert isinstance(floored, Floor) and isinstance(bare, ScopeNetPolicy)
     assert floored.obs_size == (64, 36) and floored.path == path  # metadata reads through
     obs = np.zeros((36, 64, 3), np.uint8)
-    for policy, looks in ((floored, 96 // LOOK_EVERY), (bare, 0)):  # an always-skip model
+    every12 = make_policy("scopenet", path, max_look_gap=12, detector_input=(416, 416))
+    assert every12.detector_input == (416, 416)  # the misfit test measures tiles against this detector
+    for policy, looks in ((floored, 96 // LOOK_EVERY), (bare, 0), (every12, 96 // 2)):  # an always-skip model
         grid = policy.fit(TileGrid(1920, 1080))
         policy.reset(grid)
         assert sum(bool(policy(i, obs)) for i in range(96)) == looks
+
+
+def test_the_policy_session_takes_the_providers_and_threads_asked_for(tmp_path):
+    path = scopenet_model(tmp_path / "p.onnx", np.array([9, 0, 0, 0, 0, 0, 0], np.float32), np.zeros((7, 3), np.float32))
+    policy = make_policy("scopenet", path, providers=["CPUExecutionProvider"], threads=2, max_look_gap=0)
+    assert policy.session.get_providers() == ["CPUExecutionProvider"]
+    assert policy.session.get_session_options().intra_op_num_threads == 2
+    assert make_policy("scopenet", path, max_look_gap=0).session.get_session_options().intra_op_num_threads == 1
+
+
+def test_scopenet_without_a_model_says_how_to_give_one(monkeypatch):
+    from scopecli.policies import scopenet
+
+    monkeypatch.setattr(scopenet, "shipped_policy", lambda: None)
+    with pytest.raises(ScopeError, match=r"^policy 'scopenet' needs a model: pass --policy-model policy.onnx "
+                                         r"\(none ships with this installation\)$"):
+        make_policy("scopenet")
 
 
 @pytest.mark.parametrize("size,grid,why", [((1024, 540), (1, 2), "tiles would be 341x341, upscaled 1.9x"),
@@ -172,6 +221,7 @@ def test_frames_the_policy_was_not_made_for_get_round_robin_on_native_tiles(tmp_
     finally:
         logging.getLogger("scope").removeHandler(caplog.handler)
     assert (planned.rows, planned.cols) == grid and why in caplog.text and "round-robin:4" in caplog.text
+    assert (planned.width, planned.height) == size and planned.tiles[-1][2:] == size  # native tiles over the frame
     policy.reset(planned)
     assert not policy.needs_observation  # the learned policy does not run at all
     assert [policy(i, None) for i in range(9)] == [(0,), (), (), (), (1 % len(planned),), (), (), (), (2 % len(planned),)]
@@ -182,7 +232,7 @@ def test_frames_the_policy_was_not_made_for_get_round_robin_on_native_tiles(tmp_
 
 
 def test_the_skip_threshold_moves_the_policy_along_its_compute_curve(tmp_path):
-    from scopecli.scopenet import decide
+    from scopecli.policies.scopenet import decide
 
     logits = np.log(np.array([0.6, 0.3, 0.1, 0, 0, 0, 0]) + 1e-9)  # 60% sure a skip is right
     assert decide(logits) == SKIP
@@ -196,10 +246,10 @@ def test_the_skip_threshold_moves_the_policy_along_its_compute_curve(tmp_path):
 
 
 def test_eval_puts_each_threshold_beside_round_robin_at_its_key_frame_ratio(tmp_path):
-    from scopecli.evaluate import recall_rows
+    from scopecli.evaluate.runs import recall_rows
     from scopecli.pipeline import GridSpec
-    from scopecli.synth import ProceduralScene, write_visdrone
-    from scopecli.datasets import open_dataset
+    from scopecli.data.synth import ProceduralScene, write_visdrone
+    from scopecli.data.datasets import open_dataset
 
     write_visdrone(tmp_path, "s", ProceduralScene(640, 360, 12, seed=2, size_range=(14, 24), roads=True, frames_hint=24), 24,
                    video=False)

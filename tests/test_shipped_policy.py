@@ -7,13 +7,13 @@ from pathlib import Path
 
 import pytest
 
-from scopecli import evaluate as ev
 from scopecli.cli import DEFAULT_POLICY
-from scopecli.datasets import open_dataset
-from scopecli.policies import make_policy
-from scopecli.scopenet import shipped_policy
-from scopecli.synth import ProceduralScene, write_visdrone
-from scopecli.tiles import TileGrid
+from scopecli.core.grid import TileGrid
+from scopecli.data.datasets import open_dataset
+from scopecli.data.synth import ProceduralScene, write_visdrone
+from scopecli.evaluate import runs as ev
+from scopecli.policies.registry import make_policy
+from scopecli.policies.scopenet import shipped_policy
 
 WEIGHTS = Path(__file__).resolve().parents[1] / "weights_export"
 MANIFEST = WEIGHTS / "scopenet.manifest.json"

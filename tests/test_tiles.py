@@ -1,10 +1,10 @@
 import numpy as np
 import pytest
 
-from scopecli.detections import Detections
+from scopecli.core.detections import Detections
+from scopecli.core.errors import ScopeError
+from scopecli.core.grid import FULL_FRAME, TileGrid, parse_grid, region
 from scopecli.pipeline import GridSpec
-from scopecli.errors import ScopeError
-from scopecli.tiles import FULL_FRAME, TileGrid, parse_grid, region
 
 
 def test_1080p_grid_is_square_and_covers_the_frame():
@@ -84,7 +84,7 @@ def test_detections_from_overlapping_tiles_are_merged_once_and_cut_objects_rejoi
                                        ((684, 547), (1, 1)), ((1284, 377), (1, 2)), ((1764, 430), (1, 3)),
                                        ((1080, 1920), (3, 2)), ((640, 512), (1, 1))])
 def test_auto_grid_gives_native_tiles_of_about_the_detector_input(size, grid):
-    from scopecli.tiles import grid_for
+    from scopecli.core.grid import grid_for
 
     assert grid_for(*size, (640, 640)) == grid
     tiles = GridSpec(tile=(640, 640)).build(*size, "clip")

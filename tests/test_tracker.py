@@ -4,12 +4,12 @@ True boxes are fed as detections on key-frames only; between them the tracker is
 import numpy as np
 import pytest
 
-from scopecli import boxes
-from scopecli.detections import Detections
-from scopecli.motion import FlowMotion, OpenCVMotion
-from scopecli.source import VideoSource
-from scopecli.synth import ProceduralScene, write_video
-from scopecli.tracker import Tracker
+from scopecli.core import boxes
+from scopecli.core.detections import Detections
+from scopecli.data.synth import ProceduralScene, write_video
+from scopecli.sources.frames import VideoSource
+from scopecli.tracking.motion import FlowMotion, OpenCVMotion
+from scopecli.tracking.tracker import Tracker
 
 FRAMES, KEY_EVERY = 40, 8
 
@@ -119,7 +119,7 @@ def test_a_track_whose_centre_leaves_the_frame_ends():
 
 
 def test_the_median_of_the_points_that_tracked_is_numpys_nanmedian():
-    from scopecli.motion import _median_of_valid
+    from scopecli.tracking.motion import _median_of_valid
 
     rng = np.random.default_rng(4)
     disp = rng.normal(0, 3, (200, 9, 2)).astype(np.float32)
@@ -129,3 +129,101 @@ def test_the_median_of_the_points_that_tracked_is_numpys_nanmedian():
     disp[lost] = np.nan
     disp[lost.all(1)] = 0.0  # as the flow does: no row is all NaN
     np.testing.assert_array_equal(_median_of_valid(disp), np.nanmedian(disp, axis=1))
+
+
+class Scripted:
+    """A motion model that moves every box by a set offset and reports what it is told it
+    saw: the tracker's bookkeeping, apart from any optical flow."""
+
+    def __init__(self) -> None:
+        self.shift, self.seen, self.anchored = (0.0, 0.0), True, []
+
+    def prepare(self, frame):
+        return None
+
+    def advance(self, frame, ids, xyxy, prepared=None):
+        dx, dy = self.shift
+        return xyxy + np.array([dx, dy, dx, dy], np.float32), np.full(len(ids), self.seen)
+
+    def anchor(self, frame, ids, xyxy):
+        self.anchored += ids.tolist()
+
+    def forget(self, ids):
+        pass
+
+
+FRAME = np.zeros((200, 300, 3), np.uint8)
+
+
+def test_a_track_seen_again_starts_its_lost_count_afresh():
+    motion = Scripted()
+    t = Tracker(motion, max_lost=2)
+    t.advance(FRAME)
+    t.update(Detections([[50, 50, 80, 80]], [0.9], [0]), [])
+    alive = []
+    for seen in (False, False, True, False, False, False):
+        motion.seen = seen
+        t.advance(FRAME)
+        alive.append(len(t.update(None)))
+    assert alive == [1, 1, 1, 1, 1, 0]
+
+
+@pytest.mark.parametrize("shift,kept", [((-40, 0), [2]), ((0, -40), [2]), ((0, 120), [1]), ((180, 0), [1]),
+                                        ((-25, -20), [1, 2]), ((179, 0), [1, 2]), ((0, 29), [1, 2]), ((0, 30), [1])])
+def test_tracks_end_when_their_centre_leaves_by_any_edge(shift, kept):
+    motion = Scripted()
+    t = Tracker(motion)
+    t.advance(FRAME)
+    t.update(Detections([[10, 10, 40, 30], [100, 150, 140, 190]], [0.9, 0.9], [0, 0]), [])  # centres (25, 20), (120, 170)
+    motion.shift = shift
+    t.advance(FRAME)
+    assert t.update(None).tracker_id.tolist() == kept  # a centre at 0 is inside; at the width or height, outside
+
+
+def test_returned_boxes_are_clipped_to_the_frame_on_every_side():
+    motion = Scripted()
+    t = Tracker(motion)
+    t.advance(FRAME)
+    t.update(Detections([[-10, -5, 40, 30], [280, 190, 320, 215]], [0.9, 0.9], [0, 0]), [])
+    np.testing.assert_allclose(t.update(None).xyxy, [[0, 0, 40, 30], [280, 190, 300, 200]])
+    assert t.tracks.xyxy[0, 0] == -10  # the tracks themselves keep their whole box
+
+
+def test_a_match_takes_the_detections_box_class_and_score_and_clears_its_misses():
+    motion = Scripted()
+    t = Tracker(motion, max_misses=2)
+    t.advance(FRAME)
+    t.update(Detections([[10, 10, 40, 40]], [0.9], [0]), [])
+    t.advance(FRAME)
+    t.update(Detections.empty(), [(0, 0, 100, 100), (200, 0, 300, 200)])  # inside the first region: a miss
+    assert t.misses.tolist() == [1]
+    t.advance(FRAME)
+    out = t.update(Detections([[12, 11, 42, 41]], [0.6], [3]), [(0, 0, 100, 100)])
+    assert (out.tracker_id.tolist(), out.class_id.tolist(), out.confidence.tolist()) == ([1], [3], [pytest.approx(0.6)])
+    assert t.misses.tolist() == [0] and motion.anchored == [1, 1]
+    t.advance(FRAME)
+    t.update(Detections.empty(), [(0, 0, 100, 100)])
+    assert len(t.tracks) == 1  # one miss after the match: still there
+
+
+def test_a_detection_overlapping_a_track_by_the_match_threshold_joins_it():
+    motion = Scripted()
+    t = Tracker(motion, match_iou=0.5)
+    t.advance(FRAME)
+    t.update(Detections([[0, 0, 30, 10]], [0.9], [0]), [])
+    t.advance(FRAME)
+    out = t.update(Detections([[10, 0, 40, 10]], [0.9], [0]), [])  # IoU 20/40 = 0.5 exactly
+    assert out.tracker_id.tolist() == [1]
+
+
+def test_a_detection_restarts_the_lost_count_of_the_track_it_matches():
+    motion = Scripted()
+    t = Tracker(motion, max_lost=2)
+    t.advance(FRAME)
+    t.update(Detections([[50, 50, 80, 80]], [0.9], [0]), [])
+    motion.seen = False  # the motion model never sees it again: only detections keep it
+    alive = []
+    for k in range(5):
+        t.advance(FRAME)
+        alive.append(len(t.update(Detections([[50, 50, 80, 80]], [0.9], [0]) if k == 1 else None)))
+    assert alive == [1, 1, 1, 1, 0]

@@ -12,11 +12,11 @@ from click.testing import CliRunner
 torch = pytest.importorskip("torch")
 pytest.importorskip("gymnasium")
 
-from scopecli import observation  # noqa: E402
 from scopecli.cli import main  # noqa: E402
-from scopecli.model import ScopeNet  # noqa: E402
-from scopecli.synth import ProceduralScene, write_visdrone  # noqa: E402
-from scopecli.tiles import tile_counts  # noqa: E402
+from scopecli.data.ideal import tile_counts  # noqa: E402
+from scopecli.data.synth import ProceduralScene, write_visdrone  # noqa: E402
+from scopecli.policies import observation  # noqa: E402
+from scopecli.training.policy_net import ScopeNet  # noqa: E402
 
 TINY = ["--obs-size", "96x54", "--num-envs", "2", "--num-steps", "4", "-q"]
 # the thesis's model C, trained by A2C alone, zooms that never fail (the defaults train the shipped policy)
@@ -76,6 +76,24 @@ def test_export_parity_and_detect_runs_the_exported_policy(run, tmp_path):
     assert result.exit_code == 0, result.output
     parity = json.loads(result.stdout)
     assert parity["agree"] == parity["checked"] and parity["max_abs_diff"] < 1e-2
+    # and by hand, apart from the exporter: torch on the checkpoint against onnxruntime on the file
+    from pathlib import Path
+
+    import onnxruntime as ort
+
+    from scopecli.training.checkpoints import load_checkpoint
+    from scopecli.training.export import build_model
+
+    model = build_model(load_checkpoint(Path(record["checkpoint"]), "checkpoint"), Path(record["checkpoint"]))
+    session = ort.InferenceSession(str(policy), providers=["CPUExecutionProvider"])
+    views = np.random.default_rng(3).integers(0, 255, (2, 54, 96, 3), dtype=np.uint8)
+    x = torch.from_numpy(views).permute(0, 3, 1, 2).float() / 255
+    h, c = model.initial_state(2)
+    with torch.no_grad():
+        expected = model(x, h, c)[0].numpy()
+    got = session.run(["logits"], {"observation": x.numpy(), "h0": h.numpy(), "c0": c.numpy()})[0]
+    np.testing.assert_allclose(got, expected, atol=2e-2)  # fp16 weights
+    assert (got.argmax(1) == expected.argmax(1)).all()
     out = np.zeros((1, 6, 84), np.float32)
     out[0, :, 40] = [32, 32, 12, 8, 0.9, 0.1]
     det = constant_model(tmp_path / "d.onnx", {"output0": out}, metadata={"names": "{0: 'car', 1: 'truck'}"})
@@ -114,8 +132,8 @@ def test_oracle_imitation_warm_start_runs_then_hands_over_to_a2c(data, tmp_path)
 
 @pytest.mark.parametrize("variant", ["C", "D"])
 def test_perception_warm_start_teaches_the_tile_head_where_unmarked_objects_are(data, tmp_path, variant):
-    from scopecli import train as trainer
-    from scopecli.trainconfig import TrainConfig
+    from scopecli.training import train_policy as trainer
+    from scopecli.training.hyperparameters import TrainConfig
 
     cfg = TrainConfig(data=(str(data),), output=str(tmp_path), obs_size="96x54", num_envs=4, num_steps=4,
                       perception_steps=60, perception_lr=1e-3)
@@ -152,7 +170,7 @@ def test_export_of_a_file_that_is_no_checkpoint_is_a_one_line_error(tmp_path, co
 
 
 def test_model_d_pools_each_tile_over_the_cells_under_it():
-    from scopecli.tiles import TileGrid
+    from scopecli.core.grid import TileGrid
 
     model = ScopeNet(7, (640, 360), "D")
     tiles = TileGrid(640, 360, 2, 3).tiles
@@ -220,8 +238,8 @@ def test_zoom_recall_is_the_detectors_own_on_the_training_frames(data, tmp_path)
 
 
 def test_mark_cells_see_the_marks_the_observation_draws_and_nothing_else():
-    from scopecli.model import mark_cells
-    from scopecli.synth import ProceduralScene
+    from scopecli.training.policy_net import mark_cells
+    from scopecli.data.synth import ProceduralScene
 
     frame = next(ProceduralScene(1920, 1080, 60, seed=5, roads=True, frames_hint=1).frames(1)).image
     obs, box = observation.downsample(frame, (640, 360))
@@ -287,8 +305,8 @@ def test_val_scores_every_checkpoint_and_keeps_the_best(data, tmp_path):
 def test_the_defaults_train_the_shipped_policy_from_the_shipped_detector(data, tmp_path):
     """`scope train --data DIR` alone: model D at 640x360, the shipped detector's weights as its
     trunk and the shipped detector's recall for failing zooms (budgets cut for the test)."""
-    from scopecli.detector import shipped_model
-    from scopecli.runs import load_checkpoint
+    from scopecli.core.shipped import shipped_model
+    from scopecli.training.checkpoints import load_checkpoint
 
     result = CliRunner().invoke(main, ["train", "--data", str(data), "--output", str(tmp_path), "--updates", "2",
                                        "--imitation-updates", "1", "--perception-steps", "2", "--perception-batch", "2",

@@ -10,13 +10,15 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from scopecli import boxes
-from scopecli.augment import random_view, view_matrix, warp_boxes
 from scopecli.cli import main
-from scopecli.datasets import open_dataset
-from scopecli.detector import OnnxDetector, shipped_model
-from scopecli.synth import ProceduralScene
-from scopecli.tiles import TileGrid
+from scopecli.core import boxes
+from scopecli.core.grid import TileGrid
+from scopecli.core.shipped import shipped_model
+from scopecli.core.truth import FrameTruth, Labelled
+from scopecli.data.datasets import open_dataset
+from scopecli.data.synth import ProceduralScene
+from scopecli.detectors.onnx import OnnxDetector
+from scopecli.training.augment import random_view, view_matrix, warp_boxes
 
 from conftest import SHARED, need
 
@@ -53,16 +55,16 @@ def test_shipped_detector_decodes_through_the_normal_path():
 @pytest.mark.parametrize("seed", [101, 202])
 def test_finds_the_vehicles_of_a_rendered_frame_on_tiles_and_whole(seed):
     scene = ProceduralScene(1920, 1080, 60, seed=seed, size_range=(24, 56), roads=True, trees=0.0, frames_hint=30)
-    frame = next(iter(scene.frames(1)))
+    image, truth = next(iter(scene.frames(1)))
     det = OnnxDetector(shipped_model(), conf=0.3)
     grid = TileGrid(1920, 1080)
     hits = []
     for i, rect in enumerate(grid.tiles):  # the vehicles wholly inside each tile (merging cut ones is the pipeline's job)
-        inside = frame.xyxy[boxes.containment(frame.xyxy, rect) >= 1.0] - np.array(rect[:2] * 2, np.float32)
-        hits += [recall(det([grid.crop(frame.image, i)])[0].xyxy, inside)] * len(inside)
-    assert np.mean(hits) >= 0.8
-    whole = det([frame.image])[0]
-    assert recall(whole.xyxy, frame.xyxy) >= 0.55  # vehicles of 8-19 px once the frame is letterboxed to 640
+        inside = truth.xyxy[boxes.containment(truth.xyxy, rect) >= 1.0] - np.array(rect[:2] * 2, np.float32)
+        hits += [recall(det([grid.crop(image, i)])[0].xyxy, inside)] * len(inside)
+    assert np.mean(hits) >= 0.85  # measured 0.87 and 0.93
+    whole = det([image])[0]
+    assert recall(whole.xyxy, truth.xyxy) >= 0.6  # 0.61 and 0.67: vehicles of 8-19 px once letterboxed to 640
 
 
 def test_beats_yolox_on_tiles_of_held_out_real_frames():
@@ -79,7 +81,7 @@ def test_beats_yolox_on_tiles_of_held_out_real_frames():
             crop, t = image[rect[1]:rect[3], rect[0]:rect[2]], truth.crop(rect)
             for name, det in (("ours", ours), ("yolox", theirs)):
                 got[name].append(recall(det([crop])[0].xyxy, t.xyxy))
-    assert np.mean(got["ours"]) >= 0.6 and np.mean(got["ours"]) > np.mean(got["yolox"]) + 0.1
+    assert np.mean(got["ours"]) >= 0.95 and np.mean(got["ours"]) > np.mean(got["yolox"]) + 0.5  # 0.98 against 0.02
 
 
 @pytest.mark.parametrize("turns,mirror", [(0, False), (1, False), (2, True), (3, True)])
@@ -99,15 +101,15 @@ def test_random_view_keeps_visible_boxes_and_ignores_cut_ones():
     image = np.full((600, 800, 3), 90, np.uint8)
     xyxy = np.array([[100, 100, 140, 120], [500, 300, 560, 330]], np.float32)
     for _ in range(50):
-        v = random_view(image, xyxy, np.array([0, 2]), np.zeros((0, 4), np.float32), 160, rng)
+        v = random_view(Labelled(image, FrameTruth(xyxy, [1, 2], ["car", "truck"], class_id=[0, 2])), 160, rng)
         assert v.image.shape == (160, 160, 3) and v.image.dtype == np.uint8
-        assert ((v.xyxy >= 0) & (v.xyxy <= 160)).all() and set(v.labels) <= {0, 2}
-        assert len(v.xyxy) + len(v.ignore) <= 2
+        assert ((v.truth.xyxy >= 0) & (v.truth.xyxy <= 160)).all() and set(v.truth.class_id) <= {0, 2}
+        assert len(v.truth) + len(v.truth.ignore) <= 2
 
 
 def test_training_smoke_run_writes_a_model_that_loads(tmp_path):
     pytest.importorskip("torch")
-    from scopecli.synth import write_visdrone
+    from scopecli.data.synth import write_visdrone
 
     data = tmp_path / "data"
     write_visdrone(data, "a", ProceduralScene(320, 240, 12, seed=3, size_range=(16, 30), roads=True, frames_hint=4), 4,
@@ -122,15 +124,27 @@ def test_training_smoke_run_writes_a_model_that_loads(tmp_path):
     scores = [float(r.split(",")[-1]) for r in (out / "metrics.csv").read_text().splitlines()[1:]]
     best = out / "checkpoints" / "best.pt"
     assert len(scores) == 2 and best.is_file()
+    from scopecli.training.checkpoints import load_checkpoint
+
     model, weights = tmp_path / "det.onnx", tmp_path / "det.pt"
     exported = CliRunner().invoke(main, ["export-onnx", str(best), "-o", str(model), "--weights", str(weights)])
     assert exported.exit_code == 0, exported.output
     assert json.loads(exported.stdout)["agree"] == json.loads(exported.stdout)["checked"]
     det = OnnxDetector(model, conf=0.0)
     assert det.format == "ultralytics" and det.names == ["car", "van", "truck", "bus"] and det.size == (320, 320)
-    assert len(det([np.zeros((100, 200, 3), np.uint8)])[0]) > 0
-    from scopecli.runs import load_checkpoint
+    # the ONNX file computes what the checkpoint's network does, by hand apart from the exporter
+    import onnxruntime as ort
+    import torch
 
+    from scopecli.training.export import build_model
+
+    net = build_model(load_checkpoint(best, "checkpoint", ("detector",)), best)
+    images = torch.from_numpy(np.random.default_rng(2).random((2, 3, 320, 320), np.float32))
+    with torch.no_grad():
+        expected = net.predict(images).numpy()
+    got = ort.InferenceSession(str(model), providers=["CPUExecutionProvider"]).run(None, {"images": images.numpy()})[0]
+    assert got.shape == (2, 8, 40 * 40)  # x, y, w, h and 4 class scores per stride-8 cell
+    np.testing.assert_allclose(got, expected, rtol=1e-3, atol=1e-3)
     trunk = load_checkpoint(weights, "--trunk", ("detector",))
     assert "optimizer" not in trunk and trunk["validation"]["val_ap50"] == max(scores)
 
@@ -142,14 +156,12 @@ def test_policy_only_options_are_refused_for_the_detector(tmp_path):
 
 def test_a_box_labelled_only_not_a_car_trains_the_large_class_the_model_already_favours():
     torch = pytest.importorskip("torch")
-    from scopecli.augment import View
-    from scopecli.detnet import CLASSES
-    from scopecli.train_detector import ANY_LARGE, class_of, loss_fn
+    from scopecli.training.detector_net import CLASSES
+    from scopecli.training.train_detector import ANY_LARGE, class_of, loss_fn
 
     assert class_of("other_vehicle") == ANY_LARGE and class_of("minibus") == CLASSES.index("van")
     assert class_of("cyclist") == -1
-    view = View(np.zeros((64, 64, 3), np.uint8), np.array([[20, 20, 44, 36]], np.float32), np.array([ANY_LARGE]),
-                np.zeros((0, 4), np.float32))
+    view = Labelled(np.zeros((64, 64, 3), np.uint8), FrameTruth([[20, 20, 44, 36]], [1], ["other_vehicle"], class_id=[ANY_LARGE]))
     for favoured in ("van", "truck", "bus"):
         logits = torch.full((1, len(CLASSES), 8, 8), -3.0)
         logits[0, CLASSES.index(favoured)] = -1.0  # the model leans to this class everywhere

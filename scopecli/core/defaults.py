@@ -1,0 +1,12 @@
+"""The defaults several stages must agree on, in one place.
+
+The shipped policy was trained on 640x360 views of 1080p footage and picks among the tiles of
+a 2x3 grid; the shipped detector takes 640x640 tiles. A policy model states its own sizes in
+its metadata; these are what is assumed where nothing says otherwise.
+"""
+
+OBS_SIZE = (640, 360)  # the policy's observation, width x height
+OBS_SIZE_TEXT = "640x360"
+GRID = (2, 3)  # the policy's zoom grid, rows x cols
+GRID_TEXT = "2x3"
+DETECTOR_INPUT = (640, 640)  # width x height: the shipped detector's, and tiles for the ideal one

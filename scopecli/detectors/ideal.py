@@ -1,0 +1,42 @@
+"""The ideal detector: the ground truth inside each crop, for measuring a policy alone."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Protocol
+
+import numpy as np
+
+from scopecli.core.detections import Detections
+from scopecli.core.grid import TileGrid, region
+from scopecli.core.truth import FrameTruth
+
+
+class LastPlan(Protocol):
+    """Where the detector is being sent: the frame and plan a policy last made on its grid
+    (`policies.base.Recording`)."""
+
+    index: int
+    last: tuple[int, ...]
+    grid: TileGrid
+
+
+class IdealDetector:
+    """Answers each crop with the true boxes inside it (containment >= 0.5, clipped to it), and
+    with the ignore regions inside it: a real detector finds the vehicles there too, and the
+    tracker then carries them (marked, unscored), as in the ideal world (`data.ideal`).
+
+    With `cost`, a real detector also runs on every crop, its answer discarded: the compute of
+    that detector with a perfect answer, for speed measurements at a known object count.
+    """
+
+    def __init__(self, truth: list[FrameTruth], policy: LastPlan, cost: Callable | None = None) -> None:
+        self.truth, self.policy, self.cost = truth, policy, cost
+
+    def __call__(self, crops: list[np.ndarray]) -> list[Detections]:
+        if self.cost is not None:
+            self.cost(crops)
+        t = self.truth[self.policy.index]
+        found = [t.crop(region(self.policy.grid, k)) for k in self.policy.last]
+        return [Detections(np.concatenate([f.xyxy, f.ignore]), np.ones(len(f.xyxy) + len(f.ignore)),
+                           np.zeros(len(f.xyxy) + len(f.ignore))) for f in found]

@@ -1,0 +1,136 @@
+"""Detection and tracking metrics, by the tools the field scores with.
+
+- `coco_ap`: AP@0.5 and AP@[.5:.95] by pycocotools, up to 500 detections per frame (crowded
+  aerial frames exceed COCO's default 100), class-agnostic (detector classes and dataset
+  categories rarely share names). Ignore regions enter as `iscrowd` annotations, so a
+  detection inside one counts as neither hit nor false positive.
+- `mot_metrics`: MOTA and IDF1 by motmetrics, on IoU >= 0.5.
+- `best_f1_threshold` and `recall_by_size`: a detector's calibration and where it fails.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+from collections.abc import Callable
+
+import numpy as np
+
+from scopecli.core import boxes
+from scopecli.core.detections import Detections
+from scopecli.core.truth import FrameTruth
+
+
+def coco_ap(truth: list[FrameTruth], predictions: list[Detections], max_dets: int = 500) -> dict[str, object]:
+    """AP@0.5, AP@[.5:.95] and the precision-recall curve at IoU 0.5, class-agnostic."""
+    from pycocotools.coco import COCO
+    from pycocotools.cocoeval import COCOeval
+
+    images, anns, results = [], [], []
+    for i, (t, p) in enumerate(zip(truth, predictions), 1):
+        images.append({"id": i, "width": 1, "height": 1})
+        for b, crowd in [(b, 0) for b in t.xyxy] + [(b, 1) for b in t.ignore]:
+            x0, y0, x1, y1 = map(float, b)
+            anns.append({"id": len(anns) + 1, "image_id": i, "category_id": 1, "bbox": [x0, y0, x1 - x0, y1 - y0],
+                         "area": (x1 - x0) * (y1 - y0), "iscrowd": crowd})
+        for (x0, y0, x1, y1), s in zip(p.xyxy.tolist(), p.confidence.tolist()):
+            results.append({"image_id": i, "category_id": 1, "bbox": [x0, y0, x1 - x0, y1 - y0], "score": s})
+    recall_axis = np.linspace(0, 1, 101)
+    if not results or not any(a["iscrowd"] == 0 for a in anns):
+        return {"AP50": 0.0, "AP": 0.0, "recall": recall_axis, "precision": np.zeros(101)}
+    with contextlib.redirect_stdout(io.StringIO()):
+        gt = COCO()
+        gt.dataset = {"images": images, "annotations": anns, "categories": [{"id": 1, "name": "object"}]}
+        gt.createIndex()
+        ev = COCOeval(gt, gt.loadRes(results), "bbox")
+        ev.params.maxDets = [1, 100, max_dets]
+        ev.params.areaRng, ev.params.areaRngLbl = [[0, 1e10]], ["all"]
+        ev.evaluate()
+        ev.accumulate()
+        ev.summarize()
+    precision = np.clip(ev.eval["precision"][0, :, 0, 0, -1], 0, None)
+    return {"AP50": float(max(ev.stats[1], 0)), "AP": float(max(ev.stats[0], 0)), "recall": recall_axis,
+            "precision": precision}
+
+
+def tiled_detections(detector: Callable[[list[np.ndarray]], list[Detections]], images: list[np.ndarray],
+                     tile: tuple[int, int]) -> list[Detections]:
+    """A detector run as `tiles` runs it: each image cut into the auto grid's native-resolution
+    tiles for a `tile`-sized input (`core.grid.grid_for`), the boxes of the tiles merged back."""
+    from scopecli.pipeline import GridSpec, detect_regions
+
+    return [detect_regions(image, GridSpec(tile=tile).build(image.shape[1], image.shape[0], "image", check=False).tiles,
+                           detector) for image in images]
+
+
+def best_f1_threshold(truth: list[FrameTruth], found: list[Detections],
+                      thresholds: np.ndarray = np.arange(0.1, 0.81, 0.05)) -> tuple[float, float]:
+    """The score threshold with the best F1 at IoU 0.5 (each true box matched once, best
+    scores first; detections mostly inside ignore regions count as neither), and that F1:
+    the threshold a detector's boxes should be cut at when only boxes above it are kept."""
+    scores, hits, positives = [], [], 0
+    for t, d in zip(truth, found):
+        positives += len(t.xyxy)
+        order = np.argsort(-d.confidence)
+        overlap = boxes.iou(d.xyxy[order], t.xyxy) if len(t.xyxy) and len(d) else np.zeros((len(d), len(t.xyxy)))
+        ignored = np.zeros(len(d), bool)
+        for r in t.ignore:
+            ignored |= boxes.containment(d.xyxy[order], tuple(r)) >= 0.5
+        free = np.ones(len(t.xyxy), bool)
+        for i in range(len(order)):
+            best = int(np.argmax(np.where(free, overlap[i], -1))) if free.any() else -1
+            hit = best >= 0 and overlap[i, best] >= 0.5
+            if hit:
+                free[best] = False
+            if hit or not ignored[i]:
+                scores.append(float(d.confidence[order[i]]))
+                hits.append(hit)
+    s, h = np.array(scores), np.array(hits, bool)
+    f1 = [2 * (h & (s >= c)).sum() / max((s >= c).sum() + positives, 1) for c in thresholds]
+    best = int(np.argmax(f1))
+    return round(float(thresholds[best]), 2), float(f1[best])
+
+
+SIZE_EDGES = (0, 8, 12, 16, 24, 32, 48, 64, 96, 128, 192)  # px, longest side at the detector's input
+
+
+def recall_by_size(truth: list[FrameTruth], found: list[Detections], scales: list[float], conf: float,
+                   edges: tuple[int, ...] = SIZE_EDGES) -> dict[str, list]:
+    """A detector's recall per object size: the share of true boxes that a detection with at
+    least `conf` overlaps by IoU >= 0.5, binned by the box's longest side at the detector's
+    input (frame px times the frame's `scales`, input over tile). Ignore regions do not count."""
+    hits, totals = np.zeros(len(edges), int), np.zeros(len(edges), int)
+    for t, d, s in zip(truth, found, scales):
+        if not len(t.xyxy):
+            continue
+        d = d[d.confidence >= conf]
+        hit = boxes.iou(t.xyxy, d.xyxy).max(1) >= 0.5 if len(d) else np.zeros(len(t.xyxy), bool)
+        side = np.maximum(t.xyxy[:, 2] - t.xyxy[:, 0], t.xyxy[:, 3] - t.xyxy[:, 1]) * s
+        bins = np.searchsorted(edges, side, side="right") - 1
+        np.add.at(totals, bins, 1)
+        np.add.at(hits, bins, hit.astype(int))
+    return {"edges_px": list(edges), "recall": [round(h / n, 4) if n else None for h, n in zip(hits.tolist(), totals.tolist())],
+            "boxes": totals.tolist(), "conf": float(conf)}
+
+
+def mot_metrics(truth: list[list[FrameTruth]], predictions: list[list[Detections]]) -> dict[str, float]:
+    """MOTA and IDF1 over all sequences (IoU >= 0.5); tracks inside ignore regions are dropped."""
+    import motmetrics as mm
+
+    accs = []
+    for seq_truth, seq_pred in zip(truth, predictions):
+        acc = mm.MOTAccumulator(auto_id=True)
+        for t, p in zip(seq_truth, seq_pred):
+            keep = np.ones(len(p), bool)
+            for r in t.ignore:
+                keep &= boxes.containment(p.xyxy, tuple(r)) < 0.5
+            p = p[keep]
+            distance = 1 - boxes.iou(t.xyxy, p.xyxy) if len(t.xyxy) and len(p) else np.zeros((len(t.xyxy), len(p)))
+            acc.update(t.ids.tolist(), p.tracker_id.tolist(), np.where(distance <= 0.5, distance, np.nan))
+        accs.append(acc)
+    summary = mm.metrics.create().compute_many(accs, metrics=["mota", "idf1"], generate_overall=True)
+    row = summary.loc["OVERALL"]
+    return {"MOTA": float(row["mota"]), "IDF1": float(row["idf1"])}
+
+
+# --- running policies over sequences -------------------------------------------------------

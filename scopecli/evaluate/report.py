@@ -1,0 +1,114 @@
+"""What `scope eval` prints and saves: Markdown tables, CSV, JSON and plots."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+
+from scopecli.core.files import write_atomic
+from scopecli.evaluate.runs import CONTAINMENT_THRESHOLDS
+
+
+def json_safe(value: object) -> object:
+    """`value` with every NaN or infinite number as None (null): JSON has no such numbers, and
+    a metric over nothing (MOTA of a sequence without objects: -inf) is undefined, not a value."""
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    if isinstance(value, (float, np.floating)):
+        return float(value) if np.isfinite(value) else None
+    if isinstance(value, np.integer):
+        return int(value)
+    return value
+
+
+def markdown(rows: list[dict[str, object]], columns: list[tuple[str, str, str]]) -> str:
+    """A Markdown table; columns are (key, header, format)."""
+    head = "| " + " | ".join(h for _, h, _ in columns) + " |"
+    rule = "|" + "|".join("---" for _ in columns) + "|"
+    body = ["| " + " | ".join(format(r[k], f) if f else str(r[k]) for k, _, f in columns) + " |" for r in rows]
+    return "\n".join([head, rule, *body])
+
+
+PIPELINE_COLUMNS = [("policy", "policy", ""), ("AP50", "AP@0.5", ".3f"), ("AP", "AP@[.5:.95]", ".3f"),
+                    ("MOTA", "MOTA", ".3f"), ("IDF1", "IDF1", ".3f"), ("keyframe_ratio", "key-frames", ".2f"),
+                    ("detector_calls_per_frame", "detector calls / frame", ".2f"),
+                    ("megapixels_per_frame", "MP / frame", ".3f"), ("fps", "fps", ".1f"),
+                    ("ms_decode", "decode ms", ".1f"), ("ms_policy", "policy ms", ".1f"),
+                    ("ms_detect", "detect ms", ".1f"), ("ms_track", "track ms", ".1f"), ("ms_write", "write ms", ".1f")]
+
+
+def recall_columns(thresholds=CONTAINMENT_THRESHOLDS) -> list[tuple[str, str, str]]:
+    return [("policy", "policy", ""), ("keyframe_ratio", "key-frames", ".3f")] + \
+           [(f"recall@{c:.1f}", f"recall @{c:.1f}", ".3f") for c in thresholds]
+
+
+def text(rows: list[dict], recall: list[dict], thresholds: list[float], notes: list[str], setting: str) -> str:
+    """The tables `scope eval` prints: the pipeline's, then the ideal recall's, then notes."""
+    lines = [f"Pipeline ({setting}):", "", markdown(rows, PIPELINE_COLUMNS)]
+    if recall:
+        lines += ["", "Policy alone, ideal detector and ideal tracker (recall of object-frames):", "",
+                  markdown(recall, recall_columns(thresholds))]
+    lines += [f"\nNote: {n}" for n in notes]
+    return "\n".join(lines)
+
+
+def csv_text(table: list[dict]) -> str:
+    buffer = io.StringIO()
+    keys = [k for k in table[0] if k != "pr"]
+    writer = csv.DictWriter(buffer, keys, extrasaction="ignore")
+    writer.writeheader()
+    writer.writerows(table)
+    return buffer.getvalue()
+
+
+def save(output: Path, rows: list[dict], recall: list[dict], thresholds: list[float], notes: list[str]) -> None:
+    """pipeline.csv, ideal_recall.csv and its plot, eval.json, and a precision-recall plot per policy."""
+    plain = [{k: v for k, v in r.items() if k != "pr"} for r in rows]
+    write_atomic(output / "pipeline.csv", csv_text(plain))
+    if recall:
+        write_atomic(output / "ideal_recall.csv", csv_text(recall))
+        plot_recall(recall, thresholds, output / "ideal_recall.png")
+    report = json_safe({"pipeline": plain, "ideal_recall": recall, "notes": notes})
+    write_atomic(output / "eval.json", json.dumps(report, indent=2, allow_nan=False) + "\n")
+    for r in rows:
+        plot_pr(r, output / f"pr_{r['policy'].replace(':', '_').replace('+', '_')}.png")
+
+
+def plot_pr(row: dict[str, object], path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 4), dpi=100)
+    ax.plot(row["pr"]["recall"], row["pr"]["precision"], lw=2)
+    ax.set(xlabel="recall", ylabel="precision", xlim=(0, 1), ylim=(0, 1.02),
+           title=f"{row['policy']}: AP@0.5 = {row['AP50']:.3f}")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def plot_recall(rows: list[dict[str, object]], thresholds, path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
+    for r in rows:
+        ax.plot(thresholds, [r[f"recall@{c:.1f}"] for c in thresholds], marker="o",
+                label=f"{r['policy']} ({r['keyframe_ratio']:.0%} key-frames)")
+    ax.set(xlabel="containment threshold", ylabel="recall (ideal detector and tracker)", ylim=(0, 1.02))
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

@@ -1,0 +1,189 @@
+"""Policies through the real pipeline on annotated sequences, scored; and each policy alone.
+
+- `run_policy` and `score`: the pipeline's tracks against the truth (`metrics`).
+- `ideal_recall`: the policy alone, with an ideal detector and an ideal tracker (the
+  thesis's Table 6.3), by the rules of `data.ideal` (those ScopeNet trains under): an object
+  becomes tracked when a zoom contains it (containment threshold) and stays tracked while
+  in view; ignore regions are neither scored nor charged.
+- `RealTracked`: what the oracle baseline (`policies.baselines`) reads of a real tracker.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from scopecli.core import boxes
+from scopecli.core.defaults import OBS_SIZE
+from scopecli.core.detections import Detections
+from scopecli.core.grid import TileGrid, region
+from scopecli.core.truth import FrameTruth
+from scopecli.data.datasets import Sequence
+from scopecli.data.ideal import IdealTracker
+from scopecli.detectors.ideal import IdealDetector
+from scopecli.evaluate.metrics import coco_ap, mot_metrics
+from scopecli.policies import observation
+from scopecli.policies.base import Policy, Recording
+from scopecli.policies.registry import Spec, make_policy
+
+CONTAINMENT_THRESHOLDS = (0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
+
+
+class RealTracked:
+    """The oracle's view of a real tracker: a true object is tracked when one of the tracks
+    overlaps it by IoU >= 0.5; tiles catch at the ideal world's containment."""
+
+    def __init__(self, truth: list[FrameTruth], tracks: Callable[[], np.ndarray], containment: float = 0.5) -> None:
+        self.truth, self.tracks, self.containment = truth, tracks, containment
+
+    def untracked_at(self, frame_index: int) -> np.ndarray:
+        t, held = self.truth[frame_index].xyxy, self.tracks()
+        return t if not len(held) or not len(t) else t[boxes.iou(t, held).max(1) < 0.5]
+
+
+
+
+@dataclass
+class RecallResult:
+    recall: dict[float, float]
+    keyframe_ratio: float
+
+
+def ideal_recall(seq: Sequence, make: Callable[[IdealTracker], Policy], grid: TileGrid,
+                 obs_size: tuple[int, int] = OBS_SIZE, thresholds=CONTAINMENT_THRESHOLDS) -> RecallResult:
+    """Recall of (object, frame) pairs tracked by the ideal tracker (`data.ideal`) fed by this
+    policy's zooms, at each containment threshold.
+
+    `make(world)` builds the policy once; the oracle reads the world, learned policies see
+    its marks in their observation.
+    """
+    recall, keys = {}, 0
+    world = IdealTracker()
+    policy = make(world)
+    planned = policy.fit(grid)
+    for c in thresholds:
+        world.containment = c
+        world.reset()
+        policy.reset(planned)
+        hit = total = keys = 0
+        frames = iter(seq.frames) if policy.needs_observation else None
+        for i, t in enumerate(seq.truth):
+            world.see(t)
+            obs = observation.render(next(frames), world.marks, obs_size) if frames is not None else None
+            plan = policy(i, obs)
+            keys += bool(plan)
+            for k in plan:
+                world.zoom(region(planned, k))
+            hit += int(world.held.sum())
+            total += len(t.ids)
+        recall[c] = hit / total if total else 1.0
+    return RecallResult(recall, keys / max(len(seq.truth), 1))
+
+
+class _Collect:
+    """A writer that keeps each frame's tracks in memory, for scoring."""
+
+    def __init__(self) -> None:
+        self.tracks: list[Detections] = []
+
+    def write(self, result) -> None:
+        self.tracks.append(result.tracks)
+
+
+def make_eval_policy(spec: str, view, reference_ratio: float, policy_options: dict | None = None) -> Policy:
+    """Any policy of the registry, the eval-only baselines among them: `oracle` reads `view`
+    (see `baselines.OraclePolicy`), `random` zooms at `reference_ratio` without a ratio of its
+    own; `policy_options` are the keyword arguments of `make_policy` (model, providers, ...)."""
+    return make_policy(spec, **(policy_options or {}), view=view, reference_ratio=reference_ratio)
+
+
+
+
+@dataclass
+class PolicyRun:
+    name: str
+    tracks: list[list[Detections]]
+    stats: object  # pipeline.RunStats, summed over sequences
+
+
+def run_policy(seqs: list[Sequence], spec: str, detector, make_tracker: Callable, grid_spec, obs_size,
+               reference_ratio: float = 0.25, policy_options: dict | None = None) -> PolicyRun:
+    """One policy through the real pipeline on every sequence. `detector` is a detector
+    callable, or None for the ideal detector (ground truth inside each crop)."""
+    from scopecli import pipeline
+
+    total = pipeline.RunStats()
+    all_tracks, name = [], spec
+    for seq in seqs:
+        tracker = make_tracker()
+        inner = make_eval_policy(spec, RealTracked(seq.truth, lambda: tracker.tracks.xyxy), reference_ratio, policy_options)
+        name = inner.name
+        policy = Recording(inner)
+        det = detector if detector is not None else IdealDetector(seq.truth, policy)
+        collect = _Collect()
+        stats = pipeline.run(seq.frames, seq.name, policy, det, tracker, collect, grid_spec, obs_size)
+        all_tracks.append(collect.tracks)
+        total.add(stats)
+    return PolicyRun(name, all_tracks, total)
+
+
+def score(run: PolicyRun, seqs: list[Sequence]) -> dict[str, object]:
+    truth = [t for s in seqs for t in s.truth]
+    preds = [p for seq_tracks in run.tracks for p in seq_tracks]
+    ap = coco_ap(truth, preds)
+    mot = mot_metrics([s.truth for s in seqs], run.tracks)
+    summary = run.stats.summary()
+    ms = summary["ms_per_frame"]
+    return {"policy": run.name, "AP50": ap["AP50"], "AP": ap["AP"], **mot,
+            "keyframe_ratio": summary["keyframe_ratio"], "detector_calls_per_frame": summary["detector_calls_per_frame"],
+            "megapixels_per_frame": summary["megapixels_per_frame"], "fps": summary["fps"],
+            **{f"ms_{k}": v for k, v in ms.items() if k != "observe"}, "pr": ap}
+
+
+def recall_rows(seqs: list[Sequence], specs: list[str], grid_of: Callable, obs_size, thresholds=CONTAINMENT_THRESHOLDS,
+                policy_options: dict | None = None) -> list[dict[str, object]]:
+    """Ideal-detector, ideal-tracker recall per policy: the learned ones given, then the fixed
+    tile schedules given (round-robin, interval), round-robin and random at the learned policy's
+    key-frame ratio (25% without one), then the oracle; `grid_of(spec)` is each one's grid."""
+    learned = [s for s in specs if Spec.parse(s).learned]
+    schedules = [s for s in specs if Spec.parse(s).name in ("round-robin", "interval")]
+    rows: list[dict[str, object]] = []
+    added: dict[str, float] = {}  # spec -> its key-frame ratio: each policy is one row
+
+    def add(spec: str, ratio: float) -> float:
+        if spec in added:
+            return added[spec]
+        results = []
+        for seq in seqs:
+            grid = grid_of(spec).build(seq.frames.width, seq.frames.height, seq.name)
+            results.append((len(seq.truth), ideal_recall(
+                seq, lambda world: make_eval_policy(spec, world, ratio, policy_options),
+                grid, obs_size, thresholds)))
+        frames = sum(n for n, _ in results)
+        row: dict[str, object] = {"policy": spec if not spec.startswith("random") else f"random:{ratio:.2f}",
+                                  "keyframe_ratio": sum(n * r.keyframe_ratio for n, r in results) / frames}
+        for c in thresholds:
+            row[f"recall@{c:.1f}"] = sum(n * r.recall[c] for n, r in results) / frames
+        rows.append(row)
+        added[spec] = float(row["keyframe_ratio"])
+        return added[spec]
+
+    def matched(ratio: float) -> str:
+        return f"round-robin:{max(1, round(1 / max(ratio, 1e-6)))}"
+
+    reference = 0.25
+    for spec in learned:
+        reference = max(add(spec, reference), 0.01)  # a policy that never zooms has no ratio to match
+        if len(learned) > 1:  # a compute curve (scopenet:P): each point beside round-robin at its ratio
+            add(matched(reference), reference)
+    for spec in schedules:
+        if spec != matched(reference):
+            add(spec, reference)
+    add(matched(reference), reference)
+    add("random", reference)
+    add("oracle", reference)
+    return rows
+
+

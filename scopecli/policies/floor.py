@@ -1,0 +1,112 @@
+"""The floor under a learned policy: never worse than the fixed schedule it replaces."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from scopecli.core.defaults import DETECTOR_INPUT
+from scopecli.core.grid import TileGrid, grid_for
+from scopecli.policies.base import Plan, Policy
+from scopecli.policies.observation import Letterbox
+from scopecli.policies.schedules import RoundRobin
+
+log = logging.getLogger("scope")
+
+# The default look gap, in frames per tile of the grid: a policy that never zooms then becomes
+# round-robin:4, the fixed schedule it replaced. Chosen on validation sequences (2x3 grid) as
+# the largest gap, 24 frames, that keeps the weakest one at round-robin:4's recall
+# (benchmarks/bench_floor.py; README, "The floor").
+LOOK_EVERY = 4
+
+
+class Floor(Policy):
+    """The floor under a learned policy, so that on any footage it does at least what the
+    fixed schedule it replaces (round-robin:4) does.
+
+    1. **Frames it was not made for.** A policy trained on 640x360 views of 1080p footage
+       picks among fixed regions of its observation. On a frame whose tiles on its grid
+       would be upscaled into the detector (1024x540: 341x341 tiles, 1.9x), or whose aspect
+       leaves more than a fifth of the observation as letterbox bars (4:1 strips, portrait),
+       its picks are worse than a fixed schedule on native tiles (measured: README, "The
+       floor"). There it gives way, with a warning, to round-robin:4 on the auto grid
+       (`core.grid.grid_for`).
+    2. **Looking nowhere.** A learned policy fails silently on footage unlike its training
+       data: it sees nothing worth a look and stops zooming, or keeps zooming into one tile
+       where the detector finds nothing. Whenever some tile has not been looked at for `gap`
+       frames, the floor looks there on this frame too: in place of a skip, or
+       beside the policy's own zoom (two tiles on that frame). It never defers a look the
+       policy asked for: measured, a floor that replaced the policy's zoom lost recall where
+       the policy works. Tiles start staggered, so a policy that never zooms becomes
+       round-robin with a key-frame every gap/tiles frames; one that looks around by itself
+       is never overruled. The gap is at least the number of tiles. By default it is
+       `LOOK_EVERY` frames per tile of the run's grid (24 on 2x3, 96 on 4K's 4x6, 8 on
+       1x2), so on every grid a policy that stops zooming becomes round-robin:4, not a
+       schedule that grows with the tile count (24 frames on 24 tiles would be a look on
+       every frame).
+
+    The learned policy's own attributes (model path, grid, observation size) read through.
+    """
+
+    def __init__(self, inner: Policy, gap: int | None, detector_input: tuple[int, int] = DETECTOR_INPUT) -> None:
+        self.inner, self.gap, self.name, self.detector_input = inner, gap, inner.name, detector_input
+        self.needs_observation, self.uses_tiles = inner.needs_observation, inner.uses_tiles
+
+    def __getattr__(self, name: str) -> object:
+        if name == "inner":  # not set yet: no recursion
+            raise AttributeError(name)
+        return getattr(self.inner, name)
+
+    def misfit(self, grid: TileGrid) -> str | None:
+        """Why the learned policy does not suit frames of this grid, or None (always None for
+        one that pools its cell map over any grid: it runs on the auto grid's native tiles)."""
+        if getattr(self.inner, "any_grid", False):
+            return None
+        tw, th = grid.tile_size
+        side = max(self.detector_input)
+        if max(tw, th) < 0.8 * side:
+            return f"its {grid.rows}x{grid.cols} tiles would be {tw}x{th}, upscaled {side / max(tw, th):.1f}x into the detector"
+        ow, oh = getattr(self.inner, "obs_size", (grid.width, grid.height))
+        box = Letterbox.fit(grid.width, grid.height, (ow, oh))
+        filled = (ow - 2 * box.pad_x) * (oh - 2 * box.pad_y) / (ow * oh)
+        if filled < 0.8:
+            return f"{grid.width}x{grid.height} frames fill {filled:.0%} of its {ow}x{oh} observation"
+        return None
+
+    def fit(self, grid: TileGrid) -> TileGrid:
+        reason = self.misfit(grid)
+        self.fallback = None
+        if reason is None:
+            return grid
+        rows, cols = grid_for(grid.width, grid.height, self.detector_input)
+        auto = TileGrid(grid.width, grid.height, rows, cols)
+        self.fallback = RoundRobin(4)
+        log.warning(f"the {self.name} policy does not suit these frames ({reason}): "
+                    f"round-robin:4 on a {rows}x{cols} grid instead")
+        return auto
+
+    def reset(self, grid: TileGrid) -> None:
+        super().reset(grid)
+        self.needs_observation = self.fallback is None and self.inner.needs_observation
+        if self.fallback is not None:
+            self.fallback.reset(grid)
+            return
+        self.inner.reset(grid)
+        n = len(grid)
+        self.effective_gap = max(self.gap or LOOK_EVERY * n, n)
+        # tile k is first due at frame k * gap / n
+        self.last_look = np.array([k * self.effective_gap // n - self.effective_gap for k in range(n)])
+
+    def plan(self, frame_index: int, observation: np.ndarray | None) -> Plan:
+        if self.fallback is not None:
+            return self.fallback(frame_index, observation)
+        plan = self.inner(frame_index, observation)
+        stale = frame_index - self.last_look
+        oldest = int(np.argmax(stale))
+        if stale[oldest] >= self.effective_gap and oldest not in plan:
+            plan = (*plan, oldest)
+        for k in plan:
+            if k >= 0:
+                self.last_look[k] = frame_index
+        return plan

@@ -1,0 +1,128 @@
+"""One registry from a policy's command-line name to the policy: `scope detect`, `scope eval`
+and config files all go through `make_policy`.
+
+A name is `NAME` or `NAME:ARG` ("round-robin:4", "scopenet:0.7"). Eval-only baselines (the
+oracle and random) need the ground truth and are refused by `scope detect`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from scopecli.core.defaults import DETECTOR_INPUT
+from scopecli.core.errors import ScopeError
+from scopecli.policies.base import Policy
+from scopecli.policies.baselines import OraclePolicy, RandomPolicy
+from scopecli.policies.floor import Floor
+from scopecli.policies.schedules import FullFrame, RoundRobin, Tiles
+
+
+@dataclass(frozen=True)
+class Spec:
+    """A policy's name as given, split at its first colon."""
+
+    text: str
+    name: str
+    arg: str | None
+
+    @classmethod
+    def parse(cls, text: str) -> Spec:
+        name, _, arg = text.partition(":")
+        return cls(text, name, arg or None)
+
+    @property
+    def learned(self) -> bool:
+        return self.name in LEARNED
+
+    def no_arg(self) -> None:
+        if self.arg is not None:
+            raise ScopeError(f"policy {self.text!r} takes no argument; choose one of {', '.join(POLICY_NAMES)}")
+
+    def every(self, default: int | None) -> int:
+        """The frame interval of `interval:N` and `round-robin[:N]`."""
+        if self.arg is None:
+            if default is None:
+                raise ScopeError(f"policy {self.text!r} needs a frame interval, e.g. {self.text}:5")
+            return default
+        if not self.arg.isdigit() or int(self.arg) < 1:
+            raise ScopeError(f"policy {self.text!r}: the interval must be a positive integer")
+        return int(self.arg)
+
+    def probability(self, what: str, example: str) -> float:
+        try:
+            value = float(self.arg)
+        except ValueError:
+            value = float("nan")  # refused below, as out of range is
+        if not 0 < value < 1:
+            raise ScopeError(f"policy {self.text!r}: {what} must be a probability between 0 and 1, e.g. {example}")
+        return value
+
+
+@dataclass(frozen=True)
+class Options:
+    """What building a policy may need besides its name."""
+
+    model: str | Path | None = None  # a ScopeNet ONNX model (None: the shipped one)
+    providers: list[str] | None = None  # onnxruntime execution providers
+    max_look_gap: int | None = None  # the floor's look gap in frames (None: LOOK_EVERY per tile; 0: no floor)
+    detector_input: tuple[int, int] = DETECTOR_INPUT
+    threads: int = 0  # the policy's onnxruntime threads (0: scopenet.POLICY_THREADS)
+    view: object = None  # eval only: the ground truth's view of what is tracked (the oracle's)
+    reference_ratio: float = 0.25  # eval only: the key-frame ratio of `random` without one
+
+
+def _scopenet(spec: Spec, o: Options) -> Policy:
+    from scopecli.policies.scopenet import SKIP_THRESHOLD, ScopeNetPolicy, shipped_policy
+
+    model = o.model or shipped_policy()
+    if model is None:
+        raise ScopeError("policy 'scopenet' needs a model: pass --policy-model policy.onnx (none ships with this installation)")
+    threshold = spec.probability("the skip threshold", "scopenet:0.7") if spec.arg else SKIP_THRESHOLD
+    learned = ScopeNetPolicy(model, o.providers, threshold, o.threads)
+    return learned if o.max_look_gap == 0 else Floor(learned, o.max_look_gap, o.detector_input)
+
+
+def _fixed(make: Callable[[], Policy]) -> Callable[[Spec, Options], Policy]:
+    def build(spec: Spec, o: Options) -> Policy:
+        spec.no_arg()
+        return make()
+    return build
+
+
+@dataclass(frozen=True)
+class Entry:
+    usage: str  # the name as the help lists it
+    build: Callable[[Spec, Options], Policy]
+    eval_only: bool = False
+
+
+POLICIES: dict[str, Entry] = {
+    "scopenet": Entry("scopenet[:P]", _scopenet),
+    "full-frame": Entry("full-frame", _fixed(FullFrame)),
+    "tiles": Entry("tiles", _fixed(Tiles)),
+    "tiles+full": Entry("tiles+full", _fixed(lambda: Tiles(with_full_frame=True))),
+    "interval": Entry("interval:N", lambda spec, o: Tiles(every=spec.every(None))),
+    "round-robin": Entry("round-robin[:N]", lambda spec, o: RoundRobin(every=spec.every(1))),
+    "oracle": Entry("oracle", lambda spec, o: OraclePolicy(o.view), eval_only=True),
+    "random": Entry("random[:RATIO]", lambda spec, o: RandomPolicy(spec.probability("the key-frame ratio", "random:0.25") if spec.arg else o.reference_ratio),
+                    eval_only=True),
+}
+LEARNED = {"scopenet"}
+POLICY_NAMES = tuple(e.usage for e in POLICIES.values() if not e.eval_only)
+
+
+def make_policy(spec: str, model: str | Path | None = None, providers: list[str] | None = None,
+                max_look_gap: int | None = None, detector_input: tuple[int, int] = DETECTOR_INPUT, threads: int = 0,
+                **eval_only: object) -> Policy:
+    """Build a policy from its command-line name (see POLICY_NAMES); a learned one stands on
+    a `Floor` with this look gap in frames (None: `LOOK_EVERY` per tile; 0: no floor, the
+    learned policy alone) and its onnxruntime `threads` (0: `scopenet.POLICY_THREADS`).
+    The eval-only baselines are built only when their `view` (oracle) or `reference_ratio`
+    (random) is passed."""
+    parsed = Spec.parse(spec)
+    entry = POLICIES.get(parsed.name)
+    if entry is None or (entry.eval_only and not eval_only):
+        raise ScopeError(f"unknown policy {spec!r}; choose one of {', '.join(POLICY_NAMES)}")
+    return entry.build(parsed, Options(model, providers, max_look_gap, detector_input, threads, **eval_only))

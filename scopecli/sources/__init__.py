@@ -1,0 +1,1 @@
+"""Frame sources: videos and image folders, decoded to BGR frames."""

@@ -1,0 +1,1 @@
+"""The tracker (track identity and lifecycle) and the motion models that move tracks between detections."""

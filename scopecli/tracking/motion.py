@@ -1,0 +1,217 @@
+"""Motion models: move every tracked box from the previous frame to the current one.
+
+The tracker (`tracker.py`) owns track identity and lifecycle; a motion model only answers
+"where is each box now, and can you still see it?". One interface, three models:
+
+- `FlowMotion` (default): pyramidal Lucas-Kanade on a 3x3 grid of points inside each box,
+  with a forward-backward check, plus global camera motion from a sparse grid over the whole
+  frame. All points of all boxes go through one LK call forwards and one backwards, so cost is
+  two pyramid builds plus a few microseconds per object.
+- `OpenCVMotion("csrt" | "kcf")`: one OpenCV single-object tracker per box, as in the thesis.
+  CSRT is accurate but costs tens of milliseconds per object per 1080p frame.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Protocol
+
+import cv2
+import numpy as np
+
+from scopecli.core.errors import ScopeError
+
+
+class MotionModel(Protocol):
+    def prepare(self, frame: np.ndarray) -> object:
+        """The part of the work on `frame` that needs nothing but the frame (no state): the
+        pipeline runs it on the decode thread, frames ahead, and hands it to `advance`."""
+
+    def advance(self, frame: np.ndarray, ids: np.ndarray, xyxy: np.ndarray,
+                prepared: object = None) -> tuple[np.ndarray, np.ndarray]:
+        """Boxes (as of the previous frame) moved to `frame`, and a mask of boxes still seen;
+        `prepared` is `prepare(frame)`, or None to do that here."""
+
+    def anchor(self, frame: np.ndarray, ids: np.ndarray, xyxy: np.ndarray) -> None:
+        """These boxes were just (re)set from detections on `frame`."""
+
+    def forget(self, ids: np.ndarray) -> None:
+        """These tracks ended."""
+
+
+class FlowMotion:
+    """Sparse optical flow, vectorised over all objects."""
+
+    def __init__(
+        self,
+        work_width: int = 960,
+        points_per_side: int = 3,
+        fb_threshold: float = 1.0,
+        min_good: int = 3,
+        window: int = 9,
+        levels: int = 3,
+    ) -> None:
+        self.work_width, self.k, self.fb, self.min_good = work_width, points_per_side, fb_threshold, min_good
+        self.lk = dict(winSize=(window, window), maxLevel=levels,
+                       criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.03))
+        self.prev: np.ndarray | None = None
+        self.camera = np.eye(2, 3, dtype=np.float32)  # last frame-to-frame motion, work pixels
+
+    def _scale(self, width: int) -> float:
+        return min(1.0, self.work_width / width)
+
+    def prepare(self, frame: np.ndarray) -> np.ndarray:
+        """The grey image the flow runs on, at most `work_width` wide."""
+        gray = cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY) if frame.ndim == 3 else frame
+        scale = self._scale(gray.shape[1])
+        if scale == 1.0:
+            return gray
+        size = (round(gray.shape[1] * scale), round(gray.shape[0] * scale))
+        return cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
+
+    def _box_points(self, xyxy: np.ndarray) -> np.ndarray:
+        """(T*k*k, 2) points on a k x k grid over the inner 60% of each box."""
+        t = (np.arange(self.k) + 0.5) / self.k * 0.6 + 0.2
+        fx, fy = np.meshgrid(t, t)
+        wh = xyxy[:, 2:] - xyxy[:, :2]
+        pts = xyxy[:, None, :2] + np.stack([fx.ravel(), fy.ravel()], 1)[None] * wh[:, None]
+        return pts.reshape(-1, 2)
+
+    @staticmethod
+    @functools.lru_cache(maxsize=4)
+    def _background_points(shape: tuple[int, int]) -> np.ndarray:
+        h, w = shape
+        ys, xs = np.mgrid[0:9, 0:16]
+        return np.stack([(xs.ravel() + 0.5) * w / 16, (ys.ravel() + 0.5) * h / 9], 1)
+
+    def advance(self, frame: np.ndarray, ids: np.ndarray, xyxy: np.ndarray,
+                prepared: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        gray = self.prepare(frame) if prepared is None else prepared
+        scale = self._scale(frame.shape[1])
+        prev, self.prev = self.prev, gray
+        ok = np.ones(len(xyxy), dtype=bool)
+        if prev is None or prev.shape != gray.shape:
+            return xyxy, ok
+        work = xyxy * scale
+        bg = self._background_points(gray.shape)
+        start = np.concatenate([bg, self._box_points(work)]).astype(np.float32)[:, None]
+        fwd, st_f, _ = cv2.calcOpticalFlowPyrLK(prev, gray, start, None, **self.lk)
+        back, st_b, _ = cv2.calcOpticalFlowPyrLK(gray, prev, fwd, start.copy(), flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **self.lk)
+        good = (st_f[:, 0] == 1) & (st_b[:, 0] == 1) & (np.linalg.norm((back - start)[:, 0], axis=1) < self.fb)
+        start, fwd = start[:, 0], fwd[:, 0]
+        self.camera = self._camera_motion(start[: len(bg)], fwd[: len(bg)], good[: len(bg)])
+        if not len(xyxy):
+            return xyxy, ok
+        n = self.k * self.k
+        disp = np.where(good[len(bg):, None], fwd[len(bg):] - start[len(bg):], np.nan).reshape(-1, n, 2)
+        n_good = good[len(bg):].reshape(-1, n).sum(1)
+        ok = n_good >= self.min_good
+        centres = (work[:, :2] + work[:, 2:]) / 2
+        camera_shift = centres @ self.camera[:, :2].T + self.camera[:, 2] - centres
+        disp[n_good == 0] = 0.0  # all-NaN rows: replaced by camera motion below anyway
+        own = _median_of_valid(disp)
+        shift = np.where(ok[:, None], own, camera_shift)
+        zoom = float(np.sqrt(abs(np.linalg.det(self.camera[:, :2]))))
+        half = (work[:, 2:] - work[:, :2]) / 2 * zoom
+        moved = np.concatenate([centres + shift - half, centres + shift + half], 1) / scale
+        return moved.astype(np.float32), ok
+
+    @staticmethod
+    def _camera_motion(src: np.ndarray, dst: np.ndarray, good: np.ndarray) -> np.ndarray:
+        """Similarity transform of the background (RANSAC keeps moving vehicles out of it)."""
+        if good.sum() >= 6:
+            m, _ = cv2.estimateAffinePartial2D(src[good], dst[good], method=cv2.RANSAC, ransacReprojThreshold=1.0)
+            if m is not None:
+                return m.astype(np.float32)
+        return np.eye(2, 3, dtype=np.float32)
+
+    def anchor(self, frame: np.ndarray, ids: np.ndarray, xyxy: np.ndarray) -> None:
+        """Flow needs no per-object state: points are re-sampled from each box every frame."""
+
+    def forget(self, ids: np.ndarray) -> None:
+        """Nothing per object to free."""
+
+
+def _median_of_valid(disp: np.ndarray) -> np.ndarray:
+    """Per object, the median displacement of its points that tracked (NaN rows: the points
+    that did not; every object has at least one): `np.nanmedian(disp, axis=1)`, exactly, at a
+    tenth of its cost for 100 objects (it goes through masked arrays)."""
+    ordered = np.sort(disp, axis=1)  # NaN last
+    n = (~np.isnan(disp[..., 0])).sum(1)
+    rows = np.arange(len(disp))
+    return (ordered[rows, (n - 1) // 2] + ordered[rows, n // 2]) / 2
+
+
+_OPENCV_TRACKERS = {
+    "csrt": lambda: cv2.TrackerCSRT_create(),
+    "kcf": lambda: cv2.TrackerKCF_create(),
+}
+
+
+class OpenCVMotion:
+    """One OpenCV single-object tracker per box, re-initialised on every detection."""
+
+    def __init__(self, kind: str) -> None:
+        self.create = _OPENCV_TRACKERS[kind]
+        self.trackers: dict[int, cv2.Tracker] = {}
+
+    def prepare(self, frame: np.ndarray) -> None:
+        """Nothing: each tracker reads the frame itself."""
+
+    def advance(self, frame: np.ndarray, ids: np.ndarray, xyxy: np.ndarray,
+                prepared: object = None) -> tuple[np.ndarray, np.ndarray]:
+        out = xyxy.copy()
+        ok = np.ones(len(ids), dtype=bool)
+        for i, tid in enumerate(ids):
+            found, (x, y, w, h) = self.trackers[int(tid)].update(frame)
+            ok[i] = found
+            if found:
+                out[i] = (x, y, x + w, y + h)
+        return out, ok
+
+    def anchor(self, frame: np.ndarray, ids: np.ndarray, xyxy: np.ndarray) -> None:
+        for tid, (x0, y0, x1, y1) in zip(ids, xyxy):
+            tracker = self.create()
+            tracker.init(frame, (int(x0), int(y0), max(1, int(round(x1 - x0))), max(1, int(round(y1 - y0)))))
+            self.trackers[int(tid)] = tracker
+
+    def forget(self, ids: np.ndarray) -> None:
+        for tid in ids:
+            self.trackers.pop(int(tid), None)
+
+
+TRACKERS = ("flow", "csrt", "kcf")
+OPENCV_WHEELS = ("opencv-python", "opencv-contrib-python", "opencv-python-headless", "opencv-contrib-python-headless")
+OPENCV_WHEEL = "opencv-contrib-python-headless"  # the one scope needs: contrib (CSRT, KCF), no GUI
+
+
+def opencv_wheels() -> list[str]:
+    """The OpenCV distributions installed. They all install the same `cv2` folder, so with
+    two of them `cv2` is whichever was installed last: often `opencv-python`, pulled in by
+    another package, which lacks the contrib trackers."""
+    from importlib import metadata
+
+    found = {(d.metadata["Name"] or "").lower() for d in metadata.distributions()}
+    return [w for w in OPENCV_WHEELS if w in found]
+
+
+def check_opencv(tracker: str) -> str | None:
+    """Refuse a tracker this cv2 cannot run (ScopeError, with the fix); a warning with the fix
+    where several OpenCV packages are installed; None when all is well."""
+    wheels = opencv_wheels()
+    fix = (f"pip uninstall -y {' '.join(wheels)} && pip install {OPENCV_WHEEL}" if wheels
+           else f"pip install --force-reinstall {OPENCV_WHEEL}")
+    if tracker in _OPENCV_TRACKERS and not hasattr(cv2, f"Tracker{tracker.upper()}_create"):
+        raise ScopeError(f"--tracker {tracker} needs OpenCV's contrib trackers, which this cv2 lacks "
+                         f"({', '.join(wheels) or 'no OpenCV package'} installed); {fix}")
+    if len(wheels) > 1:
+        return f"several OpenCV packages are installed ({', '.join(wheels)}) and overwrite each other's cv2; {fix}"
+    return None
+
+
+def make_motion(name: str) -> MotionModel:
+    if name == "flow":
+        return FlowMotion()
+    if name in _OPENCV_TRACKERS:
+        return OpenCVMotion(name)
+    raise ValueError(f"unknown tracker {name!r}; choose one of {', '.join(TRACKERS)}")

@@ -1,0 +1,1 @@
+"""`scope train` and `scope export-onnx`: the only part of scope that imports torch and gymnasium."""

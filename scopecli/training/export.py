@@ -1,0 +1,209 @@
+"""`scope export-onnx`: a training checkpoint -> the ONNX model `scope detect` runs.
+
+A ScopeNet checkpoint becomes the graph of docs/scopenet-onnx.md (observation, h0, c0 ->
+logits, value, h1, c1, counts); a detector checkpoint becomes an ultralytics-layout detector
+(images -> [batch, 4 + classes, cells]) with its class names in the metadata. Both have a
+dynamic batch axis and metadata on how they were trained. After export, onnxruntime and
+torch must agree on a set of inputs (same action; same detections), and the largest output
+difference is reported. `--fp16` halves the file (weights stored in half precision, computed
+in float32) if parity still holds.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import torch
+from onnx import numpy_helper
+
+from scopecli.core.errors import ScopeError
+from scopecli.core.files import replacing
+from scopecli.core.grid import parse_grid
+from scopecli.policies.scopenet import INTERFACE
+from scopecli.training.checkpoints import load_checkpoint
+from scopecli.training.detector_net import VehicleNet
+from scopecli.training.hyperparameters import REWARDS
+from scopecli.training.policy_net import ScopeNet
+
+
+@dataclass
+class Parity:
+    agree: int  # inputs on which onnxruntime and torch agree
+    total: int
+    max_abs_diff: float  # largest difference of any output value
+
+
+class _Interface(torch.nn.Module):
+    def __init__(self, model: ScopeNet) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, observation: torch.Tensor, h0: torch.Tensor, c0: torch.Tensor):
+        x, tiles, cells = self.model.perceive_cells(observation)
+        out = self.model.act(x, tiles, h0, c0)
+        return out if cells is None else (*out, cells)
+
+
+def build_model(ckpt: dict, path: Path) -> ScopeNet | VehicleNet:
+    """The trained network a checkpoint holds, in eval mode."""
+    try:
+        if ckpt.get("kind") == "detector":
+            model = VehicleNet(tuple(ckpt["classes"]), ckpt["width"])
+        else:
+            cfg = ckpt["config"]
+            model = ScopeNet(ckpt["actions"], tuple(ckpt["obs_size"]), ckpt["variant"],
+                             grid=(*parse_grid(cfg["grid"]), cfg["overlap"]))
+        model.load_state_dict(ckpt["model"])
+    except (KeyError, RuntimeError, ValueError, TypeError, AttributeError) as exc:
+        raise ScopeError(f"{path}: not a scope train checkpoint ({str(exc).splitlines()[0][:120]})") from None
+    return model.eval()
+
+
+def _fp16_weights(model: onnx.ModelProto) -> None:
+    """Store float initializers as float16 with a Cast back to float32 before use."""
+    graph = model.graph
+    casts = []
+    for init in list(graph.initializer):
+        if init.data_type != onnx.TensorProto.FLOAT or len(init.dims) < 2:
+            continue
+        half = numpy_helper.from_array(numpy_helper.to_array(init).astype(np.float16), init.name + "_fp16")
+        graph.initializer.remove(init)
+        graph.initializer.append(half)
+        casts.append(onnx.helper.make_node("Cast", [half.name], [init.name], to=onnx.TensorProto.FLOAT))
+    for node in reversed(casts):
+        graph.node.insert(0, node)
+
+
+def export(checkpoint: Path, target: Path, fp16: bool = False, samples: int = 32) -> Parity:
+    """Write `target` from `checkpoint` (policy or detector, told by the checkpoint), or nothing
+    if onnxruntime and torch disagree."""
+    ckpt = load_checkpoint(checkpoint, "checkpoint", ("policy", "detector"))
+    model = build_model(ckpt, checkpoint)
+    is_detector = isinstance(model, VehicleNet)
+    with replacing(target) as tmp:  # nothing is written unless parity holds
+        (_export_detector if is_detector else _export_policy)(model, ckpt, tmp)
+        proto = onnx.load(str(tmp))
+        if fp16:
+            _fp16_weights(proto)
+        meta = _detector_metadata(ckpt) if is_detector else _policy_metadata(ckpt)
+        for key, value in meta.items():
+            entry = proto.metadata_props.add()
+            entry.key, entry.value = key, value
+        onnx.save(proto, str(tmp))
+        if is_detector:
+            parity = check_detector_parity(model, tmp, ckpt["input_size"], max(4, samples // 4))
+        else:
+            parity = check_parity(model, tmp, tuple(ckpt["obs_size"]), samples)
+        if parity.agree != parity.total:
+            raise ScopeError(f"{checkpoint}: exported model disagrees with torch on {parity.total - parity.agree} "
+                             f"of {parity.total} inputs (max output diff {parity.max_abs_diff:.2e}); nothing written")
+    return parity
+
+
+def write_weights(checkpoint: Path, target: Path) -> None:
+    """A detector checkpoint without its optimiser state: what `scope train --model D` needs
+    of the detector (its trunk), small enough to ship beside the ONNX model."""
+    ckpt = load_checkpoint(checkpoint, "checkpoint", ("detector",))
+    keep = ("kind", "model", "classes", "width", "input_size", "epoch", "date", "config", "validation")
+    with replacing(target) as tmp:
+        torch.save({k: ckpt[k] for k in keep if k in ckpt}, tmp)
+
+
+def _export_policy(model: ScopeNet, ckpt: dict, tmp: Path) -> None:
+    w, h = ckpt["obs_size"]
+    h0, c0 = model.initial_state(2)
+    outputs = ["logits", "value", "h1", "c1", "counts"] + (["cells"] if model.variant == "D" else [])
+    torch.onnx.export(_Interface(model).eval(), (torch.rand(2, 3, h, w), h0, c0), str(tmp), dynamo=False, opset_version=17,
+                      input_names=["observation", "h0", "c0"], output_names=outputs,
+                      dynamic_axes={"observation": {0: "batch"}, "h0": {1: "batch"}, "c0": {1: "batch"},
+                                    **{o: {1 if o in ("h1", "c1") else 0: "batch"} for o in outputs}})
+
+
+def _policy_metadata(ckpt: dict) -> dict[str, str]:
+    w, h = ckpt["obs_size"]
+    cfg = ckpt["config"]
+    return {"scope.interface": INTERFACE, "scope.grid": cfg["grid"], "scope.overlap": str(cfg["overlap"]),
+            "scope.observation": f"{w}x{h}", "scope.model": ckpt["variant"], "scope.reward": cfg["reward"],
+            "scope.zoom_cost": str(cfg["zoom_cost"] if cfg["zoom_cost"] >= 0 else REWARDS[cfg["reward"]]),
+            "scope.containment": str(cfg["containment"]),
+            "scope.training_data": json.dumps(ckpt.get("sequences") or list(cfg["data"])), "scope.steps": str(ckpt["env_steps"]),
+            "scope.updates": str(ckpt["update"]), "scope.date": ckpt["date"]}
+
+
+class _Predict(torch.nn.Module):
+    def __init__(self, model: VehicleNet) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        return self.model.predict(images)
+
+
+def _export_detector(model: VehicleNet, ckpt: dict, tmp: Path) -> None:
+    size = ckpt["input_size"]
+    torch.onnx.export(_Predict(model).eval(), (torch.rand(1, 3, size, size),), str(tmp), dynamo=False, opset_version=17,
+                      input_names=["images"], output_names=["output0"],
+                      dynamic_axes={"images": {0: "batch"}, "output0": {0: "batch"}})
+
+
+def _detector_metadata(ckpt: dict) -> dict[str, str]:
+    """Ultralytics' keys (names, imgsz, stride, task), so other tools read it too, plus ours."""
+    size, cfg = ckpt["input_size"], ckpt["config"]
+    return {"names": repr(dict(enumerate(ckpt["classes"]))), "imgsz": repr([size, size]), "stride": "8", "task": "detect",
+            "description": "scope aerial-vehicle detector: RGB/255, letterboxed at the centre on grey 114",
+            # the threshold of best F1 on the validation frames; without them 0.5: the scores
+            # are trained towards the IoU of their box, so 0.5 keeps the boxes expected to hit
+            "scope.conf": str(ckpt.get("validation", {}).get("conf", 0.5)),
+            "scope.training_data": json.dumps(list(cfg["data"])), "scope.epochs": str(ckpt["epoch"]),
+            "scope.views": str(ckpt["epoch"] * cfg["steps_per_epoch"] * cfg["batch"]), "scope.date": ckpt["date"]}
+
+
+def check_parity(model: ScopeNet, onnx_path: Path, obs_size: tuple[int, int], samples: int = 32) -> Parity:
+    """Run both on the same observation sequence (LSTM state carried), compare actions (and
+    model D's cell map, which `detect` pools on other grids: its best cell too)."""
+    session = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+    with_cells = model.variant == "D"
+    rng = np.random.default_rng(0)
+    th, tc = model.initial_state(1)
+    oh, oc = th.numpy(), tc.numpy()
+    same, worst = 0, 0.0
+    for _ in range(samples):
+        x = rng.random((1, 3, obs_size[1], obs_size[0]), dtype=np.float32)
+        with torch.no_grad():
+            t_x, t_tiles, t_cells = model.perceive_cells(torch.from_numpy(x))
+            t_logits, _, th, tc, _ = model.act(t_x, t_tiles, th, tc)
+        o_logits, oh, oc, *o_cells = session.run(["logits", "h1", "c1", *(["cells"] if with_cells else [])],
+                                                 {"observation": x, "h0": oh, "c0": oc})
+        agree = np.argmax(o_logits) == int(t_logits.argmax())
+        worst = max(worst, float(np.abs(o_logits - t_logits.numpy()).max()))
+        if with_cells:
+            agree &= np.argmax(o_cells[0]) == int(t_cells.argmax())
+            worst = max(worst, float(np.abs(o_cells[0] - t_cells.numpy()).max()))
+        same += int(agree)
+    return Parity(same, samples, worst)
+
+
+def check_detector_parity(model: VehicleNet, onnx_path: Path, size: int, samples: int = 8,
+                          conf: float = 0.25) -> Parity:
+    """Both on the same smooth random images: the same cells above `conf`, boxes within 1 px."""
+    session = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+    rng = np.random.default_rng(0)
+    agree, worst = 0, 0.0
+    for _ in range(samples):
+        coarse = rng.random((1, 3, size // 16, size // 16), dtype=np.float32)
+        x = torch.nn.functional.interpolate(torch.from_numpy(coarse), size=(size, size), mode="bilinear").numpy()
+        with torch.no_grad():
+            t = model.predict(torch.from_numpy(x)).numpy()[0]
+        o = session.run(None, {"images": x})[0][0]
+        worst = max(worst, float(np.abs(o[4:] - t[4:]).max()))
+        t_hit, o_hit = t[4:].max(0) >= conf, o[4:].max(0) >= conf
+        both = t_hit & o_hit
+        same_cells = (t_hit ^ o_hit).sum() <= 0.01 * max(both.sum(), 1)  # a rare cell exactly at the threshold may flip
+        close = not both.any() or np.abs(o[:4, both] - t[:4, both]).max() <= 1.0
+        agree += int(same_cells and close)
+    return Parity(agree, samples, worst)

@@ -1,0 +1,277 @@
+"""`scope train --target detector`: the aerial-vehicle detector, read top to bottom.
+
+Frames of every sequence (a few dozen, evenly spaced) are held in memory; each step draws
+`batch` random views (`augment.random_view`: crop, scale, quarter turn, mirror, colour) and
+takes one AdamW step on a quality focal loss (class score trained towards the IoU of the
+predicted box) plus a GIoU box loss. Cells whose centre lies near the centre of a box and
+inside it are that box's positives (FCOS centre sampling); a box too small to hold a cell
+centre gets the nearest cell. Writes `metrics.csv`, `training.png` and a checkpoint per epoch.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import math
+import tempfile
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from torch.nn import functional as F
+from tqdm import tqdm
+
+from scopecli.core.errors import ScopeError
+from scopecli.core.truth import FrameTruth, Labelled
+from scopecli.data.datasets import open_dataset
+from scopecli.training.augment import random_view
+from scopecli.training.checkpoints import keep_best, load_checkpoint, metrics_and_pyplot, save_checkpoint
+from scopecli.training.detector_net import CLASSES, STRIDE, VehicleNet, centres
+from scopecli.training.hyperparameters import DetectorConfig
+
+ALIASES = {"minibus": "van", "vehicle": "car"}  # dataset names -> our classes; other categories are ignored
+# Categories that say "a vehicle, not a car" without saying which (HIT-UAV's other_vehicle:
+# trucks, buses, box vans, minibuses). Such a box trains whichever of van, truck and bus the
+# model already scores highest there: it teaches "vehicle, large" without forcing a class.
+NOT_A_CAR = {"other_vehicle", "other vehicle", "others"}
+IGNORE, ANY_LARGE = -1, -2
+LARGE = [CLASSES.index(c) for c in ("van", "truck", "bus")]
+CENTRE_RADIUS = 2.5  # cells: how far from a box's centre a cell may be and still be its positive
+
+
+def class_of(category: str) -> int:
+    name = ALIASES.get(category.lower(), category.lower())
+    if name in NOT_A_CAR:
+        return ANY_LARGE
+    return CLASSES.index(name) if name in CLASSES else IGNORE
+
+
+def load(data: tuple[str, ...], megapixels: float) -> list[list[Labelled]]:
+    """Per sequence, frames evenly spaced up to `megapixels` of image data; categories that are
+    not vehicles (cyclists, pedestrians) become ignore regions, not background."""
+    sequences = []
+    for root in data:
+        for seq in open_dataset(root):
+            count = max(1, min(len(seq.truth), int(megapixels * 1e6 / (seq.frames.width * seq.frames.height))))
+            picks = np.unique(np.linspace(0, len(seq.truth) - 1, count).round().astype(int))
+            frames = []
+            for i in picks:
+                image = cv2.imread(str(seq.frames.files[i]), cv2.IMREAD_COLOR)
+                if image is None:
+                    raise ScopeError(f"{seq.frames.files[i]}: not a readable image")
+                t = seq.truth[i]
+                ids = np.array([class_of(str(c)) for c in t.category], np.int64)
+                vehicle = ids != IGNORE
+                kept = t[vehicle]
+                frames.append(Labelled(image, FrameTruth.with_regions(kept.xyxy, kept.ids, kept.data, ids[vehicle],
+                                                                      np.concatenate([t.xyxy[~vehicle], t.ignore]))))
+            sequences.append(frames)
+    return sequences
+
+
+def validate(checkpoint: Path, frames: list[tuple[np.ndarray, FrameTruth]], input_size: int) -> dict[str, float]:
+    """AP@0.5 of a checkpoint on the validation frames, through the exported ONNX model and
+    `scope detect`'s own detector and tiling (what is chosen is what ships), and the score
+    threshold of best F1 there: `scope export-onnx` writes it as the model's `scope.conf`."""
+    from scopecli.detectors.onnx import OnnxDetector
+    from scopecli.evaluate.metrics import best_f1_threshold, coco_ap, tiled_detections
+    from scopecli.training.export import export
+
+    with tempfile.TemporaryDirectory() as tmp:
+        model = Path(tmp) / "val.onnx"
+        export(checkpoint, model, samples=4)
+        found = tiled_detections(OnnxDetector(model, conf=0.01), [image for image, _ in frames], (input_size, input_size))
+    truth = [t for _, t in frames]
+    conf, f1 = best_f1_threshold(truth, found)
+    return {"val_ap50": round(coco_ap(truth, found)["AP50"], 4), "conf": conf, "val_f1": round(f1, 4)}
+
+
+def draw(sequences: list[list[Labelled]], cfg: DetectorConfig, rng: np.random.Generator) -> list[Labelled]:
+    """A batch of views: a sequence at random (each weighs the same), a frame of it, a view."""
+    out = []
+    for _ in range(cfg.batch):
+        seq = sequences[rng.integers(len(sequences))]
+        f = seq[rng.integers(len(seq))]
+        out.append(random_view(f, cfg.view, rng, (cfg.scale_min, cfg.scale_max), cfg.focus))
+    return out
+
+
+def assign(view: Labelled, cx: torch.Tensor, cy: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per cell: the index of the box it must predict (-1: background) and whether it is ignored."""
+    truth = view.truth
+    n = len(cx)
+    if not len(truth):
+        match = torch.full((n,), -1, dtype=torch.long)
+    else:
+        b = torch.from_numpy(truth.xyxy)
+        inside = (cx[:, None] > b[:, 0]) & (cx[:, None] < b[:, 2]) & (cy[:, None] > b[:, 1]) & (cy[:, None] < b[:, 3])
+        bcx, bcy = (b[:, 0] + b[:, 2]) / 2, (b[:, 1] + b[:, 3]) / 2
+        near = ((cx[:, None] - bcx).abs() < CENTRE_RADIUS * STRIDE) & ((cy[:, None] - bcy).abs() < CENTRE_RADIUS * STRIDE)
+        candidate = inside & near
+        nearest = ((cx[:, None] - bcx) ** 2 + (cy[:, None] - bcy) ** 2).argmin(0)
+        candidate[nearest, torch.arange(len(b))] = True
+        area = ((b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1]))[None].expand(n, -1)
+        cost = torch.where(candidate, area, torch.full_like(area, float("inf")))  # ambiguous cell: smallest box
+        best = cost.argmin(1)
+        match = torch.where(torch.isfinite(cost.min(1).values), best, torch.full_like(best, -1))
+    ignored = torch.zeros(n, dtype=torch.bool)
+    if len(truth.ignore):
+        g = torch.from_numpy(truth.ignore)
+        ignored = ((cx[:, None] >= g[:, 0]) & (cx[:, None] <= g[:, 2]) & (cy[:, None] >= g[:, 1]) & (cy[:, None] <= g[:, 3])).any(1)
+    return match, ignored & (match < 0), torch.from_numpy(truth.class_id)
+
+
+def giou(a: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """IoU and generalised IoU of paired xyxy boxes."""
+    lt, rb = torch.max(a[:, :2], b[:, :2]), torch.min(a[:, 2:], b[:, 2:])
+    inter = (rb - lt).clamp(min=0).prod(1)
+    union = (a[:, 2:] - a[:, :2]).prod(1) + (b[:, 2:] - b[:, :2]).prod(1) - inter
+    iou = inter / union.clamp(min=1e-6)
+    hull = (torch.max(a[:, 2:], b[:, 2:]) - torch.min(a[:, :2], b[:, :2])).prod(1)
+    return iou, iou - (hull - union) / hull.clamp(min=1e-6)
+
+
+def loss_fn(logits: torch.Tensor, sides: torch.Tensor, views: list[Labelled]) -> tuple[torch.Tensor, dict[str, float]]:
+    b, c, h, w = logits.shape
+    cx, cy = centres(h, w)
+    logits, sides = logits.flatten(2).transpose(1, 2), sides.flatten(2).transpose(1, 2)  # (B, cells, C|4)
+    cls_total, box_total, positives = logits.new_zeros(()), logits.new_zeros(()), 0
+    for i, view in enumerate(views):
+        match, ignored, labels = assign(view, cx, cy)
+        target = torch.zeros_like(logits[i])
+        pos = match >= 0
+        if pos.any():
+            gt = torch.from_numpy(view.truth.xyxy)[match[pos]]
+            s = sides[i, pos]
+            pred = torch.stack([cx[pos] - s[:, 0], cy[pos] - s[:, 1], cx[pos] + s[:, 2], cy[pos] + s[:, 3]], 1)
+            iou, g = giou(pred, gt)
+            box_total = box_total + (1 - g).sum()
+            cells, owner = pos.nonzero()[:, 0], match[pos]
+            cls = labels[owner].clone()
+            vague = cls == ANY_LARGE
+            if vague.any():  # per box: the large class its cells score highest together
+                large = torch.tensor(LARGE)
+                votes = logits.new_zeros(len(view.truth), len(LARGE)).index_add_(0, owner, logits[i, cells][:, large].detach())
+                cls[vague] = large[votes.argmax(1)][owner[vague]]
+            target[cells, cls] = iou.detach().clamp(min=0.01)
+            positives += int(pos.sum())
+        # quality focal loss: the score learns how good the box is; easy background fades out
+        p = torch.sigmoid(logits[i])
+        weight = (p - target).abs().pow(2) * (~ignored)[:, None]
+        cls_total = cls_total + (F.binary_cross_entropy_with_logits(logits[i], target, reduction="none") * weight).sum()
+    norm = max(positives, 1)
+    cls_loss, box_loss = cls_total / norm, 2.0 * box_total / norm
+    return cls_loss + box_loss, {"cls_loss": cls_loss.item(), "box_loss": box_loss.item(), "positives": positives / len(views)}
+
+
+def _tensor(views: list[Labelled]) -> torch.Tensor:
+    batch = np.stack([v.image[:, :, ::-1] for v in views])  # BGR -> RGB
+    return torch.from_numpy(np.ascontiguousarray(batch)).permute(0, 3, 1, 2).float().div_(255.0)
+
+
+def train(cfg: DetectorConfig, quiet: bool = False) -> Path:
+    """Train; returns the final checkpoint's path."""
+    out = Path(cfg.output)
+    (out / "checkpoints").mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg.seed)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    sequences = load(cfg.data, cfg.megapixels_per_sequence)
+    if not sequences:
+        raise ScopeError("no annotated sequences in --data")
+    val = [f for seq in load(cfg.val, cfg.megapixels_per_sequence) for f in seq]
+    best = -1.0
+    model = VehicleNet(CLASSES, cfg.width)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    total = cfg.epochs * cfg.steps_per_epoch
+    warmup = min(200, total // 10)
+    schedule = torch.optim.lr_scheduler.LambdaLR(
+        optimizer, lambda k: min(1.0, (k + 1) / max(warmup, 1)) * 0.5 * (1 + math.cos(math.pi * min(k, total) / total)))
+    start, wall = 0, 0.0
+    if cfg.resume:
+        ckpt = load_checkpoint(Path(cfg.resume), "--resume", ("detector",))
+        model.load_state_dict(ckpt["model"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        schedule.load_state_dict(ckpt["schedule"])
+        start, wall, best = ckpt["epoch"], ckpt["wall"], ckpt.get("best_val_ap50", -1.0)
+    rng = np.random.default_rng(cfg.seed + start)
+    metrics_file = out / "metrics.csv"
+    path = Path(cfg.resume) if cfg.resume else None
+    # views for the next step are drawn on a thread while this one trains (OpenCV frees the GIL)
+    with open(metrics_file, "a", newline="") as log, ThreadPoolExecutor(1) as pool:
+        writer = None
+        pending = pool.submit(draw, sequences, cfg, rng)
+        bar = tqdm(total=total, initial=start * cfg.steps_per_epoch, unit="step", disable=quiet)
+        for epoch in range(start, cfg.epochs):
+            model.train()
+            t0, sums = time.perf_counter(), {"loss": 0.0, "cls_loss": 0.0, "box_loss": 0.0, "positives": 0.0}
+            for _ in range(cfg.steps_per_epoch):
+                views, pending = pending.result(), pool.submit(draw, sequences, cfg, rng)
+                logits, sides = model(_tensor(views))
+                loss, parts = loss_fn(logits, sides, views)
+                if not torch.isfinite(loss):
+                    raise ScopeError(f"training diverged in epoch {epoch + 1} (loss {loss.item()}); nothing saved for it; "
+                                     f"resume from the last checkpoint in {out / 'checkpoints'} with a lower --lr")
+                optimizer.zero_grad()
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+                optimizer.step()
+                schedule.step()
+                for k, v in {"loss": loss.item(), **parts}.items():
+                    sums[k] += v / cfg.steps_per_epoch
+                bar.update()
+                bar.set_postfix(epoch=epoch + 1, loss=f"{loss.item():.3f}")
+            seconds = time.perf_counter() - t0
+            wall += seconds
+            row = {"epoch": epoch + 1, **{k: round(v, 5) for k, v in sums.items()},
+                   "lr": f"{schedule.get_last_lr()[0]:.2e}", "views_per_s": round(cfg.batch * cfg.steps_per_epoch / seconds, 1)}
+            path = _save(out, model, optimizer, schedule, cfg, epoch + 1, wall, best)
+            if val:
+                measured = validate(path, val, cfg.input_size)
+                row["val_ap50"] = measured["val_ap50"]
+                path = _save(out, model, optimizer, schedule, cfg, epoch + 1, wall, max(best, row["val_ap50"]), measured)
+                best = keep_best(out, path, row["val_ap50"], best)
+            if writer is None:
+                writer = csv.DictWriter(log, row.keys())
+                if metrics_file.stat().st_size == 0:
+                    writer.writeheader()
+            writer.writerow(row)
+            log.flush()
+        bar.close()
+    plot(metrics_file, out / "training.png")
+    return path
+
+
+def _save(out: Path, model: VehicleNet, optimizer, schedule, cfg: DetectorConfig, epoch: int, wall: float,
+          best: float, validation: dict | None = None) -> Path:
+    ckpt = {"kind": "detector", "model": model.state_dict(), "optimizer": optimizer.state_dict(),
+            "schedule": schedule.state_dict(), "epoch": epoch, "wall": wall, "config": dataclasses.asdict(cfg),
+            "best_val_ap50": best, "validation": validation or {},
+            "classes": list(model.classes), "width": cfg.width, "input_size": cfg.input_size,
+            "date": time.strftime("%Y-%m-%d")}
+    return save_checkpoint(out, f"epoch-{epoch:04d}", ckpt, {"epoch": epoch})
+
+
+def plot(metrics: Path, target: Path) -> None:
+    """Losses per epoch, and with --val the validation AP."""
+    rows, plt = metrics_and_pyplot(metrics)
+    if not rows:
+        return
+    epochs = [int(r["epoch"]) for r in rows]
+    fig, ax = plt.subplots(figsize=(6, 3.5), dpi=100)
+    for k in ("loss", "cls_loss", "box_loss"):
+        ax.plot(epochs, [float(r[k]) for r in rows], label=k)
+    ax.set(xlabel="epoch", ylabel="loss", yscale="log")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper left")
+    if rows[0].get("val_ap50"):  # with --val: what the best checkpoint is chosen by
+        val = ax.twinx()
+        val.plot(epochs, [float(r["val_ap50"]) for r in rows], color="black", linestyle="--", label="val AP@0.5")
+        val.set(ylabel="validation AP@0.5", ylim=(0, 1))
+        val.legend(loc="upper right")
+    fig.tight_layout()
+    fig.savefig(target)
+    plt.close(fig)
