@@ -6,7 +6,7 @@ its metadata; these are what is assumed where nothing says otherwise.
 """
 
 OBS_SIZE = (640, 360)  # the policy's observation, width x height
-OBS_SIZE_TEXT = "640x360"
+OBS_SIZE_TEXT = f"{OBS_SIZE[0]}x{OBS_SIZE[1]}"
 GRID = (2, 3)  # the policy's zoom grid, rows x cols
-GRID_TEXT = "2x3"
+GRID_TEXT = f"{GRID[0]}x{GRID[1]}"
 DETECTOR_INPUT = (640, 640)  # width x height: the shipped detector's, and tiles for the ideal one
