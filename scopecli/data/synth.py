@@ -28,7 +28,7 @@ import numpy as np
 
 from scopecli.core import boxes
 from scopecli.core.errors import ScopeError
-from scopecli.core.files import temporary_name
+from scopecli.core.files import publish, temporary_name
 from scopecli.core.truth import FrameTruth, Labelled
 from scopecli.writers.video import mp4_encoder
 from scopecli.writers.visdrone import VISDRONE_CATEGORIES, VISDRONE_OTHERS
@@ -344,11 +344,9 @@ def write_visdrone(root: Path, name: str, scene: ProceduralScene | FlyOver, coun
                     out.write(f"{i},{tid},{x0:.2f},{y0:.2f},{x1 - x0:.2f},{y1 - y0:.2f},1,{category},{trunc},{occ}\n")
         if writer is not None:
             writer.release()
-            os.replace(tmp_video, root / f"{name}.mp4")
         if seq_dir.exists():
             shutil.rmtree(seq_dir)
-        os.replace(tmp_dir, seq_dir)
-        os.replace(tmp_ann, ann)
+        publish([*([(tmp_video, root / f"{name}.mp4")] if writer is not None else []), (tmp_dir, seq_dir), (tmp_ann, ann)])
     except BaseException:
         if writer is not None:
             writer.release()
