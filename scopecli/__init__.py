@@ -1,9 +1,10 @@
 """scope: look where it matters in high-resolution aerial video.
 
-Pipeline stages, one module each:
-frame source (`source`) -> observation (`observation`) -> policy (`policies`) ->
-crop (`tiles`) -> detector (`detector`, `decoders`) -> tracker (`tracker`, `motion`) ->
-writers (`writers`). `pipeline` wires them together; `cli` is the command line.
+The pipeline's stages, one subpackage each: frames (`sources`) -> observation and policy
+(`policies`) -> crops of the tile grid (`core.grid`) -> detector (`detectors`) -> tracker
+(`tracking`) -> writers (`writers`), all passing `core.detections.Detections`. `pipeline` is
+the frame loop, `batch` runs it over inputs, `cli` is the command line; docs/architecture.md
+says what may import what.
 """
 
 import os

@@ -40,7 +40,7 @@ from scopecli import pipeline
 from scopecli.core.errors import DecodeError, ScopeError
 from scopecli.core.files import PARTIAL
 from scopecli.policies.base import Policy
-from scopecli.sources.frames import open_source, source_name
+from scopecli.sources.frames import frame_span, open_source, source_name
 from scopecli.tracking.tracker import Tracker
 from scopecli.writers import WRITERS, Clip, open_writers
 
@@ -64,6 +64,7 @@ class Stages:
     obs_size: tuple[int, int]
     fps: float | None = None
     video_width: int | None = None  # the annotated video's largest width (None or 0: the frames')
+    span: tuple[float, float | None, int | None] = (0.0, None, None)  # --start, --end (s), --max-frames
 
 
 @dataclass
@@ -187,6 +188,7 @@ class Batch:
         record: dict[str, object] = {"input": item.path, "status": "ok"}
         try:
             source = open_source(item.path, self.stages.fps)
+            source.part(*frame_span(source.fps, *self.stages.span))
         except ScopeError as exc:
             log.error(str(exc))
             return {**record, "status": "failed", "error": str(exc)}
@@ -211,7 +213,8 @@ class Batch:
 
             try:
                 pipeline.run(source, source.name, self.stages.make_policy(), self.stages.detector,
-                             self.stages.make_tracker(), writers, self.stages.grid, self.stages.obs_size, progress, stats)
+                             self.stages.make_tracker(), writers, self.stages.grid, self.stages.obs_size, progress, stats,
+                             first=source.first)
             except DecodeError as exc:
                 if stats.frames == 0:
                     raise

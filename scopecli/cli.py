@@ -20,6 +20,7 @@ from scopecli.core.grid import parse_grid, parse_size
 from scopecli.core.shipped import shipped_model
 from scopecli.detectors.decoders import FAMILIES
 from scopecli.detectors.onnx import OnnxDetector
+from scopecli.detectors.session import DEVICES, device_providers
 from scopecli.policies.base import Policy
 from scopecli.policies.registry import POLICY_NAMES, Spec, make_policy
 from scopecli.policies.scopenet import shipped_policy
@@ -192,7 +193,9 @@ DETECTOR_OPTIONS = [
     click.option("--nms-iou", type=click.FloatRange(0, 1), default=0.45, show_default=True, help="IoU of class-aware NMS."),
     click.option("--classes", help="Keep only these classes, by name: car,truck,bus."),
     click.option("--class-map", help="Rename classes, merging them: truck=vehicle,car=vehicle."),
-    click.option("--providers", help="onnxruntime execution providers, in order (default: CUDA where available, else CPU)."),
+    click.option("--device", help=f"Where the detector and the policy run: {', '.join(DEVICES)}, with a device number "
+                                  "where it has one (cuda:1) [default: CUDA where onnxruntime has it, else the CPU]."),
+    click.option("--providers", help="onnxruntime execution providers by name, in order (instead of --device)."),
     click.option("--threads", type=click.IntRange(0), default=0,
                  help="onnxruntime intra-op threads of the detector and the policy (0: the detector one per core, "
                       "the policy one: it runs on every frame beside the decode and writer threads)."),
@@ -228,12 +231,19 @@ def build_detector(o: dict, path: Path | None) -> OnnxDetector:
     """The --detector model, or the shipped one when none is named."""
     return OnnxDetector(path or shipped_model(), fmt=o["detector_format"], conf=o["conf"], nms_iou=o["nms_iou"],
                         classes=_csv(o["classes"]), class_map=_class_map(o["class_map"]), labels=o["labels"],
-                        providers=_csv(o["providers"]), threads=o["threads"])
+                        providers=_providers(o), threads=o["threads"])
+
+
+def _providers(o: dict) -> list | None:
+    """onnxruntime providers from --device or --providers (None: CUDA where available, else CPU)."""
+    if o["device"] and o["providers"]:
+        raise ScopeError("--device and --providers both choose where models run; give one")
+    return device_providers(o["device"]) if o["device"] else _csv(o["providers"])
 
 
 def _policy_options(o: dict, detector_input: tuple[int, int]) -> dict[str, object]:
     """The keyword arguments of `make_policy` that come from options and the detector."""
-    return {"model": o["policy_model"], "providers": _csv(o["providers"]), "max_look_gap": o["max_look_gap"],
+    return {"model": o["policy_model"], "providers": _providers(o), "max_look_gap": o["max_look_gap"],
             "detector_input": detector_input, "threads": o["threads"]}
 
 
@@ -284,6 +294,10 @@ def _unused_policy_model(o: dict, learned: bool) -> None:
 @_with(VIEW_OPTIONS)
 @_with(TRACKER_OPTIONS)
 @click.option("--fps", type=click.FloatRange(min=0, min_open=True), help="Frame rate of image folders (default 30).")
+@click.option("--start", type=click.FloatRange(min=0), default=0.0, help="Begin this many seconds in (frame numbers in "
+              "the box files stay the input's).")
+@click.option("--end", type=click.FloatRange(min=0, min_open=True), help="Stop at this many seconds in.")
+@click.option("--max-frames", type=click.IntRange(1), help="Process at most this many frames.")
 @_with(OUTPUT_OPTIONS)
 @click.option("--video-width", type=click.IntRange(0), default=1920, show_default=True,
               help="Largest width of the annotated video: wider frames are scaled down for it (4K encodes 4x "
@@ -321,7 +335,7 @@ def detect(ctx: click.Context, inputs: tuple[str, ...], output: Path, quiet: boo
 
 
 # Options that do not change what `detect` writes, left out of the settings a summary records.
-_NOT_SETTINGS = {"detector", "policy_model", "labels", "providers", "threads", "skip_existing", *batch.OUTPUT_SUFFIXES}
+_NOT_SETTINGS = {"detector", "policy_model", "labels", "device", "providers", "threads", "skip_existing", *batch.OUTPUT_SUFFIXES}
 
 
 def _detect_batch(ctx: click.Context, inputs: list[str], output: Path, quiet: bool, o: dict,
@@ -349,8 +363,10 @@ def _detect_batch(ctx: click.Context, inputs: list[str], output: Path, quiet: bo
     def fresh_policy() -> Policy:
         return built.pop() if built else make_policy(o["policy"], **policy_options)
 
+    if o["end"] is not None and o["end"] <= o["start"]:
+        raise ScopeError(f"--end {o['end']:g} must come after --start {o['start']:g}")
     stages = batch.Stages(detector, detector.names, fresh_policy, lambda: build_tracker(o), grid, obs_size, o["fps"],
-                          o["video_width"])
+                          o["video_width"], (o["start"], o["end"], o["max_frames"]))
     _prepare_output(output)
     interrupt.check()
     runner = batch.Batch(output, stages, [k for k in batch.OUTPUT_SUFFIXES if o[k]], settings, o["skip_existing"], quiet,

@@ -198,6 +198,7 @@ def run(
     on_frame: Callable[[RunStats], None] | None = None,
     stats: RunStats | None = None,
     ahead: int = 3,
+    first: int = 0,
 ) -> RunStats:
     """Process every frame; `stats` (pass your own to keep it when a decode error ends the
     run midway) counts what was done. `writers` gets every frame's result; the caller commits
@@ -208,7 +209,8 @@ def run(
     policy's downsampled view); this thread does what depends on the last frame's tracks
     (track, observe, plan, detect); writer threads annotate and encode. The outputs do not
     depend on `ahead`. Times per stage are this thread's, so "decode" and "write" count only
-    the waits for the other threads."""
+    the waits for the other threads. `first` is the source index of the first frame (a part of
+    a video): results carry source indices, the policy counts frames from the part's start."""
     stats = stats or RunStats()
     start = time.perf_counter()
     grid: TileGrid | None = None
@@ -242,7 +244,7 @@ def run(
             clock.lap("detect")
             tracks = tracker.update(dets, rects)
             clock.lap("track")
-            result = FrameResult(index, frame, tracks, rects)
+            result = FrameResult(first + index, frame, tracks, rects)
             writers.write(result)
             clock.lap("write")
             stats.frames += 1

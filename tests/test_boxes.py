@@ -28,6 +28,29 @@ def test_nms_is_class_aware():
     assert sorted(out.confidence.tolist()) == pytest.approx([0.7, 0.9])
 
 
+def greedy_nms(d, threshold):
+    """NMS written out plainly, as the reference: in score order (ties by position), keep a box
+    unless a kept box of its class overlaps it by IoU above the threshold."""
+    keep = []
+    for i in sorted(range(len(d)), key=lambda k: (-d.confidence[k], k)):
+        if all(d.class_id[j] != d.class_id[i] or boxes.iou(d.xyxy[[i]], d.xyxy[[j]])[0, 0] <= threshold for j in keep):
+            keep.append(i)
+    return sorted(keep)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_nms_keeps_what_plain_greedy_suppression_keeps_on_crowded_clusters(seed):
+    rng = np.random.default_rng(seed)
+    n = 250
+    centres = rng.uniform(0, 300, (12, 2))[rng.integers(12, size=n)] + rng.normal(0, 4, (n, 2))
+    wh = rng.uniform(10, 30, (n, 2))
+    d = Detections(np.concatenate([centres - wh / 2, centres + wh / 2], 1), rng.integers(1, 10, n) / 10,
+                   rng.integers(0, 2, n))  # scores in tenths: many ties
+    threshold = [0.3, 0.45, 0.5, 0.65, 0.7, 0.45][seed]
+    kept = boxes.nms_indices(d, threshold)
+    assert kept.tolist() == greedy_nms(d, threshold) and 0 < len(kept) < n
+
+
 def test_greedy_merge_rejoins_an_object_cut_by_a_tile_border():
     # a 40 px car split at x=100 by two tiles: left part 80..100, right part 100..120
     halves = dets([[80, 50, 101, 60], [99, 50, 120, 60], [300, 50, 320, 60]], [0.6, 0.7, 0.8])

@@ -11,6 +11,7 @@ import pytest
 from click.testing import CliRunner
 
 from scopecli.cli import main
+from scopecli.core.shipped import shipped_model
 
 from conftest import constant_model, write_video
 
@@ -234,6 +235,7 @@ importlib.util.find_spec = lambda name, *a: None if name.split('.')[0] in ('torc
     code = "import importlib.util\n_find = importlib.util.find_spec\n" + code + """
 from click.testing import CliRunner
 from scopecli.cli import main
+from scopecli.core.shipped import shipped_model
 for cmd in ('detect', 'synth', 'eval', 'train', 'export-onnx'):
     assert CliRunner().invoke(main, [cmd, '--help']).exit_code == 0, cmd
 r = CliRunner().invoke(main, ['train', '--data', 'x'])
@@ -308,6 +310,7 @@ def test_contrib_trackers_missing_from_cv2_is_a_usage_error_with_the_fix(tmp_pat
 import sys, cv2
 del cv2.TrackerCSRT_create  # what a plain opencv-python wheel's cv2 looks like
 from scopecli.cli import main
+from scopecli.core.shipped import shipped_model
 sys.argv = ['scope', 'detect', {str(clip)!r}, '-o', {str(tmp_path / 'o')!r}, '--detector', {str(detector)!r}, '--tracker', 'csrt']
 main()
 """
@@ -315,3 +318,69 @@ main()
     assert proc.returncode == 2 and proc.stderr.count("\n") == 1, proc.stderr
     assert "--tracker csrt needs OpenCV's contrib trackers" in proc.stderr and "pip install opencv-contrib-python-headless" in proc.stderr
     assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("flags,message", [
+    (["--device", "gpu"], "--device gpu: unknown device; choose one of cpu, cuda, tensorrt, openvino, directml, coreml"),
+    (["--device", "cpu:1"], "--device cpu:1: cpu takes no device number"),
+    (["--device", "cuda:x"], None),  # no CUDA here: refused for that, or for the number where CUDA is installed
+    (["--device", "cpu", "--providers", "CPUExecutionProvider"], "--device and --providers both choose where models run"),
+])
+def test_a_device_that_cannot_be_used_is_one_line_and_nothing_is_written(tmp_path, flags, message):
+    clip = write_video(tmp_path / "a.mp4", frames=2)
+    result = CliRunner().invoke(main, ["detect", str(clip), "-o", str(tmp_path / "out"), *flags])
+    assert result.exit_code == 2 and len(result.stderr.strip().splitlines()) == 1
+    assert message is None or message in result.stderr
+    assert not (tmp_path / "out").exists() or not list((tmp_path / "out").iterdir())
+
+
+def test_the_cpu_device_runs_both_models_on_the_cpu(tmp_path):
+    from scopecli.detectors.onnx import OnnxDetector
+    from scopecli.detectors.session import device_providers
+    from scopecli.policies.registry import make_policy
+
+    assert device_providers("cpu") == ["CPUExecutionProvider"]
+    detector = OnnxDetector(shipped_model(), providers=device_providers("cpu"))
+    policy = make_policy("scopenet", providers=device_providers("cpu"), max_look_gap=0)
+    assert detector.session.get_providers() == policy.session.get_providers() == ["CPUExecutionProvider"]
+    clip = write_video(tmp_path / "a.mp4", frames=3)
+    result = CliRunner().invoke(main, ["detect", str(clip), "-o", str(tmp_path / "out"), "--device", "cpu", "-q"])
+    assert result.exit_code == 0 and json.loads(result.stdout)["status"] == "ok"
+
+
+def _mot(path):
+    """Frame number -> the sorted boxes of that frame in a MOT file."""
+    rows = [line.split(",") for line in path.read_text().splitlines()]
+    return {f: sorted(tuple(float(v) for v in r[2:6]) for r in rows if int(r[0]) == f) for f in {int(r[0]) for r in rows}}
+
+
+def test_a_part_of_a_video_keeps_the_videos_frame_numbers_and_its_frames(tmp_path):
+    from scopecli.data.synth import ProceduralScene
+    from scopecli.data.synth import write_video as render
+
+    clip = tmp_path / "clip.mp4"
+    render(str(clip), ProceduralScene(640, 360, 12, seed=2, frames_hint=30), 30, fps=10)
+    common = ["--policy", "tiles", "--no-video", "--no-coco", "--no-visdrone", "-q"]
+    whole = CliRunner().invoke(main, ["detect", str(clip), "-o", str(tmp_path / "whole"), *common])
+    part = CliRunner().invoke(main, ["detect", str(clip), "-o", str(tmp_path / "part"), "--start", "1", "--end", "2",
+                                     "--policy", "tiles", "--no-coco", "--no-visdrone", "-q"])
+    assert whole.exit_code == 0 and part.exit_code == 0, part.output
+    assert json.loads(part.stdout)["frames"] == 10
+    full, cut = _mot(tmp_path / "whole" / "clip.mot.txt"), _mot(tmp_path / "part" / "clip.mot.txt")
+    assert set(cut) <= set(range(11, 21)) and 11 in cut  # frames 10..19 of the video, numbered as in it
+    # the part's first boxes are that frame's detections; the whole run has them too (its other
+    # boxes are tracks carried from earlier frames): the detector saw the same frame
+    assert len(cut[11]) >= 5 and set(cut[11]) <= set(full[11])
+    assert not set(cut[11]) <= set(full[10]) and not set(cut[11]) <= set(full[12])
+    cap = cv2.VideoCapture(str(tmp_path / "part" / "clip.mp4"))
+    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 10
+    first = CliRunner().invoke(main, ["detect", str(clip), "-o", str(tmp_path / "first"), "--max-frames", "5", *common])
+    assert json.loads(first.stdout)["frames"] == 5 and set(_mot(tmp_path / "first" / "clip.mot.txt")) <= set(range(1, 6))
+
+
+def test_a_part_that_holds_no_frames_is_refused(tmp_path):
+    clip = write_video(tmp_path / "a.mp4", frames=10)  # 1 s at 10 fps
+    usage = CliRunner().invoke(main, ["detect", str(clip), "-o", str(tmp_path / "o"), "--start", "2", "--end", "1"])
+    assert usage.exit_code == 2 and "--end 1 must come after --start 2" in usage.stderr
+    late = CliRunner().invoke(main, ["detect", str(clip), "-o", str(tmp_path / "o"), "--start", "5", "-q"])
+    assert late.exit_code == 1 and "starts at frame 50, but it has 10 frames" in late.stderr

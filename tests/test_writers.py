@@ -107,7 +107,7 @@ def test_the_coco_file_is_exactly_the_documented_layout(tmp_path):
     path = tmp_path / "a.coco.json"
     write_all(CocoWriter(path, NAMES, 200, 120, "clip"))
     ann = [{"id": k + 1, "image_id": image, "category_id": category, "bbox": [float(v) for v in box],
-            "area": float(box[2] * box[3]), "iscrowd": 0, "score": score, "track_id": tid}
+            "area": float(box[2] * box[3]), "iscrowd": 0, "segmentation": [], "score": score, "track_id": tid}
            for k, ((image, category, box), score, tid) in enumerate(zip(TRUTH, [0.9, 0.6, 0.5, 0.8, 0.7], [1, 2, 1, 3, 2]))]
     assert json.loads(path.read_text()) == {
         "info": {"description": "scope detect results", "video": "clip"},

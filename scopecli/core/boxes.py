@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
@@ -48,34 +49,30 @@ def containment(boxes: np.ndarray, region: tuple[float, float, float, float]) ->
     return np.where(area(boxes) > 0, inter / np.maximum(area(boxes), 1e-9), 0.0)
 
 
-def _class_offset(dets: Detections) -> np.ndarray:
-    """Shift each class to its own region of the plane so one pass suppresses per class."""
-    if not len(dets):
-        return dets.xyxy
-    span = float(dets.xyxy.max()) + 1.0
-    return dets.xyxy + (dets.class_id.astype(np.float32) * span)[:, None]
-
-
 def nms(dets: Detections, iou_threshold: float = 0.45) -> Detections:
     """Class-aware greedy non-maximum suppression; keeps the highest-scoring box of each cluster."""
     return dets[nms_indices(dets, iou_threshold)]
 
 
 def nms_indices(dets: Detections, iou_threshold: float = 0.45) -> np.ndarray:
-    """The rows `nms` keeps, in their original order."""
+    """The rows `nms` keeps, in their original order. OpenCV's batched NMS: each class apart,
+    a box suppressed by a higher-scoring one (ties: the earlier) overlapping it by IoU above
+    the threshold. The same boxes as a numpy loop over the IoU matrix, 13x faster at 1200 boxes
+    (benchmarks/bench_nms.py)."""
     if len(dets) < 2:
         return np.arange(len(dets))
-    boxes = _class_offset(dets)
-    order = np.argsort(-dets.confidence, kind="stable")
-    overlaps = iou(boxes[order], boxes[order])
-    suppressed = np.zeros(len(order), dtype=bool)
-    keep = []
-    for i in range(len(order)):
-        if suppressed[i]:
-            continue
-        keep.append(order[i])
-        suppressed |= overlaps[i] > iou_threshold
-    return np.sort(np.asarray(keep))
+    xywh = np.concatenate([dets.xyxy[:, :2], dets.xyxy[:, 2:] - dets.xyxy[:, :2]], 1).astype(np.float64)
+    keep = cv2.dnn.NMSBoxesBatched(xywh, dets.confidence, dets.class_id.astype(np.int32), -1.0, iou_threshold)
+    return np.sort(np.asarray(keep, np.int64).reshape(-1))
+
+
+def _class_offset(dets: Detections) -> np.ndarray:
+    """Shift each class to its own region of the plane so one pass works per class (in
+    float64: in float32 an offset of class 66 x 1285 px blurs the boxes by 0.01 px)."""
+    if not len(dets):
+        return dets.xyxy
+    span = float(dets.xyxy.max()) + 1.0
+    return dets.xyxy.astype(np.float64) + (dets.class_id.astype(np.float64) * span)[:, None]
 
 
 def greedy_merge(dets: Detections, ios_threshold: float = 0.5, cut: np.ndarray | None = None) -> Detections:

@@ -41,6 +41,22 @@ class FrameSource:
     fps: float
     count: int | None
 
+    first: int = 0  # the index of the first frame iterated: a part of the source starts later
+    stop: int | None = None  # the index iteration stops before (None: the end)
+
+    def part(self, start: int, stop: int | None) -> FrameSource:
+        """Iterate frames `start` to `stop` (exclusive, None: the end) only; frame indices stay
+        the source's."""
+        total = self.count
+        if total is not None and start >= total:
+            raise ScopeError(f"{self.path}: starts at frame {start}, but it has {total} frames")
+        self.first, self.stop = start, stop
+        if total is not None:
+            self.count = min(total, stop if stop is not None else total) - start
+        elif stop is not None:
+            self.count = stop - start
+        return self
+
     @property
     def name(self) -> str:
         """What the outputs are named after: the file's stem, or the folder's own name (the
@@ -71,7 +87,10 @@ class VideoSource(FrameSource):
         cap = cv2.VideoCapture(str(self.path))
         done = 0
         try:
-            while True:
+            # a part: decode up to its first frame (grab without converting), which is exact
+            # on every codec where seeking by frame number lands on the nearest key-frame
+            reached = all(cap.grab() for _ in range(self.first))  # stops at the first frame that fails
+            while reached and (self.stop is None or self.first + done < self.stop):
                 ok, frame = cap.read()
                 if not ok:
                     break
@@ -80,9 +99,10 @@ class VideoSource(FrameSource):
         finally:
             cap.release()
         if done == 0:
-            raise ScopeError(f"{self.path}: no frames could be decoded")
+            raise ScopeError(f"{self.path}: no frames could be decoded" + (f" from frame {self.first}" if self.first else ""))
         if self.count is not None and done < self.count:
-            raise DecodeError(f"{self.path}: decoding stopped at frame {done} of {self.count} (truncated or corrupt)")
+            raise DecodeError(f"{self.path}: decoding stopped at frame {self.first + done} of "
+                              f"{self.first + self.count} (truncated or corrupt)")
 
 
 class ImageFolderSource(FrameSource):
@@ -104,7 +124,7 @@ class ImageFolderSource(FrameSource):
         return image
 
     def __iter__(self) -> Iterator[np.ndarray]:
-        for file in self.files:
+        for file in self.files[self.first:self.stop]:
             try:
                 image = self._read(file)
             except ScopeError as exc:
@@ -115,6 +135,19 @@ class ImageFolderSource(FrameSource):
                     f"{file}: frame is {w}x{h} but the sequence started at {self.width}x{self.height}"
                 )
             yield image
+
+
+def frame_span(fps: float, start: float = 0.0, end: float | None = None,
+               max_frames: int | None = None) -> tuple[int, int | None]:
+    """`--start`/`--end` seconds and `--max-frames` as the first frame and the frame to stop
+    before (None: the end)."""
+    first = round(start * fps)
+    stop = round(end * fps) if end is not None else None
+    if max_frames is not None:
+        stop = first + max_frames if stop is None else min(stop, first + max_frames)
+    if stop is not None and stop <= first:
+        raise ScopeError(f"--start {start:g} s to --end {end:g} s holds no frame at {fps:g} fps")
+    return first, stop
 
 
 def source_name(path: Path) -> str:

@@ -14,6 +14,9 @@ from scopecli.writers.base import Clip, xywh
 class CocoWriter:
     """A COCO dataset: one image per frame, the tracks as annotations in results form
     (`score`, `track_id`), so `COCO(path)` loads it and `loadRes(d["annotations"])` scores it.
+    Each annotation has an empty `segmentation`, as tools that read COCO boxes expect. The image
+    `file_name`s (`<video>/<frame:07d>.jpg`) are virtual: no frames are written, they name the
+    video and the 1-based frame.
 
     Images and annotations stream into two temporary parts, joined by `finish`.
     """
@@ -41,7 +44,7 @@ class CocoWriter:
             self.annotations.handle.write(("," if self.next_id > 1 else "") + json.dumps({
                 "id": self.next_id, "image_id": image_id, "category_id": int(cls) + 1,
                 "bbox": [round(float(v), 2) for v in (x, y, w, h)], "area": round(float(w * h), 2),
-                "iscrowd": 0, "score": round(float(conf), 4), "track_id": int(tid),
+                "iscrowd": 0, "segmentation": [], "score": round(float(conf), 4), "track_id": int(tid),
             }))
             self.next_id += 1
 
