@@ -14,3 +14,12 @@ os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
 os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
 
 __version__ = "0.1.0"
+
+
+def __getattr__(name: str):
+    """`scopecli.track` without importing the pipeline (onnxruntime, OpenCV) for `import scopecli`."""
+    if name == "track":
+        from scopecli.api import track
+
+        return track
+    raise AttributeError(f"module 'scopecli' has no attribute {name!r}")

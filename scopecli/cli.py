@@ -13,26 +13,22 @@ from pathlib import Path
 import click
 from tqdm import tqdm
 
-from scopecli import __version__, batch, configfile, pipeline
+from scopecli import __version__, api, batch, configfile, pipeline
 from scopecli.core.defaults import DETECTOR_INPUT, OBS_SIZE_TEXT
 from scopecli.core.errors import ScopeError
 from scopecli.core.grid import parse_grid, parse_size
-from scopecli.core.shipped import shipped_model
 from scopecli.detectors.decoders import FAMILIES
 from scopecli.detectors.onnx import OnnxDetector
-from scopecli.detectors.session import DEVICES, device_providers
+from scopecli.detectors.session import DEVICES
 from scopecli.policies.base import Policy
 from scopecli.policies.registry import POLICY_NAMES, Spec, make_policy
 from scopecli.policies.scopenet import shipped_policy
 from scopecli.sources.frames import expand_inputs
-from scopecli.tracking.motion import TRACKERS, check_opencv, make_motion
+from scopecli.tracking.motion import TRACKERS, check_opencv
 from scopecli.tracking.tracker import Tracker
 from scopecli.training import hyperparameters
 from scopecli.writers import WRITERS
 
-# The shipped learned policy where this installation has it (it ships with the package); the
-# fixed schedule it beats at the same compute otherwise.
-DEFAULT_POLICY = "scopenet" if shipped_policy() else "round-robin:4"
 
 log = logging.getLogger("scope")
 
@@ -190,7 +186,7 @@ DETECTOR_OPTIONS = [
     click.option("--labels", type=click.Path(exists=True, dir_okay=False), help="Class names, one per line (else from the model)."),
     click.option("--conf", type=click.FloatRange(0, 1),
                  help="Confidence threshold [default: the model's own (scope.conf metadata), else 0.25]."),
-    click.option("--nms-iou", type=click.FloatRange(0, 1), default=0.45, show_default=True, help="IoU of class-aware NMS."),
+    click.option("--nms-iou", type=click.FloatRange(0, 1), default=api.NMS_IOU, show_default=True, help="IoU of class-aware NMS."),
     click.option("--classes", help="Keep only these classes, by name: car,truck,bus."),
     click.option("--class-map", help="Rename classes, merging them: truck=vehicle,car=vehicle."),
     click.option("--device", help=f"Where the detector and the policy run: {', '.join(DEVICES)}, with a device number "
@@ -229,51 +225,28 @@ TRACKER_OPTIONS = [
 
 def build_detector(o: dict, path: Path | None) -> OnnxDetector:
     """The --detector model, or the shipped one when none is named."""
-    return OnnxDetector(path or shipped_model(), fmt=o["detector_format"], conf=o["conf"], nms_iou=o["nms_iou"],
-                        classes=_csv(o["classes"]), class_map=_class_map(o["class_map"]), labels=o["labels"],
-                        providers=_providers(o), threads=o["threads"])
-
-
-def _providers(o: dict) -> list | None:
-    """onnxruntime providers from --device or --providers (None: CUDA where available, else CPU)."""
-    if o["device"] and o["providers"]:
-        raise ScopeError("--device and --providers both choose where models run; give one")
-    return device_providers(o["device"]) if o["device"] else _csv(o["providers"])
+    return api.build_detector(path, fmt=o["detector_format"], conf=o["conf"], nms_iou=o["nms_iou"],
+                              classes=_csv(o["classes"]), class_map=_class_map(o["class_map"]), labels=o["labels"],
+                              device=o["device"], provider_names=_csv(o["providers"]), threads=o["threads"])
 
 
 def _policy_options(o: dict, detector_input: tuple[int, int]) -> dict[str, object]:
     """The keyword arguments of `make_policy` that come from options and the detector."""
-    return {"model": o["policy_model"], "providers": _providers(o), "max_look_gap": o["max_look_gap"],
+    return {"model": o["policy_model"], "providers": api.providers(o["device"], _csv(o["providers"])),
+            "max_look_gap": o["max_look_gap"],
             "detector_input": detector_input, "threads": o["threads"]}
 
 
 def build_tracker(o: dict) -> Tracker:
     """A fresh tracker (it holds one video's tracks); call `check_opencv` once before."""
-    return Tracker(make_motion(o["tracker"]), o["match_iou"], o["max_misses"], o["max_lost"])
+    return api.build_tracker(o["tracker"], o["match_iou"], o["max_misses"], o["max_lost"])
 
 
 def view_settings(ctx: click.Context, o: dict, policy: object, tile: tuple[int, int],
                   strict_grid: bool = True) -> tuple[pipeline.GridSpec, tuple[int, int]]:
-    """Grid and observation size. A ScopeNet model takes its own observation size, and its own
-    grid unless it pools its cell map over any grid; a given one must be what it was trained
-    for (its tiles are fixed regions of its fixed-size input; with `strict_grid` off, a given
-    --grid is for the other policies of an eval). Other policies get `--grid`, by default
-    sized per input to the detector's input (`tile`)."""
-    (rows, cols), obs = o["grid"], o["obs_size"]
-    grid = pipeline.GridSpec(rows, cols, o["overlap"], tile)
-    if hasattr(policy, "obs_size"):
-        given = {k for k in ("grid", "obs_size") if ctx.get_parameter_source(k).name != "DEFAULT"}
-        if "obs_size" in given and tuple(obs) != tuple(policy.obs_size):
-            raise ScopeError(f"--obs-size {obs[0]}x{obs[1]}: the policy {policy.path} takes "
-                             f"{policy.obs_size[0]}x{policy.obs_size[1]} observations")
-        obs = policy.obs_size
-        if not policy.any_grid:  # one that pools its cell map over any grid gets --grid like the others
-            if strict_grid and "grid" in given and (rows, cols) != (policy.rows, policy.cols):
-                raise ScopeError(f"--grid {grid.label}: the policy {policy.path} was trained for a "
-                                 f"{policy.rows}x{policy.cols} grid")
-            overlap = o["overlap"] if "grid" in given and strict_grid else policy.overlap
-            grid = pipeline.GridSpec(policy.rows, policy.cols, overlap, tile)
-    return grid, tuple(obs)
+    """`api.view` with what the user set on the command line or in a config."""
+    given = frozenset(k for k in ("grid", "obs_size") if ctx.get_parameter_source(k).name != "DEFAULT")
+    return api.view(policy, o["grid"], o["overlap"], tile, o["obs_size"], given, strict_grid)
 
 
 def _unused_policy_model(o: dict, learned: bool) -> None:
@@ -288,7 +261,7 @@ def _unused_policy_model(o: dict, learned: bool) -> None:
 @click.option("--detector", type=click.Path(path_type=Path),
               help="ONNX detector model (YOLO family) [default: the shipped aerial-vehicle detector].")
 @_with(DETECTOR_OPTIONS)
-@click.option("--policy", default=DEFAULT_POLICY, show_default=True,
+@click.option("--policy", default=api.DEFAULT_POLICY, show_default=True,
               help=f"Where to look: {', '.join(POLICY_NAMES)} "
                    "(default: scopenet where a trained policy ships, else round-robin:4).")
 @_with(VIEW_OPTIONS)

@@ -186,32 +186,29 @@ def prefetch(frames: Iterable[np.ndarray], depth: int = 3,
         thread.join()
 
 
-def run(
+def results(
     frames: Iterable[np.ndarray],
     name: str,
     policy: Policy,
     detector: Detector,
     tracker: Tracker,
-    writers: Writer,
     grid_spec: GridSpec,
     obs_size: tuple[int, int] = OBS_SIZE,
-    on_frame: Callable[[RunStats], None] | None = None,
     stats: RunStats | None = None,
     ahead: int = 3,
     first: int = 0,
-) -> RunStats:
-    """Process every frame; `stats` (pass your own to keep it when a decode error ends the
-    run midway) counts what was done. `writers` gets every frame's result; the caller commits
-    or aborts it.
+) -> Iterator[FrameResult]:
+    """The frame loop: one `FrameResult` per frame, as the frames come. `stats` (pass your own
+    to keep it when a decode error ends the run midway) counts what was done.
 
     Two cores' worth of work: the decode thread, `ahead` frames in front (0: none, all on
     this thread), also does what needs only the frame (the tracker's grey work image, the
     policy's downsampled view); this thread does what depends on the last frame's tracks
-    (track, observe, plan, detect); writer threads annotate and encode. The outputs do not
-    depend on `ahead`. Times per stage are this thread's, so "decode" and "write" count only
-    the waits for the other threads. `first` is the source index of the first frame (a part of
-    a video): results carry source indices, the policy counts frames from the part's start."""
-    stats = stats or RunStats()
+    (track, observe, plan, detect). The results do not depend on `ahead`. Times per stage are
+    this thread's, so "decode" counts only the waits for the decode thread, and "write" the
+    time the consumer held each result. `first` is the source index of the first frame (a part
+    of a video): results carry source indices, the policy counts frames from the part's start."""
+    stats = stats if stats is not None else RunStats()
     start = time.perf_counter()
     grid: TileGrid | None = None
     clock = _Clock(stats)
@@ -244,15 +241,38 @@ def run(
             clock.lap("detect")
             tracks = tracker.update(dets, rects)
             clock.lap("track")
-            result = FrameResult(first + index, frame, tracks, rects)
-            writers.write(result)
-            clock.lap("write")
             stats.frames += 1
             stats.keyframes += bool(rects)
             stats.detector_calls += len(rects)
             stats.detector_pixels += sum((x1 - x0) * (y1 - y0) for x0, y0, x1, y1 in rects)
             stats.wall = time.perf_counter() - start
+            yield FrameResult(first + index, frame, tracks, rects)
+            clock.lap("write")
+            stats.wall = time.perf_counter() - start
+    stats.wall = time.perf_counter() - start
+
+
+def run(
+    frames: Iterable[np.ndarray],
+    name: str,
+    policy: Policy,
+    detector: Detector,
+    tracker: Tracker,
+    writers: Writer,
+    grid_spec: GridSpec,
+    obs_size: tuple[int, int] = OBS_SIZE,
+    on_frame: Callable[[RunStats], None] | None = None,
+    stats: RunStats | None = None,
+    ahead: int = 3,
+    first: int = 0,
+) -> RunStats:
+    """Every frame's result to `writers` (the caller commits or aborts them), with `on_frame`
+    called after each; writer threads annotate and encode beside the loop (`results`)."""
+    stats = stats if stats is not None else RunStats()
+    loop = results(frames, name, policy, detector, tracker, grid_spec, obs_size, stats, ahead, first)
+    with contextlib.closing(loop):  # an error here stops the decode thread too
+        for result in loop:
+            writers.write(result)
             if on_frame:
                 on_frame(stats)
-    stats.wall = time.perf_counter() - start
     return stats

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from scopecli.cli import DEFAULT_POLICY
+from scopecli.api import DEFAULT_POLICY
 from scopecli.core.grid import TileGrid
 from scopecli.data.datasets import open_dataset
 from scopecli.data.synth import ProceduralScene, write_visdrone
