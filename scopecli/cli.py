@@ -476,7 +476,7 @@ def evaluate(ctx: click.Context, data: tuple[Path, ...], detector: str, policies
         for spec in specs:
             run = ev.run_policy(seqs, spec, det, lambda: build_tracker(o), grid_of(spec), obs_size,
                                 policy_options=policy_options)
-            rows.append(ev.score(run, seqs))
+            rows.append(ev.score(run, seqs, det.names if det is not None else None))
             log.info(f"{run.name}: AP@0.5 {rows[-1]['AP50']:.3f}, {run.stats.summary()['fps']} fps")
         recall = ev.recall_rows(seqs, specs, grid_of, obs_size, thresholds, policy_options) if ideal_recall else []
     detector_name = "ideal detector" if det is None else det.path.name

@@ -125,6 +125,9 @@ def test_scope_eval_with_an_onnx_detector_and_bad_inputs(tiny, tmp_path):
                                    "--no-ideal-recall", "-q"])
     assert ok.exit_code == 0, ok.output
     assert "| round-robin |" in ok.stdout
+    header, _, row = [line.split(" | ") for line in ok.stdout.splitlines() if line.startswith("|")][:3]
+    per_class = row[header.index("AP@0.5 per class")]
+    assert per_class.startswith("car 0.") and "truck" not in per_class  # the scene has no truck the model could name
     missing = CliRunner().invoke(main, ["eval", "--data", str(tmp_path / "nothing"), "--detector", "ideal"])
     assert missing.exit_code == 2 and "no such folder" in missing.stderr
     unknown = CliRunner().invoke(main, ["eval", "--data", str(tiny), "--detector", "ideal", "--categories", "boat"])
@@ -193,3 +196,18 @@ def test_best_f1_threshold_counts_each_truth_once_and_skips_ignore_regions():
     # >= 0.5: 1 hit, 1 false: 0.5; >= 0.85: 1 hit: 0.667; >= 0.1: the stray too: 0.667
     conf, f1 = best_f1_threshold([truth], [found], np.array([0.1, 0.25, 0.5, 0.85]))
     assert conf == 0.25 and f1 == pytest.approx(0.8)
+
+
+def test_per_class_ap_scores_each_category_the_detector_names_and_only_those():
+    from scopecli.core.truth import FrameTruth
+    from scopecli.evaluate.metrics import per_class_ap50
+
+    truth = [FrameTruth([[0, 0, 10, 10], [20, 0, 30, 10], [40, 0, 60, 10], [70, 0, 80, 10]], [1, 2, 3, 4],
+                        ["car", "Car", "truck", "tree"])]
+    names = ["car", "van", "truck"]
+    # both cars found as cars; the truck found, but called a car; a stray van where nothing is
+    found = [Detections([[0, 0, 10, 10], [20, 0, 30, 10], [40, 0, 60, 10], [90, 0, 99, 10]], [0.9, 0.8, 0.7, 0.6],
+                        [0, 0, 0, 1])]
+    assert per_class_ap50(truth, found, names) == {"car": pytest.approx(1.0), "truck": 0.0}  # no van, no tree in the truth
+    assert coco_ap(truth, found)["AP50"] == pytest.approx(0.75, abs=0.01)  # class-agnostic: 3 of the 4 objects found
+    assert per_class_ap50(truth, found, ["person"]) == {}

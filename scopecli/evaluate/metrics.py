@@ -4,6 +4,7 @@
   aerial frames exceed COCO's default 100), class-agnostic (detector classes and dataset
   categories rarely share names). Ignore regions enter as `iscrowd` annotations, so a
   detection inside one counts as neither hit nor false positive.
+- `per_class_ap50`: AP@0.5 per category, where the detector names the dataset's categories.
 - `mot_metrics`: MOTA and IDF1 by motmetrics, on IoU >= 0.5.
 - `best_f1_threshold` and `recall_by_size`: a detector's calibration and where it fails.
 """
@@ -23,24 +24,62 @@ from scopecli.core.truth import FrameTruth
 
 def coco_ap(truth: list[FrameTruth], predictions: list[Detections], max_dets: int = 500) -> dict[str, object]:
     """AP@0.5, AP@[.5:.95] and the precision-recall curve at IoU 0.5, class-agnostic."""
+    recall_axis = np.linspace(0, 1, 101)
+    ev = _coco_eval(truth, predictions, lambda t: np.ones(len(t), np.int64), lambda p: np.ones(len(p), np.int64),
+                    ["object"], max_dets)
+    if ev is None:
+        return {"AP50": 0.0, "AP": 0.0, "recall": recall_axis, "precision": np.zeros(101)}
+    precision = np.clip(ev.eval["precision"][0, :, 0, 0, -1], 0, None)
+    return {"AP50": float(max(ev.stats[1], 0)), "AP": float(max(ev.stats[0], 0)), "recall": recall_axis,
+            "precision": precision}
+
+
+def per_class_ap50(truth: list[FrameTruth], predictions: list[Detections], names: list[str],
+                   max_dets: int = 500) -> dict[str, float]:
+    """AP@0.5 of each dataset category the detector also names (by name, case apart): its true
+    boxes against the detections of that class, as VisDrone-style benchmarks score. A category
+    the detector has no class for is left out, not scored 0."""
+    present = {str(c).lower() for t in truth for c in t.category}
+    categories = list(dict.fromkeys(n for n in names if n.lower() in present))  # the detector's order and spelling
+    lower = {c.lower(): k + 1 for k, c in enumerate(categories)}
+    detector_to_category = np.array([lower.get(n.lower(), 0) for n in names] or [0])
+    if not categories:
+        return {}
+    ev = _coco_eval(truth, predictions, lambda t: np.array([lower.get(str(c).lower(), 0) for c in t.category], np.int64),
+                    lambda p: detector_to_category[p.class_id] if len(p) else np.zeros(0, np.int64), categories, max_dets)
+    if ev is None:
+        return {c: 0.0 for c in categories}
+    precision = ev.eval["precision"][0, :, :, 0, -1]  # IoU 0.5: recall x category
+    return {c: float(max(precision[:, k][precision[:, k] > -1].mean(), 0)) if (precision[:, k] > -1).any() else 0.0
+            for k, c in enumerate(categories)}
+
+
+def _coco_eval(truth, predictions, truth_ids: Callable, prediction_ids: Callable, categories: list[str],
+               max_dets: int):
+    """pycocotools' evaluation of these boxes, category ids (1-based; 0: not scored) from the
+    two callables; ignore regions are crowd boxes of every category. None when nothing to score."""
     from pycocotools.coco import COCO
     from pycocotools.cocoeval import COCOeval
 
     images, anns, results = [], [], []
     for i, (t, p) in enumerate(zip(truth, predictions), 1):
         images.append({"id": i, "width": 1, "height": 1})
-        for b, crowd in [(b, 0) for b in t.xyxy] + [(b, 1) for b in t.ignore]:
+        ids = truth_ids(t)
+        boxes_here = [(b, 0, int(c)) for b, c in zip(t.xyxy, ids) if c] + \
+            [(b, 1, k + 1) for b in t.ignore for k in range(len(categories))]
+        for b, crowd, c in boxes_here:
             x0, y0, x1, y1 = map(float, b)
-            anns.append({"id": len(anns) + 1, "image_id": i, "category_id": 1, "bbox": [x0, y0, x1 - x0, y1 - y0],
+            anns.append({"id": len(anns) + 1, "image_id": i, "category_id": c, "bbox": [x0, y0, x1 - x0, y1 - y0],
                          "area": (x1 - x0) * (y1 - y0), "iscrowd": crowd})
-        for (x0, y0, x1, y1), s in zip(p.xyxy.tolist(), p.confidence.tolist()):
-            results.append({"image_id": i, "category_id": 1, "bbox": [x0, y0, x1 - x0, y1 - y0], "score": s})
-    recall_axis = np.linspace(0, 1, 101)
+        for (x0, y0, x1, y1), s, c in zip(p.xyxy.tolist(), p.confidence.tolist(), prediction_ids(p).tolist()):
+            if c:
+                results.append({"image_id": i, "category_id": int(c), "bbox": [x0, y0, x1 - x0, y1 - y0], "score": s})
     if not results or not any(a["iscrowd"] == 0 for a in anns):
-        return {"AP50": 0.0, "AP": 0.0, "recall": recall_axis, "precision": np.zeros(101)}
+        return None
     with contextlib.redirect_stdout(io.StringIO()):
         gt = COCO()
-        gt.dataset = {"images": images, "annotations": anns, "categories": [{"id": 1, "name": "object"}]}
+        gt.dataset = {"images": images, "annotations": anns,
+                      "categories": [{"id": k + 1, "name": c} for k, c in enumerate(categories)]}
         gt.createIndex()
         ev = COCOeval(gt, gt.loadRes(results), "bbox")
         ev.params.maxDets = [1, 100, max_dets]
@@ -48,9 +87,7 @@ def coco_ap(truth: list[FrameTruth], predictions: list[Detections], max_dets: in
         ev.evaluate()
         ev.accumulate()
         ev.summarize()
-    precision = np.clip(ev.eval["precision"][0, :, 0, 0, -1], 0, None)
-    return {"AP50": float(max(ev.stats[1], 0)), "AP": float(max(ev.stats[0], 0)), "recall": recall_axis,
-            "precision": precision}
+    return ev
 
 
 def tiled_detections(detector: Callable[[list[np.ndarray]], list[Detections]], images: list[np.ndarray],

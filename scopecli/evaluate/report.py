@@ -28,14 +28,20 @@ def json_safe(value: object) -> object:
 
 
 def markdown(rows: list[dict[str, object]], columns: list[tuple[str, str, str]]) -> str:
-    """A Markdown table; columns are (key, header, format)."""
+    """A Markdown table; columns are (key, header, format); a dict cell lists its items."""
+    def cell(value: object, f: str) -> str:
+        if isinstance(value, dict):
+            return ", ".join(f"{k} {format(v, f)}" for k, v in value.items()) or "-"
+        return format(value, f) if f else str(value)
+
     head = "| " + " | ".join(h for _, h, _ in columns) + " |"
     rule = "|" + "|".join("---" for _ in columns) + "|"
-    body = ["| " + " | ".join(format(r[k], f) if f else str(r[k]) for k, _, f in columns) + " |" for r in rows]
+    body = ["| " + " | ".join(cell(r[k], f) for k, _, f in columns) + " |" for r in rows]
     return "\n".join([head, rule, *body])
 
 
-PIPELINE_COLUMNS = [("policy", "policy", ""), ("AP50", "AP@0.5", ".3f"), ("AP", "AP@[.5:.95]", ".3f"),
+PIPELINE_COLUMNS = [("policy", "policy", ""), ("AP50", "AP@0.5", ".3f"), ("AP50_per_class", "AP@0.5 per class", ".3f"),
+                    ("AP", "AP@[.5:.95]", ".3f"),
                     ("MOTA", "MOTA", ".3f"), ("IDF1", "IDF1", ".3f"), ("keyframe_ratio", "key-frames", ".2f"),
                     ("detector_calls_per_frame", "detector calls / frame", ".2f"),
                     ("megapixels_per_frame", "MP / frame", ".3f"), ("fps", "fps", ".1f"),
@@ -60,7 +66,7 @@ def text(rows: list[dict], recall: list[dict], thresholds: list[float], notes: l
 
 def csv_text(table: list[dict]) -> str:
     buffer = io.StringIO()
-    keys = [k for k in table[0] if k != "pr"]
+    keys = list(dict.fromkeys(k for row in table for k in row if k != "pr"))
     writer = csv.DictWriter(buffer, keys, extrasaction="ignore")
     writer.writeheader()
     writer.writerows(table)
@@ -70,7 +76,9 @@ def csv_text(table: list[dict]) -> str:
 def save(output: Path, rows: list[dict], recall: list[dict], thresholds: list[float], notes: list[str]) -> None:
     """pipeline.csv, ideal_recall.csv and its plot, eval.json, and a precision-recall plot per policy."""
     plain = [{k: v for k, v in r.items() if k != "pr"} for r in rows]
-    write_atomic(output / "pipeline.csv", csv_text(plain))
+    flat = [{**{k: v for k, v in r.items() if k != "AP50_per_class"},
+             **{f"AP50_{c}": v for c, v in r.get("AP50_per_class", {}).items()}} for r in plain]
+    write_atomic(output / "pipeline.csv", csv_text(flat))
     if recall:
         write_atomic(output / "ideal_recall.csv", csv_text(recall))
         plot_recall(recall, thresholds, output / "ideal_recall.png")

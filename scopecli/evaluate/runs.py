@@ -23,7 +23,7 @@ from scopecli.core.truth import FrameTruth
 from scopecli.data.datasets import Sequence
 from scopecli.data.ideal import IdealTracker
 from scopecli.detectors.ideal import IdealDetector
-from scopecli.evaluate.metrics import coco_ap, mot_metrics
+from scopecli.evaluate.metrics import coco_ap, mot_metrics, per_class_ap50
 from scopecli.policies import observation
 from scopecli.policies.base import Policy, Recording
 from scopecli.policies.registry import Spec, make_policy
@@ -129,14 +129,16 @@ def run_policy(seqs: list[Sequence], spec: str, detector, make_tracker: Callable
     return PolicyRun(name, all_tracks, total)
 
 
-def score(run: PolicyRun, seqs: list[Sequence]) -> dict[str, object]:
+def score(run: PolicyRun, seqs: list[Sequence], names: list[str] | None = None) -> dict[str, object]:
+    """The row of one policy; with the detector's class `names`, AP@0.5 per class too."""
     truth = [t for s in seqs for t in s.truth]
     preds = [p for seq_tracks in run.tracks for p in seq_tracks]
     ap = coco_ap(truth, preds)
+    per_class = per_class_ap50(truth, preds, names) if names else {}
     mot = mot_metrics([s.truth for s in seqs], run.tracks)
     summary = run.stats.summary()
     ms = summary["ms_per_frame"]
-    return {"policy": run.name, "AP50": ap["AP50"], "AP": ap["AP"], **mot,
+    return {"policy": run.name, "AP50": ap["AP50"], "AP": ap["AP"], "AP50_per_class": per_class, **mot,
             "keyframe_ratio": summary["keyframe_ratio"], "detector_calls_per_frame": summary["detector_calls_per_frame"],
             "megapixels_per_frame": summary["megapixels_per_frame"], "fps": summary["fps"],
             **{f"ms_{k}": v for k, v in ms.items() if k != "observe"}, "pr": ap}
