@@ -405,6 +405,7 @@ Examples:
   scope eval --data data/ --detector yolox_nano.onnx --classes car,truck,bus --categories car,van,truck,bus
   scope eval --data visdrone/ --detector ideal --policy scopenet --policy-model policy.onnx --policy oracle
   scope eval --data data/ --detector model.onnx -o results/ --policy tiles --policy interval:5
+  scope eval --data data/ --results out/               # score files scope detect (or another tracker) wrote
 """
 IDEAL_TILE = DETECTOR_INPUT  # the ideal detector has no input size: tiles sized as for the shipped one
 DEFAULT_EVAL_POLICIES = ("full-frame", "tiles", "interval:5", "round-robin:4", *(["scopenet"] if shipped_policy() else []),
@@ -422,6 +423,9 @@ DEFAULT_EVAL_POLICIES = ("full-frame", "tiles", "interval:5", "round-robin:4", *
               f"Default: {', '.join(DEFAULT_EVAL_POLICIES)}.")
 @_with(VIEW_OPTIONS)
 @_with(TRACKER_OPTIONS)
+@click.option("--results", type=click.Path(exists=True, file_okay=False, path_type=Path),
+              help="Score the result files in this folder (<sequence>.mot.txt, .visdrone.txt or .txt: from scope "
+                   "detect or another tracker) instead of running policies.")
 @click.option("--categories", help="Dataset categories to score, by name: car,van,truck,bus (default: all).")
 @click.option("--containment", default=",".join(f"{c:.1f}" for c in (0.5, 0.6, 0.7, 0.8, 0.9, 1.0)), show_default=True,
               help="Containment thresholds of the ideal-recall table.")
@@ -429,8 +433,9 @@ DEFAULT_EVAL_POLICIES = ("full-frame", "tiles", "interval:5", "round-robin:4", *
 @click.option("-o", "--output", type=click.Path(file_okay=False, path_type=Path), help="Folder for CSV, JSON and plots.")
 @click.option("-q", "--quiet", is_flag=True, help="No log lines.")
 @click.pass_context
-def evaluate(ctx: click.Context, data: tuple[Path, ...], detector: str, policies: tuple[str, ...], categories: str | None,
-             containment: str, ideal_recall: bool, output: Path | None, quiet: bool, **o: object) -> None:
+def evaluate(ctx: click.Context, data: tuple[Path, ...], detector: str, policies: tuple[str, ...], results: Path | None,
+             categories: str | None, containment: str, ideal_recall: bool, output: Path | None, quiet: bool,
+             **o: object) -> None:
     """Run policies through the same pipeline over annotated sequences and compare them.
 
     Prints Markdown tables: per policy, AP@0.5, AP@[.5:.95], MOTA, IDF1 and the cost
@@ -445,6 +450,11 @@ def evaluate(ctx: click.Context, data: tuple[Path, ...], detector: str, policies
     _setup_logging(quiet)
     _need("pycocotools", "motmetrics", "matplotlib", extra="eval")
     seqs = [s.select(_csv(categories)) for d in data for s in open_dataset(d)]
+    if results is not None:
+        if policies or detector:
+            raise ScopeError("--results scores files already written; --policy and --detector run the pipeline: give one")
+        _score_results(results, seqs, output)
+        return
     specs = list(policies or DEFAULT_EVAL_POLICIES)
     det = None if detector == "ideal" else build_detector(o, Path(detector) if detector else None)
     tile = det.size if det is not None else IDEAL_TILE
@@ -507,6 +517,28 @@ def _train_options(f: object) -> object:
             option = click.option(f"--{flag}", type=kind, default=None, help=text)
         f = option(f)
     return f
+
+
+def _score_results(folder: Path, seqs: list, output: Path | None) -> None:
+    """`scope eval --results`: each sequence's result file against its annotations."""
+    from scopecli.evaluate import report, results
+    from scopecli.evaluate import runs as ev
+
+    if output is not None:
+        _prepare_output(output)
+    tracks, kinds = [], set()
+    with exiting_with(EXIT_INPUT_FAILED):
+        for seq in seqs:
+            found, names = results.read(results.find(folder, seq), len(seq.truth))
+            tracks.append(found)
+            kinds.add(tuple(names) if names else None)
+        names = list(next(iter(kinds))) if len(kinds) == 1 and None not in kinds else None
+        row = ev.accuracy(folder.name, tracks, seqs, names)
+    frames = sum(len(s.truth) for s in seqs)
+    click.echo(report.text([row], [], [], [], f"{folder}, {frames} frames in {len(seqs)} sequences",
+                           "Result files", report.RESULT_COLUMNS))
+    if output is not None:
+        report.save(output, [row], [], [], [])
 
 
 TRAIN_EXAMPLES = """

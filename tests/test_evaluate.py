@@ -211,3 +211,29 @@ def test_per_class_ap_scores_each_category_the_detector_names_and_only_those():
     assert per_class_ap50(truth, found, names) == {"car": pytest.approx(1.0), "truck": 0.0}  # no van, no tree in the truth
     assert coco_ap(truth, found)["AP50"] == pytest.approx(0.75, abs=0.01)  # class-agnostic: 3 of the 4 objects found
     assert per_class_ap50(truth, found, ["person"]) == {}
+
+
+def test_scoring_the_files_scope_detect_wrote_gives_what_scope_eval_measures(tmp_path):
+    data = tmp_path / "data"
+    write_visdrone(data, "clip", ProceduralScene(960, 540, 20, seed=6, size_range=(24, 44), roads=True,
+                                                 frames_hint=16), 16, video=False)
+    out = tmp_path / "out"
+    common = ["--policy", "round-robin:2", "-q"]
+    wrote = CliRunner().invoke(main, ["detect", str(data / "sequences" / "clip"), "-o", str(out), "--no-video", *common])
+    assert wrote.exit_code == 0, wrote.output
+    ran = CliRunner().invoke(main, ["eval", "--data", str(data), "--no-ideal-recall", "-o", str(tmp_path / "ran"), *common])
+    scored = CliRunner().invoke(main, ["eval", "--data", str(data), "--results", str(out), "-o", str(tmp_path / "scored"),
+                                       "-q"])
+    assert ran.exit_code == 0 and scored.exit_code == 0, scored.output
+    run = json.loads((tmp_path / "ran" / "eval.json").read_text())["pipeline"][0]
+    files = json.loads((tmp_path / "scored" / "eval.json").read_text())["pipeline"][0]
+    assert files["policy"] == "out" and "| out |" in scored.stdout and "Result files" in scored.stdout
+    for key in ("AP50", "AP", "MOTA", "IDF1"):  # the files round boxes to 0.01 px and scores to 4 places
+        assert files[key] == pytest.approx(run[key], abs=2e-3), key
+    assert files["AP50_per_class"].keys() == run["AP50_per_class"].keys() and run["AP50"] > 0.3
+    (out / "clip.visdrone.txt").unlink()  # the MOT file: no classes, so no per-class figure
+    (out / "clip.mot.txt").write_text("99,1,0,0,10,10,0.9,-1,-1,-1\n")
+    late = CliRunner().invoke(main, ["eval", "--data", str(data), "--results", str(out), "-q"])
+    assert late.exit_code == 1 and "clip.mot.txt:1: frame 99, but the sequence has 16 frames" in late.stderr
+    both = CliRunner().invoke(main, ["eval", "--data", str(data), "--results", str(out), "--policy", "tiles"])
+    assert both.exit_code == 2 and "give one" in both.stderr

@@ -61,7 +61,7 @@ class Sequence:
         return Sequence(self.name, self.frames, truth, self.ids_assigned)
 
 
-def _rows(path: Path, fields: int, sep: str | None = ",", integers: tuple[int, ...] = (0, 1)) -> list[tuple[int, list[float]]]:
+def read_rows(path: Path, fields: int, sep: str | None = ",", integers: tuple[int, ...] = (0, 1)) -> list[tuple[int, list[float]]]:
     """(line number, values) of each non-empty line with at least `fields` finite numbers,
     those at `integers` (frame, id, class) whole."""
     raw = path.read_bytes()
@@ -151,7 +151,7 @@ def read_visdrone(root: Path, seq: str) -> Sequence:
     if not ann.is_file():
         raise ScopeError(f"{ann}: annotation file missing for sequence {seq}")
     c = _Collector(frames.count, ann, frames.width, frames.height)
-    for lineno, v in _rows(ann, 8, integers=(0, 1, 7)):
+    for lineno, v in read_rows(ann, 8, integers=(0, 1, 7)):
         category, score = int(v[7]), v[6]
         if not 0 <= category < len(VISDRONE_NAMES):
             raise ScopeError(f"{ann}:{lineno}: category {category} is not a VisDrone category (0..11)")
@@ -166,7 +166,7 @@ def read_mot(folder: Path) -> Sequence:
     frames = ImageFolderSource(folder / section.get("imDir", "img1"), float(section.get("frameRate", 30)))
     gt = folder / "gt" / "gt.txt"
     c = _Collector(frames.count, gt, frames.width, frames.height)
-    for lineno, v in _rows(gt, 6, integers=(0, 1, 7)):
+    for lineno, v in read_rows(gt, 6, integers=(0, 1, 7)):
         cls = int(v[7]) if len(v) > 7 else 1
         name = MOT_NAMES[cls] if 0 < cls < len(MOT_NAMES) else f"class{cls}"
         considered = v[6] != 0 if len(v) > 6 else True
@@ -200,7 +200,7 @@ def associate_ids(truth: list[FrameTruth], min_iou: float = 0.3) -> None:
 
 def _yolo_truth(label: Path, width: int, height: int, names: list[str] | None) -> FrameTruth:
     c = _Collector(1, label, width, height)
-    for lineno, v in _rows(label, 5, sep=None, integers=(0,)):
+    for lineno, v in read_rows(label, 5, sep=None, integers=(0,)):
         cls = int(v[0])
         if names is not None and not 0 <= cls < len(names):
             raise ScopeError(f"{label}:{lineno}: class {cls} is not in the names file ({len(names)} names)")

@@ -54,9 +54,14 @@ def recall_columns(thresholds=CONTAINMENT_THRESHOLDS) -> list[tuple[str, str, st
            [(f"recall@{c:.1f}", f"recall @{c:.1f}", ".3f") for c in thresholds]
 
 
-def text(rows: list[dict], recall: list[dict], thresholds: list[float], notes: list[str], setting: str) -> str:
-    """The tables `scope eval` prints: the pipeline's, then the ideal recall's, then notes."""
-    lines = [f"Pipeline ({setting}):", "", markdown(rows, PIPELINE_COLUMNS)]
+RESULT_COLUMNS = [c for c in PIPELINE_COLUMNS if c[0] in ("policy", "AP50", "AP50_per_class", "AP", "MOTA", "IDF1")]
+
+
+def text(rows: list[dict], recall: list[dict], thresholds: list[float], notes: list[str], setting: str,
+         title: str = "Pipeline", columns: list[tuple[str, str, str]] = PIPELINE_COLUMNS) -> str:
+    """The tables `scope eval` prints: the pipeline's (or the result files'), then the ideal
+    recall's, then notes."""
+    lines = [f"{title} ({setting}):", "", markdown(rows, columns)]
     if recall:
         lines += ["", "Policy alone, ideal detector and ideal tracker (recall of object-frames):", "",
                   markdown(recall, recall_columns(thresholds))]

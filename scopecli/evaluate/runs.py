@@ -129,19 +129,27 @@ def run_policy(seqs: list[Sequence], spec: str, detector, make_tracker: Callable
     return PolicyRun(name, all_tracks, total)
 
 
-def score(run: PolicyRun, seqs: list[Sequence], names: list[str] | None = None) -> dict[str, object]:
-    """The row of one policy; with the detector's class `names`, AP@0.5 per class too."""
+def accuracy(name: str, tracks: list[list[Detections]], seqs: list[Sequence],
+             names: list[str] | None = None) -> dict[str, object]:
+    """AP (and, with the tracks' class `names`, AP@0.5 per class), MOTA and IDF1 of tracks,
+    one list per sequence: from a pipeline run or from result files."""
     truth = [t for s in seqs for t in s.truth]
-    preds = [p for seq_tracks in run.tracks for p in seq_tracks]
+    preds = [p for seq_tracks in tracks for p in seq_tracks]
     ap = coco_ap(truth, preds)
     per_class = per_class_ap50(truth, preds, names) if names else {}
-    mot = mot_metrics([s.truth for s in seqs], run.tracks)
+    return {"policy": name, "AP50": ap["AP50"], "AP": ap["AP"], "AP50_per_class": per_class,
+            **mot_metrics([s.truth for s in seqs], tracks), "pr": ap}
+
+
+def score(run: PolicyRun, seqs: list[Sequence], names: list[str] | None = None) -> dict[str, object]:
+    """The row of one policy: its accuracy and its cost."""
+    row = accuracy(run.name, run.tracks, seqs, names)
     summary = run.stats.summary()
     ms = summary["ms_per_frame"]
-    return {"policy": run.name, "AP50": ap["AP50"], "AP": ap["AP"], "AP50_per_class": per_class, **mot,
-            "keyframe_ratio": summary["keyframe_ratio"], "detector_calls_per_frame": summary["detector_calls_per_frame"],
+    return {**{k: v for k, v in row.items() if k != "pr"}, "keyframe_ratio": summary["keyframe_ratio"],
+            "detector_calls_per_frame": summary["detector_calls_per_frame"],
             "megapixels_per_frame": summary["megapixels_per_frame"], "fps": summary["fps"],
-            **{f"ms_{k}": v for k, v in ms.items() if k != "observe"}, "pr": ap}
+            **{f"ms_{k}": v for k, v in ms.items() if k != "observe"}, "pr": row["pr"]}
 
 
 def recall_rows(seqs: list[Sequence], specs: list[str], grid_of: Callable, obs_size, thresholds=CONTAINMENT_THRESHOLDS,
