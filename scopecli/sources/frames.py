@@ -87,8 +87,8 @@ class VideoSource(FrameSource):
         cap = cv2.VideoCapture(str(self.path))
         done = 0
         try:
-            # a part: decode up to its first frame (grab without converting), which is exact
-            # on every codec where seeking by frame number lands on the nearest key-frame
+            # a part: decode up to its first frame (grab, without converting) rather than seek,
+            # which is not frame-exact on every codec
             reached = all(cap.grab() for _ in range(self.first))  # stops at the first frame that fails
             while reached and (self.stop is None or self.first + done < self.stop):
                 ok, frame = cap.read()
