@@ -308,7 +308,8 @@ def detect(ctx: click.Context, inputs: tuple[str, ...], output: Path, quiet: boo
 
 
 # Options that do not change what `detect` writes, left out of the settings a summary records.
-_NOT_SETTINGS = {"detector", "policy_model", "labels", "device", "providers", "threads", "skip_existing", *batch.OUTPUT_SUFFIXES}
+_NOT_SETTINGS = {"detector", "policy_model", "labels", "device", "providers", "threads", "skip_existing",
+                 *batch.OUTPUT_SUFFIXES}
 
 
 def _detect_batch(ctx: click.Context, inputs: list[str], output: Path, quiet: bool, o: dict,

@@ -1,1 +1,2 @@
-"""What every stage shares: the `Detections` box container and ground truth, box geometry, the tile grid, atomic files, defaults, errors. Imports nothing else of scope."""
+"""What every stage shares: the `Detections` box container and ground truth, box geometry, the
+tile grid, atomic files, defaults, errors. Imports nothing else of scope."""

@@ -1,1 +1,2 @@
-"""Annotated sequences: dataset readers, `scope synth`'s scenes, and the ideal world the policy is trained and scored in."""
+"""Annotated sequences: dataset readers, `scope synth`'s scenes, and the ideal world the policy
+is trained and scored in."""

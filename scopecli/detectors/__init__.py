@@ -1,1 +1,2 @@
-"""Detectors: ONNX models of several families (one decoder each), and the ideal detector for measuring a policy alone."""
+"""Detectors: ONNX models of several families (one decoder each), and the ideal detector for
+measuring a policy alone."""

@@ -106,8 +106,8 @@ POLICIES: dict[str, Entry] = {
     "interval": Entry("interval:N", lambda spec, o: Tiles(every=spec.every(None))),
     "round-robin": Entry("round-robin[:N]", lambda spec, o: RoundRobin(every=spec.every(1))),
     "oracle": Entry("oracle", lambda spec, o: OraclePolicy(o.view), eval_only=True),
-    "random": Entry("random[:RATIO]", lambda spec, o: RandomPolicy(spec.probability("the key-frame ratio", "random:0.25") if spec.arg else o.reference_ratio),
-                    eval_only=True),
+    "random": Entry("random[:RATIO]", lambda spec, o: RandomPolicy(
+        spec.probability("the key-frame ratio", "random:0.25") if spec.arg else o.reference_ratio), eval_only=True),
 }
 LEARNED = {"scopenet"}
 POLICY_NAMES = tuple(e.usage for e in POLICIES.values() if not e.eval_only)
