@@ -1,12 +1,14 @@
-"""Video encoding and decoding, OpenCV against PyAV, on `scope synth` frames at 1080p and 4K:
-what the annotated video and the frame source would cost through each.
+"""Video encoding and decoding on `scope synth` frames at 1080p and 4K: what the annotated
+video and the frame source cost through each encoder and reader.
 
-    pip install av && python benchmarks/bench_video.py [--frames 120]
+    python benchmarks/bench_video.py [--frames 120]
 
-Prints, per size, frames per second and file size of each encoder (OpenCV's MPEG-4 part 2,
-what scope writes today; PyAV's libx264 at three presets, yuv420p, CRF 23) and the decode
-speed of each reader on the H.264 and MPEG-4 files. One thread each side of the pipeline
-runs these on 2 cores, so these are upper bounds for the writer thread and the decode thread.
+Prints, per size and encoder, frames per second, file size (MB per minute at 30 fps) and
+quality (PSNR of the decoded frames against the rendered ones, dB), and the decode speed of
+OpenCV's reader and of scope's (`VideoSource`, PyAV) on that file. The encoders: OpenCV's
+MPEG-4 part 2 at its default rate (what scope wrote before), then scope's own `Mp4Encoder`
+settings. Each runs on one thread of the pipeline's two cores, so these are upper bounds for
+the writer thread and the decode thread.
 """
 
 from __future__ import annotations
@@ -20,7 +22,17 @@ import cv2
 import numpy as np
 
 from scopecli.data.synth import ProceduralScene
-from scopecli.writers.video import mp4_encoder
+from scopecli.sources.frames import VideoSource
+from scopecli.writers.encoder import Encoding, Mp4Encoder
+
+ENCODINGS = {
+    "mpeg4 (q 4)": Encoding("mpeg4"),
+    "h264 ultrafast (default)": Encoding(),
+    "h264 superfast": Encoding(preset="superfast"),
+    "h264 veryfast": Encoding(preset="veryfast"),
+    "h264 medium": Encoding(preset="medium"),
+    "av1 preset 10": Encoding("av1"),
+}
 
 
 def frames_of(width: int, height: int, count: int) -> list[np.ndarray]:
@@ -31,27 +43,20 @@ def frames_of(width: int, height: int, count: int) -> list[np.ndarray]:
 def encode_opencv(path: Path, frames: list[np.ndarray], fps: float) -> float:
     h, w = frames[0].shape[:2]
     start = time.perf_counter()
-    writer = mp4_encoder(path, fps, w, h)
+    writer = cv2.VideoWriter(str(path), cv2.CAP_FFMPEG, cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
     for f in frames:
         writer.write(f)
     writer.release()
     return time.perf_counter() - start
 
 
-def encode_pyav(path: Path, frames: list[np.ndarray], fps: float, preset: str, codec: str = "libx264") -> float:
-    import av
-
+def encode_scope(path: Path, frames: list[np.ndarray], fps: float, encoding: Encoding) -> float:
     h, w = frames[0].shape[:2]
     start = time.perf_counter()
-    with av.open(str(path), "w", options={"movflags": "+faststart"}) as out:
-        stream = out.add_stream(codec, rate=int(round(fps)))
-        stream.width, stream.height, stream.pix_fmt = w, h, "yuv420p"
-        stream.options = {"preset": preset, "crf": "23"} if codec == "libx264" else {"preset": preset}
-        for f in frames:
-            for packet in stream.encode(av.VideoFrame.from_ndarray(f, format="bgr24")):
-                out.mux(packet)
-        for packet in stream.encode():
-            out.mux(packet)
+    encoder = Mp4Encoder(path, fps, w, h, encoding)
+    for f in frames:
+        encoder.write(f)
+    encoder.close()
     return time.perf_counter() - start
 
 
@@ -64,16 +69,9 @@ def decode_opencv(path: Path) -> tuple[float, int]:
     return time.perf_counter() - start, n
 
 
-def decode_pyav(path: Path) -> tuple[float, int]:
-    import av
-
-    start, n = time.perf_counter(), 0
-    with av.open(str(path)) as src:
-        stream = src.streams.video[0]
-        stream.thread_type = "AUTO"
-        for frame in src.decode(stream):
-            frame.to_ndarray(format="bgr24")
-            n += 1
+def decode_scope(path: Path) -> tuple[float, int]:
+    start = time.perf_counter()
+    n = sum(1 for _ in VideoSource(path))
     return time.perf_counter() - start, n
 
 
@@ -81,22 +79,22 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--frames", type=int, default=120)
     args = parser.parse_args()
-    print("| size | encoder | encode fps | MB per minute | OpenCV decode fps | PyAV decode fps |")
-    print("|---|---|---|---|---|---|")
+    print("| size | encoder | encode fps | MB per minute | PSNR dB | OpenCV decode fps | scope (PyAV) decode fps |")
+    print("|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
         for w, h in ((1920, 1080), (3840, 2160)):
             frames = frames_of(w, h, args.frames)
-            runs = [("OpenCV mp4v", lambda p: encode_opencv(p, frames, 30.0))]
-            runs += [(f"PyAV libx264 {preset}", lambda p, preset=preset: encode_pyav(p, frames, 30.0, preset))
-                     for preset in ("ultrafast", "superfast", "veryfast")]
+            runs = [("OpenCV mp4v (before)", lambda p: encode_opencv(p, frames, 30.0))]
+            runs += [(name, lambda p, e=e: encode_scope(p, frames, 30.0, e)) for name, e in ENCODINGS.items()]
             for k, (name, encode) in enumerate(runs):
                 path = Path(tmp) / f"{w}-{k}.mp4"
                 seconds = encode(path)
                 mb_per_minute = path.stat().st_size / 1e6 * 30 * 60 / len(frames)
-                (cv_s, cv_n), (av_s, av_n) = decode_opencv(path), decode_pyav(path)
+                (cv_s, cv_n), (av_s, av_n) = decode_opencv(path), decode_scope(path)
                 assert cv_n == av_n == len(frames), (name, cv_n, av_n)
-                print(f"| {w}x{h} | {name} | {len(frames) / seconds:.0f} | {mb_per_minute:.0f} | {cv_n / cv_s:.0f} | "
-                      f"{av_n / av_s:.0f} |")
+                quality = np.mean([cv2.PSNR(a, b) for a, b in zip(frames, VideoSource(path))])
+                print(f"| {w}x{h} | {name} | {len(frames) / seconds:.0f} | {mb_per_minute:.0f} | {quality:.1f} | "
+                      f"{cv_n / cv_s:.0f} | {av_n / av_s:.0f} |", flush=True)
 
 
 if __name__ == "__main__":

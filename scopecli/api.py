@@ -86,8 +86,10 @@ def track(source: str | Path, *, detector: str | Path | OnnxDetector | None = No
           tracker: str | Tracker = "flow", conf: float | None = None, classes: list[str] | None = None,
           device: str | None = None, grid: tuple[int, int] | None = None, overlap: float = 0.0,
           max_look_gap: int | None = None, policy_model: str | Path | None = None, fps: float | None = None,
-          start: float = 0.0, end: float | None = None, max_frames: int | None = None) -> Iterator[FrameResult]:
-    """Track the objects of a video or image folder, one `FrameResult` per frame as it is done:
+          start: float = 0.0, end: float | None = None, max_frames: int | None = None,
+          reconnect: int = 3) -> Iterator[FrameResult]:
+    """Track the objects of a video, image folder, stream URL or camera (`camera:0`), one
+    `FrameResult` per frame as it is done:
     `index` (the source's frame), `image` (BGR), `tracks` (`Detections` with `tracker_id` and
     `class_id`; class names in `detector.names`) and `regions` (the rectangles the detector looked
     at; none on a skipped frame). Defaults are `scope detect`'s: the shipped detector and
@@ -99,7 +101,7 @@ def track(source: str | Path, *, detector: str | Path | OnnxDetector | None = No
     else:
         chosen = make_policy(policy or DEFAULT_POLICY, policy_model, providers(device), max_look_gap, det.size)
     spec, obs_size = view(chosen, grid or AUTO, overlap, det.size, given=frozenset({"grid"} if grid else ()))
-    frames = open_source(source, fps)
+    frames = open_source(source, fps, reconnect)
     frames.part(*frame_span(frames.fps, start, end, max_frames))
     tracking = tracker if isinstance(tracker, Tracker) else build_tracker(tracker)
     yield from pipeline.results(frames, frames.name, chosen, det, tracking, spec, obs_size, first=frames.first)

@@ -16,6 +16,9 @@ outputs of each input committed together. Every rule about the user's files live
   leaves the folder as it was, and its JSON line on stdout says why. A decode error midway
   keeps the frames done (status "partial"). Temporary files of processes that died are
   swept when a batch starts; SIGTERM is handled as Ctrl-C (`Interrupt`).
+- **Live inputs** (streams, cameras) have no end of their own: Ctrl-C or SIGTERM ends one
+  like an end of stream, its outputs committed (`"ended": "interrupted"`), and stops the batch.
+  A lost connection is tried again (`reconnect`), then ends the input as "partial".
 """
 
 from __future__ import annotations
@@ -40,9 +43,10 @@ from scopecli import pipeline
 from scopecli.core.errors import DecodeError, ScopeError
 from scopecli.core.files import PARTIAL
 from scopecli.policies.base import Policy
-from scopecli.sources.frames import frame_span, open_source, source_name
+from scopecli.sources.frames import frame_span, is_stream, open_source, source_name
 from scopecli.tracking.tracker import Tracker
 from scopecli.writers import WRITERS, Clip, open_writers
+from scopecli.writers.encoder import Encoding
 
 log = logging.getLogger("scope")
 
@@ -65,6 +69,8 @@ class Stages:
     fps: float | None = None
     video_width: int | None = None  # the annotated video's largest width (None or 0: the frames')
     span: tuple[float, float | None, int | None] = (0.0, None, None)  # --start, --end (s), --max-frames
+    encoding: Encoding = Encoding()  # the annotated video's codec, quality and speed
+    reconnect: int = 0  # times a stream that fails is opened again before it counts as lost
 
 
 @dataclass
@@ -83,9 +89,12 @@ def sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
-def identity(path: Path) -> dict[str, object]:
-    """What says an input is the same one: its real path and, for a file, size and mtime."""
-    real = path.resolve()
+def identity(path: Path | str) -> dict[str, object]:
+    """What says an input is the same one: its real path and, for a file, size and mtime; a
+    stream's URL or camera."""
+    if isinstance(path, str) and is_stream(path):
+        return {"path": path}
+    real = Path(path).resolve()
     if real.is_file():
         st = real.stat()
         return {"path": str(real), "size": st.st_size, "mtime_ns": st.st_mtime_ns}
@@ -152,16 +161,17 @@ class Batch:
         items = []
         for path in paths:
             source = Path(path)
-            if not source.exists():
+            stream = is_stream(path)
+            if not stream and not source.exists():
                 items.append(Item(path, {}))
                 continue
-            real, own = str(source.resolve()), source_name(source)
+            real, own = (path, source_name(path)) if stream else (str(source.resolve()), source_name(source))
             first = self._targets(own)
             hit = next((k for k, p in first.items() if p.resolve() in inputs), None)
             if hit is not None:
                 raise ScopeError(f"{path}: its {hit} output {first[hit]} would replace an input; "
                                  f"choose another -o folder{' or --no-video' if hit == 'video' else ''}")
-            parent = source.resolve().parent.name
+            parent = "" if stream else source.resolve().parent.name
             candidates = itertools.chain([own], [f"{parent}_{own}"] if parent else [],
                                          (f"{own}-{k}" for k in itertools.count(2)))
             name = next(n for n in candidates if held.get(n, real) == real and self._owned(n, real))
@@ -172,7 +182,7 @@ class Batch:
             items.append(Item(path, self._targets(name)))
         return items
 
-    def _fingerprint(self, source: Path) -> dict[str, object]:
+    def _fingerprint(self, source: Path | str) -> dict[str, object]:
         return {"source": identity(source), "settings": self.settings}
 
     def _complete(self, item: Item, fingerprint: dict[str, object]) -> bool:
@@ -187,13 +197,13 @@ class Batch:
         self.interrupt.check()
         record: dict[str, object] = {"input": item.path, "status": "ok"}
         try:
-            source = open_source(item.path, self.stages.fps)
+            source = open_source(item.path, self.stages.fps, self.stages.reconnect)
             source.part(*frame_span(source.fps, *self.stages.span))
         except ScopeError as exc:
             log.error(str(exc))
             return {**record, "status": "failed", "error": str(exc)}
         fingerprint = self._fingerprint(source.path)
-        if self.skip_existing and self._complete(item, fingerprint):
+        if self.skip_existing and not source.live and self._complete(item, fingerprint):
             log.info(f"{item.path}: outputs complete for these settings, skipped")
             return {**record, "status": "skipped", "outputs": {k: str(p) for k, p in item.targets.items()}}
         targets = dict(item.targets)
@@ -202,11 +212,14 @@ class Batch:
         writers = None
         try:
             clip = Clip(source.name, self.stages.names, source.width, source.height, source.fps,
-                        self.stages.video_width)
+                        self.stages.video_width, self.stages.encoding)
             writers = open_writers(targets, clip)
 
             def progress(s: pipeline.RunStats) -> None:
-                self.interrupt.check()  # a signal stops the run here, between frames
+                if source.live and self.interrupt.requested:
+                    source.end()  # a live input's normal end: its outputs are kept
+                else:
+                    self.interrupt.check()  # a signal stops the run here, between frames
                 bar.update(1)
                 if s.frames % 10 == 0:
                     bar.set_postfix(fps=f"{s.frames / max(s.wall, 1e-9):.1f}", key=f"{s.keyframes / s.frames:.2f}")
@@ -220,6 +233,8 @@ class Batch:
                     raise
                 record.update(status="partial", error=str(exc))  # decode broke midway: keep the frames done
                 log.error(f"{exc}; kept the {stats.frames} frames done")
+            if source.ended:
+                record["ended"] = "interrupted"  # by Ctrl-C or SIGTERM, as a live input ends
             record.update(outputs={k: str(p) for k, p in targets.items()}, policy=self.settings["policy"],
                           detector=self.settings["detector"]["path"], tracker=self.settings["tracker"],
                           **fingerprint, **stats.summary())

@@ -28,6 +28,7 @@ from scopecli.tracking.motion import TRACKERS, check_opencv
 from scopecli.tracking.tracker import Tracker
 from scopecli.training import hyperparameters
 from scopecli.writers import WRITERS
+from scopecli.writers.encoder import CODECS, Encoding
 
 
 log = logging.getLogger("scope")
@@ -160,6 +161,8 @@ Examples:
   scope detect flight.mp4 -o out/ --detector yolox_nano.onnx --classes car,truck,bus
   scope detect sequences/uav0000086_00000_v/ -o out/ --policy tiles --detector model.onnx
   find footage -name '*.mp4' | scope detect - -o out/ --skip-existing --config detect.yaml
+  scope detect rtsp://192.168.1.10:8554/live -o out/ --reconnect 10    # a drone's feed, until Ctrl-C
+  scope detect --camera 0 -o out/ --max-frames 900
 """
 
 
@@ -208,6 +211,14 @@ VIEW_OPTIONS = [
                       "scopenet uses the grid it was trained for."),
     click.option("--overlap", type=click.FloatRange(0, 0.9), default=0.0, show_default=True, help="Tile overlap fraction."),
     click.option("--obs-size", type=SIZE, default=OBS_SIZE_TEXT, show_default=True, help="Policy observation size, WIDTHxHEIGHT."),
+]
+ENCODING_OPTIONS = [
+    click.option("--codec", type=click.Choice(list(CODECS)), default="h264", show_default=True,
+                 help="Video codec: h264 plays everywhere, av1 is smallest and slowest, mpeg4 for old players."),
+    click.option("--crf", type=int, help="Video quality, lower is better: h264 0-51 [23], av1 1-63 [35], "
+                                         "mpeg4 2-31 (a fixed quantiser) [4]."),
+    click.option("--preset", help="Encoder speed against file size: h264 ultrafast [default] to veryslow, "
+                                  "av1 13 (fastest) to 0 [10]."),
 ]
 # one --NAME/--no-NAME flag per registered writer
 OUTPUT_OPTIONS = [click.option(f"--{name}/--no-{name}", default=True, help=w.help) for name, w in WRITERS.items()]
@@ -267,6 +278,10 @@ def _unused_policy_model(o: dict, learned: bool) -> None:
 @_with(VIEW_OPTIONS)
 @_with(TRACKER_OPTIONS)
 @click.option("--fps", type=click.FloatRange(min=0, min_open=True), help="Frame rate of image folders (default 30).")
+@click.option("--camera", type=click.IntRange(0), multiple=True, help="Also read this camera (repeatable; as the input "
+              "camera:N). Live: Ctrl-C ends it, keeping its outputs.")
+@click.option("--reconnect", type=click.IntRange(0), default=3, show_default=True,
+              help="Times to reconnect a stream URL whose connection is lost, before its outputs are kept as partial.")
 @click.option("--start", type=click.FloatRange(min=0), default=0.0, help="Begin this many seconds in (frame numbers in "
               "the box files stay the input's).")
 @click.option("--end", type=click.FloatRange(min=0, min_open=True), help="Stop at this many seconds in.")
@@ -275,6 +290,7 @@ def _unused_policy_model(o: dict, learned: bool) -> None:
 @click.option("--video-width", type=click.IntRange(0), default=1920, show_default=True,
               help="Largest width of the annotated video: wider frames are scaled down for it (4K encodes 4x "
                    "slower than 1080p); the box files keep full resolution. 0: the frames' own size.")
+@_with(ENCODING_OPTIONS)
 @click.option("--summary/--no-summary", default=True, help="Write <name>.summary.json.")
 @click.option("--skip-existing", is_flag=True,
               help="Skip inputs whose outputs are complete for the same input, models and options (see the summary).")
@@ -283,7 +299,8 @@ def _unused_policy_model(o: dict, learned: bool) -> None:
 def detect(ctx: click.Context, inputs: tuple[str, ...], output: Path, quiet: bool, **o: object) -> None:
     """Track objects in aerial videos or image-sequence folders.
 
-    INPUTS are video files, image folders, globs, or - to read paths from stdin. Per input,
+    INPUTS are video files, image folders, globs, stream URLs (rtsp, rtmp, http(s), udp, srt),
+    camera:N, or - to read them from stdin. Per input,
     OUTPUT gets MOT, VisDrone and COCO box files, an annotated video and a summary; stdout
     gets one JSON line per input. Exit code 0: all inputs done; 1: some failed; 2: bad usage;
     130: interrupted (Ctrl-C or SIGTERM; unfinished files are removed).
@@ -301,6 +318,7 @@ def detect(ctx: click.Context, inputs: tuple[str, ...], output: Path, quiet: boo
                 record = runner.process(item)
                 click.echo(json.dumps(record))
                 failed += record["status"] in ("failed", "partial")
+            interrupt.check()  # a live input that a signal ended was the last one
         except KeyboardInterrupt:
             click.echo("scope: interrupted; unfinished outputs removed", err=True)
             ctx.exit(EXIT_INTERRUPTED)
@@ -308,7 +326,8 @@ def detect(ctx: click.Context, inputs: tuple[str, ...], output: Path, quiet: boo
 
 
 # Options that do not change what `detect` writes, left out of the settings a summary records.
-_NOT_SETTINGS = {"detector", "policy_model", "labels", "device", "providers", "threads", "skip_existing",
+_NOT_SETTINGS = {"detector", "policy_model", "labels", "device", "providers", "threads", "skip_existing", "camera",
+                 "reconnect",
                  *batch.OUTPUT_SUFFIXES}
 
 
@@ -316,9 +335,9 @@ def _detect_batch(ctx: click.Context, inputs: list[str], output: Path, quiet: bo
                   interrupt: batch.Interrupt) -> tuple[batch.Batch, list[batch.Item]]:
     """Everything checked before the first frame: inputs, output folder, models, options,
     output names."""
-    paths = expand_inputs(inputs)
+    paths = expand_inputs(inputs) + [f"camera:{index}" for index in o["camera"]]
     if not paths:
-        raise ScopeError("no inputs given (pass files, folders, globs, or - for stdin)")
+        raise ScopeError("no inputs given (pass files, folders, globs, stream URLs, camera:N, or - for stdin)")
     detector = build_detector(o, o["detector"])
     policy_options = _policy_options(o, detector.size)
     policy = make_policy(o["policy"], **policy_options)
@@ -339,8 +358,9 @@ def _detect_batch(ctx: click.Context, inputs: list[str], output: Path, quiet: bo
 
     if o["end"] is not None and o["end"] <= o["start"]:
         raise ScopeError(f"--end {o['end']:g} must come after --start {o['start']:g}")
+    encoding = Encoding(o["codec"], o["crf"], o["preset"])
     stages = batch.Stages(detector, detector.names, fresh_policy, lambda: build_tracker(o), grid, obs_size, o["fps"],
-                          o["video_width"], (o["start"], o["end"], o["max_frames"]))
+                          o["video_width"], (o["start"], o["end"], o["max_frames"]), encoding, o["reconnect"])
     _prepare_output(output)
     interrupt.check()
     runner = batch.Batch(output, stages, [k for k in batch.OUTPUT_SUFFIXES if o[k]], settings, o["skip_existing"], quiet,
@@ -373,10 +393,11 @@ Examples:
 @click.option("--labels", type=click.Path(exists=True, dir_okay=False, path_type=Path), help="YOLO labels of the photo.")
 @click.option("--names", type=click.Path(exists=True, dir_okay=False, path_type=Path), help="Class names of the labels.")
 @click.option("--video/--no-video", default=True, help="Also write <name>.mp4.")
-@click.option("--bitrate", type=click.IntRange(100), help="Bit rate of the mp4 in kbit/s (default: the encoder's).")
+@_with(ENCODING_OPTIONS)
+@click.option("--bitrate", type=click.IntRange(100), help="Average bit rate of the mp4 in kbit/s, in place of --crf.")
 def synth(output: Path, name: str | None, seed: int, frames: int, size: tuple[int, int], fps: float, objects: int, speed: float,
           altitude_change: float, roll: float, background: Path | None, labels: Path | None, names: Path | None,
-          video: bool, bitrate: int | None) -> None:
+          video: bool, codec: str, crf: int | None, preset: str | None, bitrate: int | None) -> None:
     """Render a synthetic aerial sequence with exact boxes, in VisDrone-VID layout.
 
     OUTPUT gets sequences/<name>/0000001.jpg..., annotations/<name>.txt and <name>.mp4;
@@ -385,6 +406,7 @@ def synth(output: Path, name: str | None, seed: int, frames: int, size: tuple[in
     from scopecli.data import synth as synthetic
 
     _setup_logging(False)
+    encoding = Encoding(codec, crf, preset, bitrate * 1000 if bitrate else None)
     width, height = size
     if background is not None:
         scene = synthetic.fly_over_photo(background, labels, names, width, height, seed, frames, altitude_change, roll)
@@ -395,7 +417,7 @@ def synth(output: Path, name: str | None, seed: int, frames: int, size: tuple[in
         scene = synthetic.roads(width, height, objects, seed, frames, speed, altitude_change, roll)
         name = name or f"procedural-{seed}"
     _prepare_output(output)
-    seq = synthetic.write_visdrone(output, name, scene, frames, fps, video, bitrate=bitrate * 1000 if bitrate else None)
+    seq = synthetic.write_visdrone(output, name, scene, frames, fps, video, encoding=encoding)
     click.echo(json.dumps({"sequence": str(seq), "annotations": str(output / "annotations" / f"{name}.txt"),
                            "frames": frames, "size": [width, height]}))
 

@@ -133,11 +133,11 @@ def test_frames_too_wide_for_the_encoder_keep_the_box_files(tmp_path, detector):
     seq = tmp_path / "wide"
     seq.mkdir()
     for i in range(2):
-        cv2.imwrite(str(seq / f"{i + 1:07d}.png"), np.full((200, 9000, 3), 90, np.uint8))
+        cv2.imwrite(str(seq / f"{i + 1:07d}.png"), np.full((200, 17000, 3), 90, np.uint8))
     result = CliRunner().invoke(main, ["detect", str(seq), "-o", str(tmp_path / "out"), "--policy", "round-robin",
                                        "--detector", str(detector), "--video-width", "0"])  # the frames' own size
     assert result.exit_code == 0, result.output
-    assert "cannot take 9000x200 frames" in result.stderr and "writing no video" in result.stderr
+    assert "cannot take 17000x200 frames" in result.stderr and "writing no video" in result.stderr
     (record,) = records(result)
     assert "video" not in record["outputs"] and record["frames"] == 2
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == sorted(f"wide{s}" for s in SUFFIXES if s != ".mp4")
@@ -146,7 +146,7 @@ def test_frames_too_wide_for_the_encoder_keep_the_box_files(tmp_path, detector):
                                        "--detector", str(detector)])
     (record,) = records(result)
     video = cv2.VideoCapture(record["outputs"]["video"])
-    assert (video.get(cv2.CAP_PROP_FRAME_WIDTH), video.get(cv2.CAP_PROP_FRAME_HEIGHT)) == (1920, 42)
+    assert (video.get(cv2.CAP_PROP_FRAME_WIDTH), video.get(cv2.CAP_PROP_FRAME_HEIGHT)) == (1920, 22)
 
 
 @pytest.fixture

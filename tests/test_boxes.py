@@ -74,3 +74,24 @@ def test_clip_drops_boxes_outside_the_image():
     d = dets([[-5, -5, 5, 5], [20, 20, 30, 30]], [1, 1])
     out = boxes.clip(d, 10, 10)
     np.testing.assert_allclose(out.xyxy, [[0, 0, 5, 5]])
+
+
+def test_detections_round_trip_through_supervision_and_its_annotators_draw_them():
+    sv = pytest.importorskip("supervision", reason="supervision (in the test extra) is not installed")
+    tracks = Detections([[10, 20, 50, 60], [70, 10, 90, 40]], [0.9, 0.6], [1, 0], [7, 3],
+                        {"occlusion": np.array([0, 2])})
+    theirs = tracks.to_supervision(names=["car", "truck"])
+    assert isinstance(theirs, sv.Detections)
+    assert theirs.tracker_id.tolist() == [7, 3] and theirs.data["class_name"].tolist() == ["truck", "car"]
+    assert theirs[theirs.confidence > 0.7].xyxy.tolist() == [[10, 20, 50, 60]]  # their mask filtering works on it
+    back = Detections.from_supervision(theirs)
+    assert back.xyxy.tolist() == tracks.xyxy.tolist() and back.tracker_id.tolist() == [7, 3]
+    assert back.class_id.tolist() == [1, 0] and back.data["occlusion"].tolist() == [0, 2]
+    assert np.allclose(back.confidence, tracks.confidence)
+    image = sv.BoxAnnotator(thickness=1, color=sv.Color(255, 0, 0)).annotate(np.zeros((80, 100, 3), np.uint8), theirs)
+    assert image[20, 10:51].any() and not image[70:, :].any()  # drawn where the boxes are, nothing elsewhere
+    untracked = Detections([[0, 0, 5, 5]], [1.0], [0]).to_supervision()
+    assert untracked.tracker_id is None
+    bare = sv.Detections(xyxy=np.array([[1.0, 2, 3, 4]]))
+    plain = Detections.from_supervision(bare)
+    assert plain.confidence.tolist() == [1.0] and plain.class_id.tolist() == [0] and plain.tracker_id.tolist() == [-1]

@@ -11,7 +11,7 @@ from scopecli.core.detections import Detections
 from scopecli.core.truth import FrameTruth
 from scopecli.data.datasets import open_dataset
 from scopecli.data.synth import ProceduralScene, write_visdrone
-from scopecli.evaluate.metrics import coco_ap, mot_metrics
+from scopecli.evaluate.metrics import coco_ap, hota, mot_metrics
 from scopecli.evaluate.runs import ideal_recall, make_eval_policy
 from scopecli.pipeline import GridSpec
 from scopecli.policies.base import Policy, SKIP
@@ -52,9 +52,29 @@ def test_ap_counts_up_to_500_detections_per_frame():
 def test_mot_metrics_see_an_id_switch():
     frames = [truth(), truth()]
     perfect = mot_metrics([frames], [[dets(TWO, [1, 1], [1, 2]), dets(TWO, [1, 1], [1, 2])]])
-    assert perfect == {"MOTA": 1.0, "IDF1": 1.0}
+    assert perfect == {"MOTA": 1.0, "IDF1": 1.0, "HOTA": 1.0, "DetA": 1.0, "AssA": 1.0}
     swapped = mot_metrics([frames], [[dets(TWO, [1, 1], [1, 2]), dets(TWO, [1, 1], [2, 1])]])
     assert swapped["MOTA"] == pytest.approx(0.5) and swapped["IDF1"] < 1.0
+    # every id pair agrees on one frame of two: each match scores 1 / (2 + 2 - 1), detection is perfect
+    assert swapped["DetA"] == 1.0 and swapped["AssA"] == pytest.approx(1 / 3)
+    assert swapped["HOTA"] == pytest.approx(np.sqrt(1 / 3))
+
+
+def test_hota_separates_detection_association_and_localisation():
+    missed = hota([[truth()]], [[dets(TWO[:1], [1], [7])]])  # one of two found, its track whole
+    assert missed == pytest.approx({"HOTA": np.sqrt(0.5), "DetA": 0.5, "AssA": 1.0})
+    loose = hota([[truth(TWO[:1], (1,))]], [[dets([[0, 0, 10, 5.2]], [1], [3])]])  # IoU 0.52
+    assert loose == pytest.approx({"HOTA": 10 / 19, "DetA": 10 / 19, "AssA": 10 / 19})  # a hit at alpha 0.05 ... 0.5
+    # a track that follows object 1 for 3 frames, then jumps to object 2 for 1: the whole track
+    # aligns best with object 1, so frame 4 counts as a match of a track to the wrong object
+    seq = [truth(), truth(), truth(), truth()]
+    follow = [dets(TWO[:1], [1], [5])] * 3 + [dets(TWO[1:], [1], [5])]
+    result = hota([seq], [follow])
+    assert result["DetA"] == pytest.approx(4 / 8)  # 4 hits, 4 objects missed, no false track
+    # matches: (1, 5) three times, (2, 5) once; |1| = 4, |2| = 4, |5| = 4 frames
+    assert result["AssA"] == pytest.approx((3 * 3 / (4 + 4 - 3) + 1 * 1 / (4 + 4 - 1)) / 4)
+    ignored = hota([[truth(ignore=[[40, 40, 80, 80]])]], [[dets([*TWO, [50, 50, 60, 60]], [1, 1, 1], [1, 2, 3])]])
+    assert ignored["HOTA"] == 1.0  # the track inside the ignore region counts neither way
 
 
 @pytest.fixture(scope="module")

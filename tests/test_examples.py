@@ -1,10 +1,10 @@
 """The shipped examples run as written."""
 
-import hashlib
 import json
 import subprocess
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 import pytest
@@ -14,6 +14,7 @@ from scopecli import configfile
 from scopecli.core import boxes
 from scopecli.data.datasets import open_dataset
 from scopecli.data.synth import ProceduralScene, write_video
+from scopecli.sources.frames import VideoSource
 
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
@@ -68,11 +69,13 @@ def test_quick_start_tracks_the_vehicles_of_the_example_clip(tmp_path):
     """The README's first command: the documented `scope synth` command remakes the clip
     exactly (and so gives its true boxes), and `scope detect` with every default tracks them."""
     made = subprocess.run(["scope", "synth", str(tmp_path / "truth"), "--seed", "11", "--frames", "288", "--fps", "24",
-                           "--objects", "70", "--bitrate", "2800"], check=True, capture_output=True, text=True)
+                           "--objects", "70", "--crf", "28", "--preset", "slow"], check=True, capture_output=True, text=True)
     assert json.loads(made.stdout)["frames"] == 288
     clip = EXAMPLES / "flyover.mp4"
-    assert hashlib.sha256((tmp_path / "truth" / "procedural-11.mp4").read_bytes()).digest() == hashlib.sha256(clip.read_bytes()).digest()
-    assert clip.stat().st_size <= 5e6
+    # the same frames: byte for byte with this libx264 build; another build may round differently
+    remade = VideoSource(tmp_path / "truth" / "procedural-11.mp4")
+    assert remade.count == 288 and all(cv2.PSNR(a, b) > 45 for a, b in zip(remade, VideoSource(clip)))
+    assert clip.stat().st_size <= 2e6
     subprocess.run(["scope", "detect", str(clip), "-o", str(tmp_path / "out"), "-q"], check=True, capture_output=True)
     truth = open_dataset(tmp_path / "truth")[0].truth
     rows = np.loadtxt(tmp_path / "out" / "flyover.mot.txt", delimiter=",", ndmin=2)

@@ -297,29 +297,6 @@ def test_an_error_inside_a_writer_reaches_the_caller_and_names_the_file_it_conce
     assert sorted(p.name for p in tmp_path.iterdir()) == []
 
 
-def test_the_video_encoder_refuses_frames_too_wide_for_it_by_size(tmp_path):
-    from scopecli.writers.video import VideoEncoderError, mp4_encoder
-
-    with pytest.raises(VideoEncoderError, match=r"^the video encoder cannot take 8200x64 frames "
-                                                r"\(MPEG-4 part 2 takes at most 8191 px a side\)$"):
-        mp4_encoder(tmp_path / "wide.mp4", 10, 8200, 64)
-    assert list(tmp_path.iterdir()) == []
-
-
-def test_a_bit_rate_caps_the_video_size(tmp_path):
-    from scopecli.writers.video import mp4_encoder
-
-    frames = np.random.default_rng(0).integers(0, 255, (20, 240, 320, 3), dtype=np.uint8)
-    sizes = {}
-    for name, rate in (("free.mp4", None), ("capped.mp4", 100_000)):
-        writer = mp4_encoder(tmp_path / name, 10, 320, 240, rate)
-        for f in frames:
-            writer.write(f)
-        writer.release()
-        sizes[name] = (tmp_path / name).stat().st_size
-    assert sizes["capped.mp4"] < 0.8 * sizes["free.mp4"]  # measured 0.66: MPEG-4 part 2 on noise keeps little of it
-
-
 def test_a_video_the_encoder_cut_short_is_an_error_that_says_so(tmp_path):
     writer = VideoWriter(tmp_path / "a.mp4", NAMES, 200, 120, 10)
     writer.write(results()[0])

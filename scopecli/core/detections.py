@@ -90,6 +90,29 @@ class Detections:
         offset = np.array([dx, dy, dx, dy], dtype=np.float32)
         return self._like(self.xyxy + offset, self.confidence, self.class_id, self.tracker_id, self.data)
 
+    def to_supervision(self, names: list[str] | None = None) -> object:
+        """The same boxes as a `supervision.Detections` (`pip install supervision`), for its
+        annotators, zones and line counters. Untracked boxes (all -1) have no tracker ids there;
+        `names` (the detector's) fill its `class_name` data."""
+        import supervision as sv
+
+        data = dict(self.data)
+        if names is not None:
+            data["class_name"] = np.array([names[c] if 0 <= c < len(names) else str(c) for c in self.class_id])
+        tracked = len(self) and (self.tracker_id >= 0).any()
+        return sv.Detections(xyxy=self.xyxy.astype(np.float32), confidence=self.confidence, class_id=self.class_id,
+                             tracker_id=self.tracker_id if tracked else None, data=data)
+
+    @classmethod
+    def from_supervision(cls, detections: object) -> Detections:
+        """A `supervision.Detections` as scope's: missing confidences are 1, missing classes 0,
+        missing tracker ids -1; its per-box `data` rides along."""
+        n = len(detections.xyxy)
+        confidence = detections.confidence if detections.confidence is not None else np.ones(n)
+        class_id = detections.class_id if detections.class_id is not None else np.zeros(n)
+        tracker_id = detections.tracker_id if detections.tracker_id is not None else np.full(n, -1)
+        return cls(detections.xyxy, confidence, class_id, tracker_id, {k: np.asarray(v) for k, v in detections.data.items()})
+
     @property
     def center(self) -> np.ndarray:
         return np.stack(

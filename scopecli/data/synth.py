@@ -30,7 +30,7 @@ from scopecli.core import boxes
 from scopecli.core.errors import ScopeError
 from scopecli.core.files import publish, temporary_name
 from scopecli.core.truth import FrameTruth, Labelled
-from scopecli.writers.video import mp4_encoder
+from scopecli.writers.encoder import Encoding, Mp4Encoder
 from scopecli.writers.visdrone import VISDRONE_CATEGORIES, VISDRONE_OTHERS
 
 
@@ -307,21 +307,26 @@ class FlyOver:
                                           truncation=truncation))
 
 
-def write_video(path: str, scene: ProceduralScene | FlyOver, count: int, fps: float = 30.0) -> list[FrameTruth]:
+def write_video(path: str, scene: ProceduralScene | FlyOver, count: int, fps: float = 30.0,
+                encoding: Encoding = Encoding()) -> list[FrameTruth]:
     """Render `count` frames to an mp4 and return their ground truth."""
-    writer = mp4_encoder(Path(path), fps, scene.width, scene.height)
+    writer = Mp4Encoder(Path(path), fps, scene.width, scene.height, encoding)
     truth = []
-    for frame in scene.frames(count):
-        writer.write(frame.image)
-        truth.append(frame.truth)
-    writer.release()
+    try:
+        for frame in scene.frames(count):
+            writer.write(frame.image)
+            truth.append(frame.truth)
+    except BaseException:
+        writer.abort()
+        raise
+    writer.close()
     return truth
 
 
 def write_visdrone(root: Path, name: str, scene: ProceduralScene | FlyOver, count: int, fps: float = 30.0,
-                   video: bool = True, quality: int = 95, bitrate: int | None = None) -> Path:
+                   video: bool = True, quality: int = 95, encoding: Encoding = Encoding()) -> Path:
     """Save `count` frames as VisDrone-VID `sequences/<name>/0000001.jpg` plus
-    `annotations/<name>.txt` (and `<name>.mp4`, at `bitrate` bit/s if given). Written under
+    `annotations/<name>.txt` (and `<name>.mp4`, encoded as `encoding` says). Written under
     temporary names and renamed when complete."""
     seq_dir, ann = root / "sequences" / name, root / "annotations" / f"{name}.txt"
     for d in (seq_dir.parent, ann.parent):
@@ -330,7 +335,7 @@ def write_visdrone(root: Path, name: str, scene: ProceduralScene | FlyOver, coun
     tmp_ann, tmp_video = temporary_name(ann), temporary_name(root / f"{name}.mp4")
     shutil.rmtree(tmp_dir, ignore_errors=True)
     tmp_dir.mkdir()
-    writer = mp4_encoder(tmp_video, fps, scene.width, scene.height, bitrate) if video else None
+    writer = Mp4Encoder(tmp_video, fps, scene.width, scene.height, encoding) if video else None
     try:
         with open(tmp_ann, "w") as out:
             for i, frame in enumerate(scene.frames(count), 1):
@@ -343,13 +348,13 @@ def write_visdrone(root: Path, name: str, scene: ProceduralScene | FlyOver, coun
                     category = VISDRONE_CATEGORIES.get(str(cat).lower(), VISDRONE_OTHERS)
                     out.write(f"{i},{tid},{x0:.2f},{y0:.2f},{x1 - x0:.2f},{y1 - y0:.2f},1,{category},{trunc},{occ}\n")
         if writer is not None:
-            writer.release()
+            writer.close()
         if seq_dir.exists():
             shutil.rmtree(seq_dir)
         publish([*([(tmp_video, root / f"{name}.mp4")] if writer is not None else []), (tmp_dir, seq_dir), (tmp_ann, ann)])
     except BaseException:
         if writer is not None:
-            writer.release()
+            writer.abort()
         shutil.rmtree(tmp_dir, ignore_errors=True)
         tmp_ann.unlink(missing_ok=True)
         tmp_video.unlink(missing_ok=True)

@@ -5,7 +5,7 @@
   categories rarely share names). Ignore regions enter as `iscrowd` annotations, so a
   detection inside one counts as neither hit nor false positive.
 - `per_class_ap50`: AP@0.5 per category, where the detector names the dataset's categories.
-- `mot_metrics`: MOTA and IDF1 by motmetrics, on IoU >= 0.5.
+- `mot_metrics`: MOTA and IDF1 by motmetrics, on IoU >= 0.5; `hota`: HOTA, DetA, AssA.
 - `best_f1_threshold` and `recall_by_size`: a detector's calibration and where it fails.
 """
 
@@ -16,6 +16,7 @@ import io
 from collections.abc import Callable
 
 import numpy as np
+from scipy.optimize import linear_sum_assignment
 
 from scopecli.core import boxes
 from scopecli.core.detections import Detections
@@ -150,24 +151,80 @@ def recall_by_size(truth: list[FrameTruth], found: list[Detections], scales: lis
             "boxes": totals.tolist(), "conf": float(conf)}
 
 
+def _outside_ignore(t: FrameTruth, p: Detections) -> Detections:
+    """The tracks a frame is scored on: those inside an ignore region count neither way."""
+    keep = np.ones(len(p), bool)
+    for r in t.ignore:
+        keep &= boxes.containment(p.xyxy, tuple(r)) < 0.5
+    return p[keep]
+
+
 def mot_metrics(truth: list[list[FrameTruth]], predictions: list[list[Detections]]) -> dict[str, float]:
-    """MOTA and IDF1 over all sequences (IoU >= 0.5); tracks inside ignore regions are dropped."""
+    """MOTA and IDF1 over all sequences (IoU >= 0.5), and HOTA with its DetA and AssA."""
     import motmetrics as mm
 
     accs = []
     for seq_truth, seq_pred in zip(truth, predictions):
         acc = mm.MOTAccumulator(auto_id=True)
         for t, p in zip(seq_truth, seq_pred):
-            keep = np.ones(len(p), bool)
-            for r in t.ignore:
-                keep &= boxes.containment(p.xyxy, tuple(r)) < 0.5
-            p = p[keep]
+            p = _outside_ignore(t, p)
             distance = 1 - boxes.iou(t.xyxy, p.xyxy) if len(t.xyxy) and len(p) else np.zeros((len(t.xyxy), len(p)))
             acc.update(t.ids.tolist(), p.tracker_id.tolist(), np.where(distance <= 0.5, distance, np.nan))
         accs.append(acc)
     summary = mm.metrics.create().compute_many(accs, metrics=["mota", "idf1"], generate_overall=True)
     row = summary.loc["OVERALL"]
-    return {"MOTA": float(row["mota"]), "IDF1": float(row["idf1"])}
+    return {"MOTA": float(row["mota"]), "IDF1": float(row["idf1"]), **hota(truth, predictions)}
+
+
+HOTA_ALPHAS = np.arange(0.05, 0.96, 0.05)  # the IoU thresholds HOTA averages over
+
+
+def hota(truth: list[list[FrameTruth]], predictions: list[list[Detections]]) -> dict[str, float]:
+    """HOTA (Luiten et al., IJCV 2021) as TrackEval computes it, over all sequences: detection
+    (DetA) and association (AssA) accuracy at each IoU threshold alpha, HOTA = sqrt(DetA *
+    AssA), averaged over the alphas. Matching per frame is Hungarian on IoU weighted by how
+    well the two ids align over the whole sequence, so a track that follows one object
+    throughout wins over one that touches it once.
+
+    Written here (about 40 lines) rather than taken from TrackEval, whose package needs
+    `opencv-python`, which would replace the OpenCV build scope runs on."""
+    tp, fn, fp, assoc = (np.zeros(len(HOTA_ALPHAS)) for _ in range(4))
+    for seq_truth, seq_pred in zip(truth, predictions):
+        frames = [(t.ids, p.tracker_id, boxes.iou(t.xyxy, p.xyxy) if len(t.xyxy) and len(p) else
+                   np.zeros((len(t.xyxy), len(p))))
+                  for t, p in ((t, _outside_ignore(t, p)) for t, p in zip(seq_truth, seq_pred))]
+        gt_ids = np.unique(np.concatenate([f[0] for f in frames] + [np.zeros(0, np.int64)])).astype(np.int64)
+        tr_ids = np.unique(np.concatenate([f[1] for f in frames] + [np.zeros(0, np.int64)])).astype(np.int64)
+        frames = [(np.searchsorted(gt_ids, g), np.searchsorted(tr_ids, r), sim) for g, r, sim in frames]
+        gt_count, tr_count = np.zeros(len(gt_ids)), np.zeros(len(tr_ids))
+        potential = np.zeros((len(gt_ids), len(tr_ids)))
+        for g, r, sim in frames:  # how well each pair of ids aligns over the sequence
+            gt_count[g] += 1
+            tr_count[r] += 1
+            if sim.size:
+                denominator = sim.sum(0, keepdims=True) + sim.sum(1, keepdims=True) - sim
+                potential[np.ix_(g, r)] += np.divide(sim, denominator, out=np.zeros_like(sim),
+                                                     where=denominator > np.finfo(float).eps)
+        alignment = potential / np.maximum(gt_count[:, None] + tr_count[None, :] - potential, 1e-12)
+        matches = np.zeros((len(HOTA_ALPHAS), len(gt_ids), len(tr_ids)))
+        for g, r, sim in frames:
+            fn += len(g)
+            fp += len(r)
+            if not sim.size:
+                continue
+            rows, cols = linear_sum_assignment(-(alignment[np.ix_(g, r)] * sim))
+            for a, alpha in enumerate(HOTA_ALPHAS):
+                hit = sim[rows, cols] >= alpha - np.finfo(float).eps
+                tp[a] += hit.sum()
+                fn[a] -= hit.sum()
+                fp[a] -= hit.sum()
+                matches[a, g[rows[hit]], r[cols[hit]]] += 1
+        for a in range(len(HOTA_ALPHAS)):
+            union = gt_count[:, None] + tr_count[None, :] - matches[a]
+            assoc[a] += (matches[a] * matches[a] / np.maximum(union, 1)).sum()
+    det_a = tp / np.maximum(tp + fn + fp, 1)
+    ass_a = assoc / np.maximum(tp, 1)
+    return {"HOTA": float(np.sqrt(det_a * ass_a).mean()), "DetA": float(det_a.mean()), "AssA": float(ass_a.mean())}
 
 
 # --- running policies over sequences -------------------------------------------------------

@@ -42,7 +42,8 @@ def markdown(rows: list[dict[str, object]], columns: list[tuple[str, str, str]])
 
 PIPELINE_COLUMNS = [("policy", "policy", ""), ("AP50", "AP@0.5", ".3f"), ("AP50_per_class", "AP@0.5 per class", ".3f"),
                     ("AP", "AP@[.5:.95]", ".3f"),
-                    ("MOTA", "MOTA", ".3f"), ("IDF1", "IDF1", ".3f"), ("keyframe_ratio", "key-frames", ".2f"),
+                    ("MOTA", "MOTA", ".3f"), ("IDF1", "IDF1", ".3f"), ("HOTA", "HOTA", ".3f"), ("DetA", "DetA", ".3f"),
+                    ("AssA", "AssA", ".3f"), ("keyframe_ratio", "key-frames", ".2f"),
                     ("detector_calls_per_frame", "detector calls / frame", ".2f"),
                     ("megapixels_per_frame", "MP / frame", ".3f"), ("fps", "fps", ".1f"),
                     ("ms_decode", "decode ms", ".1f"), ("ms_policy", "policy ms", ".1f"),
@@ -54,7 +55,8 @@ def recall_columns(thresholds=CONTAINMENT_THRESHOLDS) -> list[tuple[str, str, st
            [(f"recall@{c:.1f}", f"recall @{c:.1f}", ".3f") for c in thresholds]
 
 
-RESULT_COLUMNS = [c for c in PIPELINE_COLUMNS if c[0] in ("policy", "AP50", "AP50_per_class", "AP", "MOTA", "IDF1")]
+RESULT_COLUMNS = [c for c in PIPELINE_COLUMNS
+                  if c[0] in ("policy", "AP50", "AP50_per_class", "AP", "MOTA", "IDF1", "HOTA", "DetA", "AssA")]
 
 
 def text(rows: list[dict], recall: list[dict], thresholds: list[float], notes: list[str], setting: str,

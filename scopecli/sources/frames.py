@@ -1,18 +1,25 @@
-"""Frame sources: video files and image-sequence folders, read one frame at a time.
+"""Frame sources: video files, image-sequence folders, network streams and cameras, read one
+frame at a time.
 
 Frames stream: nothing holds more than the current frame, so memory does not grow with the
 length of a video. Failures name the input and the cause (`ScopeError`); a decode failure
 after some frames is raised when it happens, so the caller keeps the frames already done.
+A live source (a stream or camera with no frame count) runs until it ends, the caller calls
+`end()` (Ctrl-C), or its connection is lost for good (`reconnect` tries, then `DecodeError`).
 """
 
 from __future__ import annotations
 
 import glob
+import logging
+import re
 import sys
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import TextIO
 
+import av
 import cv2
 import numpy as np
 
@@ -21,6 +28,12 @@ from scopecli.core.errors import DecodeError, ScopeError
 VIDEO_SUFFIXES = {".mp4", ".avi", ".mov", ".mkv", ".m4v", ".mpg", ".mpeg", ".webm", ".ts"}
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
 DEFAULT_FPS = 30.0
+# what FFmpeg opens as a network input; "camera:N" is an OpenCV camera
+STREAM_SCHEMES = ("rtsp", "rtsps", "rtmp", "rtmps", "http", "https", "udp", "tcp", "srt", "rtp")
+STREAM_TIMEOUT = 10.0  # seconds to connect, and to wait for data, before a stream counts as lost
+RECONNECT_WAIT = 1.0  # seconds before the first reconnect; doubles with each try, up to 8 s
+
+log = logging.getLogger("scope")
 
 
 def as_bgr(frame: np.ndarray) -> np.ndarray:
@@ -32,14 +45,27 @@ def as_bgr(frame: np.ndarray) -> np.ndarray:
     return frame
 
 
+def is_stream(text: str) -> bool:
+    """A network URL (`rtsp://...`) or a camera (`camera:0`), as opposed to a path."""
+    scheme = re.match(r"^([a-z][a-z0-9+.-]*):", text.lower())
+    return bool(scheme) and (scheme.group(1) in STREAM_SCHEMES and "://" in text or camera_index(text) is not None)
+
+
+def camera_index(text: str) -> int | None:
+    found = re.fullmatch(r"camera:(\d+)", text)
+    return int(found.group(1)) if found else None
+
+
 class FrameSource:
     """Common shape of a source: name, frame size, fps, expected count, and iteration."""
 
-    path: Path
+    path: Path | str  # a path, or a stream's URL or camera:N
     width: int
     height: int
     fps: float
     count: int | None
+    live: bool = False  # no end of its own: Ctrl-C ends it with its outputs kept
+    ended: bool = False
 
     first: int = 0  # the index of the first frame iterated: a part of the source starts later
     stop: int | None = None  # the index iteration stops before (None: the end)
@@ -63,46 +89,134 @@ class FrameSource:
         real one for `.` or `..`)."""
         return source_name(self.path)
 
+    def end(self) -> None:
+        """Stop after the frame being read (a live source's normal end: Ctrl-C, SIGTERM)."""
+        self.ended = True
+
     def __iter__(self) -> Iterator[np.ndarray]:
         raise NotImplementedError
 
 
 class VideoSource(FrameSource):
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        cap = cv2.VideoCapture(str(path))
-        if not cap.isOpened():
-            raise ScopeError(f"{path}: not a readable video (no decoder could open it)")
-        self.width = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH))
-        self.height = int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
-        fps = cap.get(cv2.CAP_PROP_FPS)
-        self.fps = fps if 0 < fps < 1000 else DEFAULT_FPS
-        count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
-        self.count = count if count > 0 else None
-        cap.release()
-        if self.width <= 0 or self.height <= 0:
+    """A video file or network stream through PyAV's FFmpeg, which decodes as fast as OpenCV's
+    or faster (`benchmarks/bench_video.py`), frame for frame the same frames, and opens every
+    URL FFmpeg does.
+
+    A stream that fails or ends early is opened again, up to `reconnect` times: a file served
+    over the network resumes at the frame it stopped at; a live stream (no frame count) at
+    what it sends now, its frame numbers going on from the last one."""
+
+    def __init__(self, path: Path | str, reconnect: int = 0) -> None:
+        self.path, self.reconnect = path, reconnect
+        self.network = isinstance(path, str) and is_stream(path)
+        try:
+            container = self._open()
+        except (av.error.FFmpegError, UnicodeDecodeError) as exc:
+            why = f"cannot connect: {exc}" if self.network else "no decoder could open it"
+            raise ScopeError(f"{path}: not a readable {'stream' if self.network else 'video'} ({why})") from None
+        if not container.streams.video:
+            container.close()
             raise ScopeError(f"{path}: not a readable video (no video stream)")
+        stream = container.streams.video[0]
+        self.width, self.height = stream.codec_context.width, stream.codec_context.height
+        rate = stream.average_rate or stream.guessed_rate
+        self.fps = float(rate) if rate and 0 < rate < 1000 else DEFAULT_FPS
+        self.count = stream.frames or None
+        if self.width <= 0 or self.height <= 0:  # a stream FFmpeg found but could not decode a frame of
+            container.close()
+            served = " (served over HTTP, an mp4 needs its index first, +faststart, or range requests)" if self.network else ""
+            raise ScopeError(f"{path}: not a readable video (no decodable video stream{served})")
+        self.live = self.network and self.count is None
+        self.opened: av.container.InputContainer | None = container  # the first pass reads it: one connection, not two
+
+    def _open(self) -> av.container.InputContainer:
+        if not self.network:
+            return av.open(str(self.path))
+        return av.open(str(self.path), timeout=(STREAM_TIMEOUT, STREAM_TIMEOUT))  # RTSP: UDP, else TCP
+
+    def _decode(self, skip: int) -> Iterator[np.ndarray]:
+        """Frames from a fresh connection, the first `skip` decoded but not converted: a part
+        starts by decoding up to its first frame rather than seeking, which is not frame-exact
+        on every codec."""
+        container, self.opened = self.opened or self._open(), None
+        with container:
+            stream = container.streams.video[0]
+            stream.thread_type = "AUTO"  # decode on every core, frames still in order
+            for i, frame in enumerate(container.decode(stream)):
+                if i >= skip:
+                    yield frame.to_ndarray(format="bgr24")
 
     def __iter__(self) -> Iterator[np.ndarray]:
-        cap = cv2.VideoCapture(str(self.path))
+        done, dropped, tries = 0, 0, 0  # frames given, frames a live part dropped, reconnects in a row
+        while True:
+            error = ""
+            try:
+                for frame in self._decode(0 if self.live else self.first + done):
+                    if self.live and dropped < self.first:  # a live part drops its first seconds as they come
+                        dropped += 1
+                        continue
+                    if self.ended or (self.stop is not None and self.first + done >= self.stop):
+                        return
+                    done, tries = done + 1, 0  # a frame came: the connection works again
+                    yield frame
+                if self.count is None or done >= self.count:
+                    break  # the end of the video or stream
+                error = "the stream ended early"
+            except av.error.FFmpegError as exc:
+                error = str(exc)  # a corrupt packet or a lost connection: the frames before it stand
+            if not self.network or tries >= self.reconnect or self.ended:
+                break
+            tries += 1
+            wait = min(RECONNECT_WAIT * 2 ** (tries - 1), 8.0)
+            log.warning(f"{self.path}: lost at frame {self.first + done} ({error}); reconnecting in {wait:g} s "
+                        f"({tries} of {self.reconnect})")
+            time.sleep(wait)
+        if done == 0:
+            raise ScopeError(f"{self.path}: no frames could be decoded" + (f" from frame {self.first}" if self.first else ""))
+        if error and not self.ended:
+            of = f" of {self.first + self.count}" if self.count is not None else ""
+            why = f"connection lost: {error}" if self.network else "truncated or corrupt"
+            tried = f"; {self.reconnect} reconnects failed" if self.network and self.reconnect else ""
+            raise DecodeError(f"{self.path}: decoding stopped at frame {self.first + done}{of} ({why}{tried})")
+
+
+class CameraSource(FrameSource):
+    """A camera by index (`camera:0`), through OpenCV's capture backends (V4L2, AVFoundation,
+    Media Foundation): live, until Ctrl-C."""
+
+    live = True
+
+    def __init__(self, index: int, fps: float | None = None) -> None:
+        self.path, self.index = f"camera:{index}", index
+        cap = cv2.VideoCapture(index)
+        try:
+            if not cap.isOpened():
+                raise ScopeError(f"{self.path}: cannot open camera {index} (no such device, or it is in use)")
+            self.width = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH))
+            self.height = int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+            rate = cap.get(cv2.CAP_PROP_FPS)
+            self.fps = fps or (rate if 0 < rate < 1000 else DEFAULT_FPS)
+            self.count = None
+        finally:
+            cap.release()
+
+    def __iter__(self) -> Iterator[np.ndarray]:
+        cap = cv2.VideoCapture(self.index)
         done = 0
         try:
-            # a part: decode up to its first frame (grab, without converting) rather than seek,
-            # which is not frame-exact on every codec
-            reached = all(cap.grab() for _ in range(self.first))  # stops at the first frame that fails
-            while reached and (self.stop is None or self.first + done < self.stop):
+            while not self.ended and (self.stop is None or done < self.stop):
                 ok, frame = cap.read()
                 if not ok:
                     break
                 done += 1
-                yield as_bgr(frame)
+                if done > self.first:
+                    yield as_bgr(frame)
         finally:
             cap.release()
-        if done == 0:
-            raise ScopeError(f"{self.path}: no frames could be decoded" + (f" from frame {self.first}" if self.first else ""))
-        if self.count is not None and done < self.count:
-            raise DecodeError(f"{self.path}: decoding stopped at frame {self.first + done} of "
-                              f"{self.first + self.count} (truncated or corrupt)")
+        if done <= self.first:
+            raise ScopeError(f"{self.path}: the camera gave no frames")
+        if not self.ended and (self.stop is None or done < self.stop):
+            raise DecodeError(f"{self.path}: the camera stopped at frame {done}")
 
 
 class ImageFolderSource(FrameSource):
@@ -150,13 +264,31 @@ def frame_span(fps: float, start: float = 0.0, end: float | None = None,
     return first, stop
 
 
-def source_name(path: Path) -> str:
+def source_name(path: Path | str) -> str:
+    """What an input's outputs are named after: a file's stem, a folder's own name (the real
+    one for `.` or `..`), a stream URL's last path part (else its host), `camera0`."""
+    if isinstance(path, str) and is_stream(path):
+        if (index := camera_index(path)) is not None:
+            return f"camera{index}"
+        rest = path.split("://", 1)[1].split("?", 1)[0].rstrip("/")
+        host, _, where = rest.partition("/")
+        name = Path(where.rsplit("/", 1)[-1]).stem if where else host.rsplit("@", 1)[-1]
+        return re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("._") or "stream"
+    path = Path(path)
     if path.is_dir():
         return path.resolve().name or "frames"  # the root folder has no name
     return path.stem
 
 
-def open_source(path: str | Path, fps: float | None = None) -> FrameSource:
+def open_source(path: str | Path, fps: float | None = None, reconnect: int = 0) -> FrameSource:
+    """The source for an input: `camera:N`, a stream URL, a folder of frames, or a video."""
+    if isinstance(path, str) and (index := camera_index(path)) is not None:
+        return CameraSource(index, fps)
+    if isinstance(path, str) and is_stream(path):
+        source: FrameSource = VideoSource(path, reconnect)
+        if fps:
+            source.fps = fps
+        return source
     path = Path(path)
     if not path.exists():
         raise ScopeError(f"{path}: no such file or folder")
@@ -170,13 +302,14 @@ def open_source(path: str | Path, fps: float | None = None) -> FrameSource:
 
 def expand_inputs(args: list[str], stdin: TextIO | None = None) -> list[str]:
     """Command-line inputs to paths: `-` reads one path per line from stdin, globs expand
-    (sorted); anything else passes through, so a missing file fails as its own input."""
+    (sorted); anything else (a URL, camera:N) passes through, so a missing file fails as its
+    own input."""
     stdin = stdin or sys.stdin
     paths: list[str] = []
     for arg in args:
         if arg == "-":
             paths.extend(line.strip() for line in stdin if line.strip())
-        elif glob.has_magic(arg):
+        elif glob.has_magic(arg) and not is_stream(arg):  # a URL's "?" starts its query
             matches = sorted(glob.glob(arg, recursive=True))
             paths.extend(matches or [arg])
         else:

@@ -16,7 +16,8 @@ from scopecli.writers.background import BackgroundWriters
 from scopecli.writers.base import Clip, Writer
 from scopecli.writers.coco import CocoWriter
 from scopecli.writers.mot import MotWriter
-from scopecli.writers.video import VideoEncoderError, VideoWriter
+from scopecli.writers.encoder import VideoEncoderError
+from scopecli.writers.video import VideoWriter
 from scopecli.writers.visdrone import VisDroneWriter
 
 log = logging.getLogger("scope")
@@ -40,7 +41,7 @@ WRITERS: dict[str, Output] = {
 def open_writers(targets: dict[str, Path], clip: Clip) -> BackgroundWriters:
     """The per-frame writers for these targets, on a background thread (targets that are no
     writer's, the summary, are the caller's). Where the video encoder cannot take these frames
-    (MPEG-4 part 2 stops below 8192 px a side), the video is left out with a warning and the
+    (too wide for the codec), the video is left out with a warning and the
     box files are still written; `targets` loses its "video" entry then."""
     writers: list[Writer] = []
     try:

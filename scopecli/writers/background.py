@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import queue
 import threading
+import time
 from pathlib import Path
 
 from scopecli.core.files import AtomicFile, cannot_write, naming, publish
 from scopecli.core.result import FrameResult
 from scopecli.writers.base import Writer
+
+FLUSH_SECONDS = 2.0  # box rows reach the disk this often: a live stream's files grow as it runs
 
 
 class BackgroundWriters:
@@ -29,17 +32,22 @@ class BackgroundWriters:
         self.thread.start()
 
     def _run(self) -> None:
+        flushed = time.monotonic()
         while (item := self.queue.get()) is not None:
             if self.error is None:
+                flush = time.monotonic() - flushed >= FLUSH_SECONDS
                 for writer in self.writers:
                     try:
                         writer.write(item)
+                        if flush and hasattr(writer, "flush"):
+                            writer.flush()
                     except OSError as exc:
                         self.error = cannot_write(writer.target, exc)
                         break
                     except BaseException as exc:
                         self.error = exc
                         break
+                flushed = time.monotonic() if flush else flushed
 
     def write(self, result: FrameResult) -> None:
         if self.error is not None:

@@ -16,6 +16,7 @@ import numpy as np
 
 from scopecli.core.files import AtomicFile
 from scopecli.core.result import FrameResult
+from scopecli.writers.encoder import Encoding
 
 
 @dataclass(frozen=True)
@@ -28,6 +29,7 @@ class Clip:
     height: int
     fps: float
     video_width: int | None = None  # the annotated video's largest width; None or 0: the frames'
+    encoding: Encoding = Encoding()  # the annotated video's codec, quality and speed
 
 
 class Writer(Protocol):
@@ -54,6 +56,9 @@ class LineWriter:
     @property
     def target(self) -> Path:
         return self.file.target
+
+    def flush(self) -> None:
+        self.file.handle.flush()
 
     def finish(self) -> list[tuple[Path, Path]]:
         return self.file.finish()

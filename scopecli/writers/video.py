@@ -11,6 +11,7 @@ from scopecli.core.errors import ScopeError
 from scopecli.core.files import temporary_name
 from scopecli.core.result import FrameResult
 from scopecli.writers.base import Clip
+from scopecli.writers.encoder import Encoding, Mp4Encoder
 
 
 def _colour(track_id: int) -> tuple[int, int, int]:
@@ -42,51 +43,35 @@ def annotate(result: FrameResult, names: list[str], size: tuple[int, int] | None
 
 
 def video_size(width: int, height: int, max_width: int | None) -> tuple[int, int]:
-    """The annotated video's size: the frames', or scaled down to `max_width` (even sides, as
-    the encoder's 4:2:0 colour needs)."""
-    if not max_width or width <= max_width:
-        return width, height
-    return max_width // 2 * 2, max(2, round(height * max_width / width / 2) * 2)
-
-
-class VideoEncoderError(ScopeError):
-    """The encoder refused these frames (their size): a property of the input, not the disk."""
-
-
-def mp4_encoder(path: Path, fps: float, width: int, height: int, bitrate: int | None = None) -> cv2.VideoWriter:
-    """An MPEG-4 part 2 encoder (every OpenCV build has one); `bitrate` in bit/s caps the size."""
-    params = [cv2.VIDEOWRITER_PROP_BITRATE, int(bitrate)] if bitrate else []
-    writer = cv2.VideoWriter(str(path), cv2.CAP_FFMPEG, cv2.VideoWriter_fourcc(*"mp4v"), fps, (width, height), params)
-    if not writer.isOpened():
-        path.unlink(missing_ok=True)
-        raise VideoEncoderError(f"the video encoder cannot take {width}x{height} frames "
-                                "(MPEG-4 part 2 takes at most 8191 px a side)")
-    return writer
+    """The annotated video's size: the frames', or scaled down to `max_width`, with even sides
+    (the encoders' 4:2:0 colour needs them; an odd side loses one pixel)."""
+    if max_width and width > max_width:
+        return max_width // 2 * 2, max(2, round(height * max_width / width / 2) * 2)
+    return max(2, width // 2 * 2), max(2, height // 2 * 2)
 
 
 class VideoWriter:
-    """Annotated mp4, at most `max_width` wide (None or 0: the frames' size). The encoder reports
-    no write errors, so `finish` reads the file back: a video cut short by a full disk has no
-    index and does not open."""
+    """Annotated mp4, at most `max_width` wide (None or 0: the frames' size). `finish` reads
+    the file back and counts its frames: a video cut short is an error, not a result."""
 
     def __init__(self, target: Path, names: list[str], width: int, height: int, fps: float,
-                 max_width: int | None = None) -> None:
+                 max_width: int | None = None, encoding: Encoding = Encoding()) -> None:
         self.target, self.names = target, names
         self.temp = temporary_name(target)
         self.frames = 0
         self.size = video_size(width, height, max_width)
-        self.writer = mp4_encoder(self.temp, fps, *self.size)
+        self.encoder = Mp4Encoder(self.temp, fps, *self.size, encoding)
 
     @classmethod
     def open(cls, target: Path, clip: Clip) -> VideoWriter:
-        return cls(target, clip.names, clip.width, clip.height, clip.fps, clip.video_width)
+        return cls(target, clip.names, clip.width, clip.height, clip.fps, clip.video_width, clip.encoding)
 
     def write(self, result: FrameResult) -> None:
-        self.writer.write(annotate(result, self.names, self.size))
+        self.encoder.write(annotate(result, self.names, self.size))
         self.frames += 1
 
     def finish(self) -> list[tuple[Path, Path]]:
-        self.writer.release()
+        self.encoder.close()
         cap = cv2.VideoCapture(str(self.temp))
         count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) if cap.isOpened() else 0
         cap.release()
@@ -96,5 +81,4 @@ class VideoWriter:
         return [(self.temp, self.target)]
 
     def abort(self) -> None:
-        self.writer.release()
-        self.temp.unlink(missing_ok=True)
+        self.encoder.abort()
