@@ -30,6 +30,7 @@ import json
 import logging
 import os
 import re
+import shutil
 import signal
 import sys
 import threading
@@ -124,8 +125,11 @@ def sweep_partials(folder: Path) -> int:
     removed = 0
     for file in folder.glob(f".*{PARTIAL}*"):
         found = re.search(re.escape(PARTIAL) + r"(\d+)", file.name)
-        if found and int(found.group(1)) != os.getpid() and not _alive(int(found.group(1))) and file.is_file():
-            file.unlink(missing_ok=True)
+        if found and int(found.group(1)) != os.getpid() and not _alive(int(found.group(1))):
+            if file.is_dir() and not file.is_symlink():  # --save-frames' folder
+                shutil.rmtree(file, ignore_errors=True)
+            else:
+                file.unlink(missing_ok=True)
             removed += 1
     if removed:
         log.info(f"{folder}: removed {removed} unfinished file(s) of earlier runs that did not end")

@@ -221,7 +221,8 @@ ENCODING_OPTIONS = [
                                   "av1 13 (fastest) to 0 [10]."),
 ]
 # one --NAME/--no-NAME flag per registered writer
-OUTPUT_OPTIONS = [click.option(f"--{name}/--no-{name}", default=True, help=w.help) for name, w in WRITERS.items()]
+OUTPUT_OPTIONS = [click.option(f"--{w.flag or name}/--no-{w.flag or name}", name, default=w.default, help=w.help)
+                  for name, w in WRITERS.items()]
 TRACKER_OPTIONS = [
     click.option("--tracker", type=click.Choice(TRACKERS), default="flow", show_default=True,
                  help="flow: fast multi-object optical flow; csrt, kcf: OpenCV per-object trackers."),

@@ -213,8 +213,11 @@ def test_partial_files_of_dead_processes_are_swept_and_live_ones_kept(tmp_path):
     live = tmp_path / f".b.mot.partial-{os.getppid()}.txt"  # the process that runs these tests' parent
     for p in (stale, live):
         p.write_text("x")
-    assert sweep_partials(tmp_path) == 1
-    assert not stale.exists() and live.exists()
+    frames = tmp_path / f".a.partial-{gone.pid}"  # a --save-frames folder
+    frames.mkdir()
+    (frames / "0000001.jpg").write_bytes(b"x")
+    assert sweep_partials(tmp_path) == 2
+    assert not stale.exists() and not frames.exists() and live.exists()
 
 
 def _wait_for(pattern_dir: Path, proc: subprocess.Popen, timeout: float = 60) -> None:
@@ -281,3 +284,30 @@ def test_error_lines_never_share_a_line_with_the_progress_bar(tmp_path, detector
     messages = [line for line in shown if "scope:" in line]
     assert any("decoding stopped" in m for m in messages) and any("missing.mp4" in m for m in messages)
     assert all(m.startswith("scope: ") for m in messages), messages
+
+
+def test_save_frames_writes_the_images_the_coco_file_names_unannotated(tmp_path, detector):
+    from scopecli.sources.frames import VideoSource
+
+    clip = write_video(tmp_path / "clip.mp4", frames=4)
+    out = tmp_path / "out"
+    args = [clip, "-o", out, "--save-frames", "--video-width", "0"]  # a video at the frames' size draws in place
+    assert detect(args, detector).exit_code == 0
+    coco = json.loads((out / "clip.coco.json").read_text())
+    names = [image["file_name"] for image in coco["images"]]
+    assert names == [f"clip/{i:07d}.jpg" for i in range(1, 5)]
+    for name, frame in zip(names, VideoSource(clip)):
+        saved = cv2.imread(str(out / name))
+        assert cv2.PSNR(saved, frame) > 35  # the frame as decoded (JPEG 95), no boxes or badge on it
+    # run again: scope's own folder is replaced; a folder of that name scope did not write is kept
+    (out / "clip" / "0000001.jpg").write_bytes(b"old")
+    assert detect(args, detector).exit_code == 0
+    assert cv2.imread(str(out / "clip" / "0000001.jpg")) is not None
+    other = tmp_path / "other"
+    (other / "clip").mkdir(parents=True)
+    (other / "clip" / "mine.txt").write_text("keep")
+    result = detect([clip, "-o", other, "--save-frames"], detector)
+    assert result.exit_code == 0 and (other / "clip" / "mine.txt").read_text() == "keep"
+    renamed = f"{tmp_path.name}_clip"  # <parent>_<name>: the first free name
+    assert json.loads((other / f"{renamed}.coco.json").read_text())["images"][0]["file_name"] == f"{renamed}/0000001.jpg"
+    assert (other / renamed / "0000001.jpg").is_file()

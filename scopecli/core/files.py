@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import shutil
 from collections.abc import Iterator
 from pathlib import Path
 from typing import IO
@@ -26,8 +27,16 @@ def temporary_name(target: Path) -> Path:
 
 
 def publish(pairs: list[tuple[Path, Path]]) -> None:
+    """Rename each temporary file or folder onto its target. A folder cannot be renamed onto
+    a folder that holds files, so the old one is moved aside first and removed after."""
     for temp, target in pairs:
-        os.replace(temp, target)
+        if temp.is_dir() and target.is_dir():
+            old = temporary_name(target.with_name(target.name + ".old"))
+            os.replace(target, old)
+            os.replace(temp, target)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(temp, target)
 
 
 def cannot_write(target: Path, exc: BaseException) -> ScopeError:

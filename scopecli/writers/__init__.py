@@ -14,9 +14,10 @@ from pathlib import Path
 
 from scopecli.writers.background import BackgroundWriters
 from scopecli.writers.base import Clip, Writer
-from scopecli.writers.coco import CocoWriter
+from scopecli.writers.coco import COCO_SUFFIX, CocoWriter
 from scopecli.writers.mot import MotWriter
 from scopecli.writers.encoder import VideoEncoderError
+from scopecli.writers.frames import FramesWriter
 from scopecli.writers.video import VideoWriter
 from scopecli.writers.visdrone import VisDroneWriter
 
@@ -28,12 +29,17 @@ class Output:
     suffix: str  # the file's name is the input's name plus this
     help: str  # the help of its --NAME/--no-NAME flag
     open: Callable[[Path, Clip], Writer]
+    default: bool = True  # written unless --no-NAME
+    flag: str | None = None  # the flag's NAME, where it is not the key
 
 
 WRITERS: dict[str, Output] = {
     "mot": Output(".mot.txt", "Write <name>.mot.txt.", MotWriter.open),
     "visdrone": Output(".visdrone.txt", "Write <name>.visdrone.txt.", VisDroneWriter.open),
-    "coco": Output(".coco.json", "Write <name>.coco.json.", CocoWriter.open),
+    "coco": Output(COCO_SUFFIX, "Write <name>.coco.json.", CocoWriter.open),
+    # before the video: it draws on the frame when it keeps the frame's size
+    "frames": Output("", "Save each frame as <name>/0000001.jpg ..., the images <name>.coco.json names.",
+                     FramesWriter.open, default=False, flag="save-frames"),
     "video": Output(".mp4", "Write the annotated <name>.mp4.", VideoWriter.open),
 }
 

@@ -9,14 +9,17 @@ from typing import IO
 from scopecli.core.files import AtomicFile
 from scopecli.core.result import FrameResult
 from scopecli.writers.base import Clip, xywh
+from scopecli.writers.frames import frame_file
+
+COCO_SUFFIX = ".coco.json"
 
 
 class CocoWriter:
     """A COCO dataset: one image per frame, the tracks as annotations in results form
     (`score`, `track_id`), so `COCO(path)` loads it and `loadRes(d["annotations"])` scores it.
     Each annotation has an empty `segmentation`, as tools that read COCO boxes expect. The image
-    `file_name`s (`<video>/<frame:07d>.jpg`) are virtual: no frames are written, they name the
-    video and the 1-based frame.
+    `file_name`s (`<name>/<frame:07d>.jpg`, `name` the outputs' name) are the files
+    `--save-frames` writes; without it they are virtual, naming the video and the 1-based frame.
 
     Images and annotations stream into two temporary parts, joined by `finish`.
     """
@@ -30,13 +33,13 @@ class CocoWriter:
 
     @classmethod
     def open(cls, target: Path, clip: Clip) -> CocoWriter:
-        return cls(target, clip.names, clip.width, clip.height, clip.name)
+        return cls(target, clip.names, clip.width, clip.height, target.name.removesuffix(COCO_SUFFIX))
 
     def write(self, result: FrameResult) -> None:
         image_id = result.index + 1
         sep = "," if image_id > 1 else ""
         self.images.handle.write(sep + json.dumps({
-            "id": image_id, "file_name": f"{self.video}/{image_id:07d}.jpg",
+            "id": image_id, "file_name": f"{self.video}/{frame_file(result.index)}",
             "width": self.size[0], "height": self.size[1], "frame_index": result.index,
         }))
         t = result.tracks
