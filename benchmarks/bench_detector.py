@@ -6,7 +6,8 @@ video) and HIT-UAV val (139 thermal frames, 640x512). Each frame is scored twice
 detector: as `tiles` runs it (the auto grid's native tiles for that detector's input, boxes
 merged back into the frame), and whole (letterboxed into the network input). AP@0.5 is
 class-agnostic over all labelled vehicles; YOLOX-Nano keeps its car, truck and bus classes,
-merged. Latency: median per call on one core at each model's default threshold (0.5 named
+merged; the per-class column scores each dataset category the detector names against that
+class's detections (on tiles), as VisDrone-style benchmarks do. Latency: median per call on one core at each model's default threshold (0.5 named
 in the shipped model, 0.25 for YOLOX), resize and NMS included, and of the network alone;
 both detectors in the same run.
 Data: KIT AIS Data Set (CC-BY 3.0); DJI images by Yauhen Kharuzhy and the Minsk OSM
@@ -28,7 +29,7 @@ import numpy as np
 from scopecli.core.truth import FrameTruth
 from scopecli.data.datasets import open_dataset
 from scopecli.detectors.onnx import OnnxDetector
-from scopecli.evaluate.metrics import coco_ap
+from scopecli.evaluate.metrics import coco_ap, per_class_ap50
 from scopecli.pipeline import GridSpec, detect_regions
 
 REPO = Path(__file__).resolve().parents[1]
@@ -52,10 +53,13 @@ def views(image: np.ndarray, detector: OnnxDetector, tiles: bool) -> list[tuple[
     return GridSpec(tile=detector.size).build(w, h, "frame", check=False).tiles if tiles else [(0, 0, w, h)]
 
 
-def ap50(detector: OnnxDetector, data: list[tuple[str, np.ndarray, FrameTruth]], tiles: bool) -> float:
-    """AP@0.5 over all frames, detected on the auto grid's tiles (merged) or whole."""
+def ap50(detector: OnnxDetector, data: list[tuple[str, np.ndarray, FrameTruth]],
+         tiles: bool) -> tuple[float, dict[str, float]]:
+    """AP@0.5 over all frames, detected on the auto grid's tiles (merged) or whole: class-agnostic,
+    and per dataset category the detector names."""
     found = [detect_regions(image, views(image, detector, tiles), detector) for _, image, _ in data]
-    return coco_ap([t for _, _, t in data], found)["AP50"]
+    truth = [t for _, _, t in data]
+    return coco_ap(truth, found)["AP50"], per_class_ap50(truth, found, detector.names)
 
 
 def latency_ms(detector: OnnxDetector, data: list[tuple[str, np.ndarray, FrameTruth]], tiles: bool) -> float:
@@ -96,15 +100,18 @@ def main() -> None:
     }
     print(f"held-out frames: {', '.join(f'{k} ({v})' for k, v in by_seq.items())}; "
           f"{sum(len(t.xyxy) for _, _, t in data)} vehicles\n")
-    print("| detector | input | AP@0.5 auto-grid tiles | AP@0.5 full frames | ms per tile (1 core) | ms per full frame | ms network alone |")
-    print("|---|---|---|---|---|---|---|")
+    print("| detector | input | AP@0.5 auto-grid tiles | per class (tiles) | AP@0.5 full frames | ms per tile (1 core) "
+          "| ms per full frame | ms network alone |")
+    print("|---|---|---|---|---|---|---|---|")
     rows = []
     for name, kwargs in detectors.items():
         scoring, timing = OnnxDetector(conf=args.conf, threads=1, **kwargs), OnnxDetector(threads=1, **kwargs)
         for seq in [None, *by_seq]:
             subset = [d for d in data if seq is None or d[0] == seq]
+            tiles, per_class = ap50(scoring, subset, True)
             row = {"detector": name, "frames": seq or "all", "input": f"{scoring.size[0]}x{scoring.size[1]}",
-                   "ap50_tiles": round(ap50(scoring, subset, True), 4), "ap50_full_frames": round(ap50(scoring, subset, False), 4)}
+                   "ap50_tiles": round(tiles, 4), "ap50_per_class_tiles": {k: round(v, 4) for k, v in per_class.items()},
+                   "ap50_full_frames": round(ap50(scoring, subset, False)[0], 4)}
             if seq is None:
                 row.update(ms_per_tile=round(latency_ms(timing, subset, True), 2),
                            ms_per_full_frame=round(latency_ms(timing, subset, False), 2),
@@ -112,7 +119,8 @@ def main() -> None:
             rows.append(row)
             speed = (f"{row['ms_per_tile']:.1f} | {row['ms_per_full_frame']:.1f} | {row['ms_network']:.1f}" if seq is None
                      else " | | ")
-            print(f"| {name if seq is None else '  ' + seq} | {row['input']} | {row['ap50_tiles']:.3f} | "
+            classes = ", ".join(f"{k} {v:.3f}" for k, v in per_class.items()) or "-"
+            print(f"| {name if seq is None else '  ' + seq} | {row['input']} | {row['ap50_tiles']:.3f} | {classes} | "
                   f"{row['ap50_full_frames']:.3f} | {speed} |")
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1) + "\n")

@@ -1,11 +1,12 @@
 """Video encoding and decoding on `scope synth` frames at 1080p and 4K: what the annotated
 video and the frame source cost through each encoder and reader.
 
-    python benchmarks/bench_video.py [--frames 120]
+    python benchmarks/bench_video.py [--frames 120] [--repeats 3]
 
 Prints, per size and encoder, frames per second, file size (MB per minute at 30 fps) and
 quality (PSNR of the decoded frames against the rendered ones, dB), and the decode speed of
-OpenCV's reader and of scope's (`VideoSource`, PyAV) on that file. The encoders: OpenCV's
+OpenCV's reader and of scope's (`VideoSource`, PyAV) on that file (median of `--repeats`
+decodes, the two readers taking turns). The encoders: OpenCV's
 MPEG-4 part 2 at its default rate (what scope wrote before), then scope's own `Mp4Encoder`
 settings. Each runs on one thread of the pipeline's two cores, so these are upper bounds for
 the writer thread and the decode thread.
@@ -78,6 +79,7 @@ def decode_scope(path: Path) -> tuple[float, int]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--frames", type=int, default=120)
+    parser.add_argument("--repeats", type=int, default=3, help="decodes of each file per reader (median)")
     args = parser.parse_args()
     print("| size | encoder | encode fps | MB per minute | PSNR dB | OpenCV decode fps | scope (PyAV) decode fps |")
     print("|---|---|---|---|---|---|---|")
@@ -90,7 +92,9 @@ def main() -> None:
                 path = Path(tmp) / f"{w}-{k}.mp4"
                 seconds = encode(path)
                 mb_per_minute = path.stat().st_size / 1e6 * 30 * 60 / len(frames)
-                (cv_s, cv_n), (av_s, av_n) = decode_opencv(path), decode_scope(path)
+                decodes = [(decode_opencv(path), decode_scope(path)) for _ in range(args.repeats)]  # interleaved
+                cv_s, av_s = (float(np.median([d[k][0] for d in decodes])) for k in (0, 1))
+                cv_n, av_n = decodes[0][0][1], decodes[0][1][1]
                 assert cv_n == av_n == len(frames), (name, cv_n, av_n)
                 quality = np.mean([cv2.PSNR(a, b) for a, b in zip(frames, VideoSource(path))])
                 print(f"| {w}x{h} | {name} | {len(frames) / seconds:.0f} | {mb_per_minute:.0f} | {quality:.1f} | "
