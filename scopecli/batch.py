@@ -102,6 +102,10 @@ def identity(path: Path | str) -> dict[str, object]:
     return {"path": str(real)}
 
 
+def summary_text(record: dict[str, object]) -> str:
+    return json.dumps(record, indent=2) + "\n"
+
+
 def _read_summary(path: Path) -> dict | None:
     try:
         data = json.loads(path.read_text())
@@ -140,11 +144,14 @@ class Batch:
     """One `detect` invocation: the stages, the output folder, and the rules above."""
 
     def __init__(self, output: Path, stages: Stages, outputs: list[str], settings: dict[str, object],
-                 skip_existing: bool = False, quiet: bool = False, interrupt: Interrupt | None = None) -> None:
+                 skip_existing: bool = False, quiet: bool = False, interrupt: Interrupt | None = None,
+                 sweep: bool = True) -> None:
         self.output, self.stages, self.outputs = output, stages, outputs
         self.settings, self.skip_existing, self.quiet = settings, skip_existing, quiet
         self.interrupt = interrupt or Interrupt()
-        sweep_partials(output)
+        self.on_frame: Callable[[int], object] | None = None  # called with the frame count after each frame
+        if sweep:
+            sweep_partials(output)
 
     def _targets(self, name: str) -> dict[str, Path]:
         return {k: self.output / f"{name}{OUTPUT_SUFFIXES[k]}" for k in self.outputs}
@@ -196,6 +203,19 @@ class Batch:
         same = all(summary.get(k) == v for k, v in fingerprint.items())
         return same and all(p.exists() for p in item.targets.values())
 
+    def run(self, items: list[Item]) -> Iterator[dict[str, object]]:
+        """Every input in turn, here (`cluster.run` is the other executor)."""
+        for item in items:
+            yield self.process(item)
+
+    def skip_record(self, item: Item) -> dict[str, object] | None:
+        """The record of an input `--skip-existing` skips, else None. A stream or camera is
+        never skipped: what it shows now is not what it showed."""
+        if not self.skip_existing or is_stream(item.path) or not self._complete(item, self._fingerprint(Path(item.path))):
+            return None
+        log.info(f"{item.path}: outputs complete for these settings, skipped")
+        return {"input": item.path, "status": "skipped", "outputs": {k: str(p) for k, p in item.targets.items()}}
+
     def process(self, item: Item) -> dict[str, object]:
         """Run one input; the JSON record of what happened (also its summary file)."""
         self.interrupt.check()
@@ -207,9 +227,8 @@ class Batch:
             log.error(str(exc))
             return {**record, "status": "failed", "error": str(exc)}
         fingerprint = self._fingerprint(source.path)
-        if self.skip_existing and not source.live and self._complete(item, fingerprint):
-            log.info(f"{item.path}: outputs complete for these settings, skipped")
-            return {**record, "status": "skipped", "outputs": {k: str(p) for k, p in item.targets.items()}}
+        if (skipped := self.skip_record(item)) is not None:
+            return skipped
         targets = dict(item.targets)
         stats = pipeline.RunStats()
         bar = tqdm(total=source.count, desc=source.name, unit="frame", file=sys.stderr, disable=self.quiet, leave=False)
@@ -225,6 +244,8 @@ class Batch:
                 else:
                     self.interrupt.check()  # a signal stops the run here, between frames
                 bar.update(1)
+                if self.on_frame is not None:
+                    self.on_frame(s.frames)
                 if s.frames % 10 == 0:
                     bar.set_postfix(fps=f"{s.frames / max(s.wall, 1e-9):.1f}", key=f"{s.keyframes / s.frames:.2f}")
 
@@ -242,7 +263,7 @@ class Batch:
             record.update(outputs={k: str(p) for k, p in targets.items()}, policy=self.settings["policy"],
                           detector=self.settings["detector"]["path"], tracker=self.settings["tracker"],
                           **fingerprint, **stats.summary())
-            summary = {targets[SUMMARY]: json.dumps(record, indent=2) + "\n"} if SUMMARY in targets else {}
+            summary = {targets[SUMMARY]: summary_text(record)} if SUMMARY in targets else {}
             writers.commit(summary)
         except BaseException as exc:
             if writers is not None:

@@ -8,12 +8,13 @@ import logging
 import sys
 import tempfile
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import click
 from tqdm import tqdm
 
-from scopecli import __version__, api, batch, configfile, pipeline
+from scopecli import __version__, api, batch, cluster, configfile, pipeline
 from scopecli.core.defaults import DETECTOR_INPUT, OBS_SIZE_TEXT
 from scopecli.core.errors import ScopeError
 from scopecli.core.grid import parse_grid, parse_size
@@ -254,11 +255,15 @@ def build_tracker(o: dict) -> Tracker:
     return api.build_tracker(o["tracker"], o["match_iou"], o["max_misses"], o["max_lost"])
 
 
+def _given(ctx: click.Context) -> frozenset[str]:
+    """The view options the user set on the command line or in a config, not left at default."""
+    return frozenset(k for k in ("grid", "obs_size") if ctx.get_parameter_source(k).name != "DEFAULT")
+
+
 def view_settings(ctx: click.Context, o: dict, policy: object, tile: tuple[int, int],
                   strict_grid: bool = True) -> tuple[pipeline.GridSpec, tuple[int, int]]:
     """`api.view` with what the user set on the command line or in a config."""
-    given = frozenset(k for k in ("grid", "obs_size") if ctx.get_parameter_source(k).name != "DEFAULT")
-    return api.view(policy, o["grid"], o["overlap"], tile, o["obs_size"], given, strict_grid)
+    return api.view(policy, o["grid"], o["overlap"], tile, o["obs_size"], _given(ctx), strict_grid)
 
 
 def _unused_policy_model(o: dict, learned: bool) -> None:
@@ -295,6 +300,16 @@ def _unused_policy_model(o: dict, learned: bool) -> None:
 @click.option("--summary/--no-summary", default=True, help="Write <name>.summary.json.")
 @click.option("--skip-existing", is_flag=True,
               help="Skip inputs whose outputs are complete for the same input, models and options (see the summary).")
+@click.option("--workers", type=click.IntRange(1), help="Run the inputs in parallel on a local Ray of this many CPUs "
+              "(pip install 'scope-aerial[ray]').")
+@click.option("--ray", "ray_address", metavar="ADDRESS", help="Run the inputs on an existing Ray cluster "
+              "(auto: the RAY_ADDRESS environment variable).")
+@click.option("--task-cpus", type=click.FloatRange(0, min_open=True), default=1.0, show_default=True,
+              help="CPUs each input's task asks Ray for; the detector's threads follow it.")
+@click.option("--task-gpus", type=click.FloatRange(0), default=0.0, show_default=True,
+              help="GPUs (a fraction) each task asks Ray for, with --device cuda.")
+@click.option("--return-outputs", is_flag=True, help="Workers send the files back and this process writes them "
+              "(a cluster without storage the workers share).")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar or log lines; errors still go to stderr.")
 @click.pass_context
 def detect(ctx: click.Context, inputs: tuple[str, ...], output: Path, quiet: bool, **o: object) -> None:
@@ -307,16 +322,22 @@ def detect(ctx: click.Context, inputs: tuple[str, ...], output: Path, quiet: boo
     130: interrupted (Ctrl-C or SIGTERM; unfinished files are removed).
     """
     _setup_logging(quiet)
+    where = cluster.Cluster(o.pop("workers"), o.pop("ray_address"), o.pop("task_cpus"), o.pop("task_gpus"),
+                            o.pop("return_outputs"))
+    if where.workers or where.address:
+        cluster.need_ray()
+    elif where.return_outputs:
+        raise ScopeError("--return-outputs goes with --workers or --ray")
     with batch.Interrupt().installed() as interrupt:
         try:
-            runner, items = _detect_batch(ctx, list(inputs), output, quiet, o, interrupt)
+            job, runner, items = _detect_batch(ctx, list(inputs), output, quiet, o, interrupt)
         except KeyboardInterrupt:
             click.echo("scope: interrupted", err=True)
             ctx.exit(EXIT_INTERRUPTED)
         failed = 0
+        records = cluster.run(job, runner, items, where, interrupt) if where.workers or where.address else runner.run(items)
         try:
-            for item in items:
-                record = runner.process(item)
+            for record in records:
                 click.echo(json.dumps(record))
                 failed += record["status"] in ("failed", "partial")
             interrupt.check()  # a live input that a signal ended was the last one
@@ -328,45 +349,68 @@ def detect(ctx: click.Context, inputs: tuple[str, ...], output: Path, quiet: boo
 
 # Options that do not change what `detect` writes, left out of the settings a summary records.
 _NOT_SETTINGS = {"detector", "policy_model", "labels", "device", "providers", "threads", "skip_existing", "camera",
-                 "reconnect",
+                 "reconnect", "workers", "ray_address", "task_cpus", "task_gpus", "return_outputs",
                  *batch.OUTPUT_SUFFIXES}
 
 
+@dataclass(frozen=True)
+class DetectJob:
+    """What a `scope detect` run is built from: its options, which of them the user set (not
+    their defaults), the output folder. Plain data, so a Ray worker builds the same stages and
+    batch runner from it as this process does."""
+
+    o: dict
+    given: frozenset[str]
+    output: Path
+    quiet: bool = False
+
+    def stages(self) -> tuple[batch.Stages, dict[str, object]]:
+        """The stages every input runs through, and the settings its summary records; models
+        and options are checked here, each failure one line."""
+        o = self.o
+        detector = build_detector(o, o["detector"])
+        policy_options = _policy_options(o, detector.size)
+        policy = make_policy(o["policy"], **policy_options)
+        grid, obs_size = api.view(policy, o["grid"], o["overlap"], detector.size, o["obs_size"], self.given)
+        _unused_policy_model(o, hasattr(policy, "obs_size"))
+        models = {"detector": detector.path, "policy_model": getattr(policy, "path", None),
+                  "labels": Path(o["labels"]) if o["labels"] else None}
+        settings = {k: ({"path": str(v), "sha256": batch.sha256(v)} if v is not None else None) for k, v in models.items()}
+        settings.update({k: v for k, v in sorted(o.items()) if k not in _NOT_SETTINGS},
+                        grid=grid.label, overlap=grid.overlap, obs_size=f"{obs_size[0]}x{obs_size[1]}",
+                        conf=detector.conf)
+        built = [policy]  # the first input runs the policy built here; the others get fresh ones
+
+        def fresh_policy() -> Policy:
+            return built.pop() if built else make_policy(o["policy"], **policy_options)
+
+        encoding = Encoding(o["codec"], o["crf"], o["preset"])
+        return batch.Stages(detector, detector.names, fresh_policy, lambda: build_tracker(o), grid, obs_size, o["fps"],
+                            o["video_width"], (o["start"], o["end"], o["max_frames"]), encoding, o["reconnect"]), settings
+
+    def runner(self, stages: batch.Stages, settings: dict[str, object], interrupt: batch.Interrupt | None = None,
+               sweep: bool = True) -> batch.Batch:
+        outputs = [k for k in batch.OUTPUT_SUFFIXES if self.o[k]]
+        return batch.Batch(self.output, stages, outputs, settings, self.o["skip_existing"], self.quiet, interrupt, sweep)
+
+
 def _detect_batch(ctx: click.Context, inputs: list[str], output: Path, quiet: bool, o: dict,
-                  interrupt: batch.Interrupt) -> tuple[batch.Batch, list[batch.Item]]:
+                  interrupt: batch.Interrupt) -> tuple[DetectJob, batch.Batch, list[batch.Item]]:
     """Everything checked before the first frame: inputs, output folder, models, options,
     output names."""
     paths = expand_inputs(inputs) + [f"camera:{index}" for index in o["camera"]]
     if not paths:
         raise ScopeError("no inputs given (pass files, folders, globs, stream URLs, camera:N, or - for stdin)")
-    detector = build_detector(o, o["detector"])
-    policy_options = _policy_options(o, detector.size)
-    policy = make_policy(o["policy"], **policy_options)
-    grid, obs_size = view_settings(ctx, o, policy, detector.size)
-    _unused_policy_model(o, hasattr(policy, "obs_size"))
-    if (warning := check_opencv(o["tracker"])) is not None:
-        log.warning(warning)
-    models = {"detector": detector.path, "policy_model": getattr(policy, "path", None),
-              "labels": Path(o["labels"]) if o["labels"] else None}
-    settings = {k: ({"path": str(v), "sha256": batch.sha256(v)} if v is not None else None) for k, v in models.items()}
-    settings.update({k: v for k, v in sorted(o.items()) if k not in _NOT_SETTINGS},
-                    grid=grid.label, overlap=grid.overlap, obs_size=f"{obs_size[0]}x{obs_size[1]}",
-                    conf=detector.conf)
-    built = [policy]  # the first input runs the policy built here; the others get fresh ones
-
-    def fresh_policy() -> Policy:
-        return built.pop() if built else make_policy(o["policy"], **policy_options)
-
     if o["end"] is not None and o["end"] <= o["start"]:
         raise ScopeError(f"--end {o['end']:g} must come after --start {o['start']:g}")
-    encoding = Encoding(o["codec"], o["crf"], o["preset"])
-    stages = batch.Stages(detector, detector.names, fresh_policy, lambda: build_tracker(o), grid, obs_size, o["fps"],
-                          o["video_width"], (o["start"], o["end"], o["max_frames"]), encoding, o["reconnect"])
+    job = DetectJob(o, _given(ctx), output, quiet)
+    stages, settings = job.stages()
+    if (warning := check_opencv(o["tracker"])) is not None:
+        log.warning(warning)
     _prepare_output(output)
     interrupt.check()
-    runner = batch.Batch(output, stages, [k for k in batch.OUTPUT_SUFFIXES if o[k]], settings, o["skip_existing"], quiet,
-                         interrupt)
-    return runner, runner.plan(paths)
+    runner = job.runner(stages, settings, interrupt)
+    return job, runner, runner.plan(paths)
 
 
 SYNTH_EXAMPLES = """

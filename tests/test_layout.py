@@ -8,7 +8,7 @@ import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "scopecli"
 STAGES = ("sources", "detectors", "policies", "tracking", "writers")
-ABOVE_STAGES = ("cli", "batch", "evaluate", "training")
+ABOVE_STAGES = ("cli", "batch", "cluster", "evaluate", "training")
 
 
 def module_name(path: Path) -> str:
@@ -48,6 +48,17 @@ def test_the_modules_are_found():
 def test_only_training_imports_the_training_libraries(heavy):
     users = {m for m, names in MODULES.items() if any(n == heavy or n.startswith(heavy + ".") for n in names)}
     assert users and all(part(m) == "training" for m in users), sorted(users)
+
+
+def test_ray_is_imported_only_by_the_cluster_executor_and_only_when_it_runs():
+    import subprocess
+    import sys
+
+    users = {m for m, names in MODULES.items() if any(n == "ray" or n.startswith("ray.") for n in names)}
+    assert users == {"scopecli.cluster"}
+    loaded = subprocess.run([sys.executable, "-c", "import sys, scopecli.cli; print('ray' in sys.modules)"],
+                            capture_output=True, text=True, check=True)
+    assert loaded.stdout.strip() == "False"  # `scope detect` without --workers or --ray never loads it
 
 
 def test_core_imports_nothing_of_the_package_but_itself():

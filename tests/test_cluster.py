@@ -1,0 +1,113 @@
+"""`scope detect --workers N` on a real local Ray: the same files as a sequential run, a worker
+killed mid-task retried, a bad input failing alone, files returned to the driver."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import pytest
+from click.testing import CliRunner
+
+from scopecli.cli import main
+from scopecli.cluster import KILL_ONCE
+from scopecli.data.synth import ProceduralScene, write_video
+
+pytest.importorskip("ray", reason="Ray (the 'ray' extra, in the test extra) is not installed")
+
+BOX_FILES = (".mot.txt", ".visdrone.txt", ".coco.json")
+
+
+@pytest.fixture(scope="module")
+def clips(tmp_path_factory):
+    root = tmp_path_factory.mktemp("clips")
+    for seed in (1, 2, 3):
+        write_video(str(root / f"flight{seed}.mp4"), ProceduralScene(320, 240, 6, seed=seed, size_range=(20, 30)), 20,
+                    fps=10)
+    (root / "notes.mp4").write_text("not a video")
+    return root
+
+
+def detect(args, detector, env=None):
+    args = [str(a) for a in args]
+    return CliRunner().invoke(main, ["detect", *args, "--policy", "round-robin:4", "--detector", str(detector), "-q"],
+                              env=env)
+
+
+def records(result):
+    return [json.loads(line) for line in result.stdout.splitlines() if line.startswith("{")]
+
+
+@pytest.fixture(scope="module")
+def sequential(clips, detector, tmp_path_factory):
+    out = tmp_path_factory.mktemp("sequential")
+    assert detect([*sorted(clips.glob("flight*.mp4")), "-o", out], detector).exit_code == 0
+    return out
+
+
+def same_box_files(a, b, names=("flight1", "flight2", "flight3")):
+    return all((a / f"{n}{s}").read_bytes() == (b / f"{n}{s}").read_bytes() for n in names for s in BOX_FILES)
+
+
+def test_workers_give_the_sequential_files_and_a_bad_input_fails_alone(clips, detector, sequential, tmp_path):
+    inputs = [*sorted(clips.glob("flight*.mp4")), clips / "notes.mp4"]
+    result = detect([*inputs, "-o", tmp_path, "--workers", "2"], detector)
+    assert result.exit_code == 1  # the bad input
+    by_input = {os.path.basename(r["input"]): r for r in records(result)}
+    assert {k: r["status"] for k, r in by_input.items()} == {"flight1.mp4": "ok", "flight2.mp4": "ok", "flight3.mp4": "ok",
+                                                           "notes.mp4": "failed"}
+    assert "notes.mp4: not a readable video" in by_input["notes.mp4"]["error"]
+    assert same_box_files(sequential, tmp_path)
+    assert not list(tmp_path.glob("notes*")) and not list(tmp_path.glob(".*"))
+    again = detect([*inputs[:3], "-o", tmp_path, "--workers", "2", "--skip-existing"], detector)
+    assert [r["status"] for r in records(again)] == ["skipped"] * 3
+
+
+def test_a_worker_killed_mid_task_is_retried_and_the_outputs_are_complete(clips, detector, sequential, tmp_path):
+    marker = tmp_path / "killed"
+    out = tmp_path / "out"
+    result = detect([*sorted(clips.glob("flight*.mp4")), "-o", out, "--workers", "2"], detector,
+                    env={KILL_ONCE: str(marker)})
+    assert result.exit_code == 0, result.output
+    assert marker.exists()  # one worker did die, three frames into its input
+    assert [r["status"] for r in records(result)] == ["ok"] * 3
+    assert same_box_files(sequential, out)
+    assert not list(out.glob(".*"))  # what the killed worker had begun is gone
+
+
+def test_returned_outputs_are_committed_by_the_driver(clips, detector, sequential, tmp_path):
+    result = detect([*sorted(clips.glob("flight*.mp4")), "-o", tmp_path, "--workers", "2", "--return-outputs",
+                     "--save-frames"], detector)
+    assert result.exit_code == 0, result.output
+    assert same_box_files(sequential, tmp_path)
+    summary = json.loads((tmp_path / "flight2.summary.json").read_text())
+    assert summary["outputs"]["mot"] == str(tmp_path / "flight2.mot.txt") and summary["status"] == "ok"
+    assert len(list((tmp_path / "flight2").glob("*.jpg"))) == 20
+    assert not list(tmp_path.glob(".*"))
+
+
+def test_return_outputs_without_a_cluster_is_refused(clips, detector, tmp_path):
+    result = detect([clips / "flight1.mp4", "-o", tmp_path, "--return-outputs"], detector)
+    assert result.exit_code == 2 and "--return-outputs goes with --workers or --ray" in result.stderr
+
+
+def test_ctrl_c_on_the_driver_cancels_the_tasks_and_leaves_no_partial_files(detector, tmp_path):
+    import signal
+    import subprocess
+    import time
+
+    for seed in (1, 2):
+        write_video(str(tmp_path / f"long{seed}.mp4"), ProceduralScene(320, 240, 6, seed=seed), 400, fps=10)
+    out = tmp_path / "out"
+    run = subprocess.Popen(["scope", "detect", str(tmp_path / "long1.mp4"), str(tmp_path / "long2.mp4"), "-o", str(out),
+                            "--workers", "2", "--policy", "round-robin:4", "--detector", str(detector), "-q"],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while not (out.is_dir() and any(".partial-" in p.name for p in out.iterdir())) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert time.monotonic() < deadline, "no task started writing"
+    run.send_signal(signal.SIGINT)
+    stdout, stderr = run.communicate(timeout=120)
+    assert run.returncode == 130, stderr
+    assert "interrupted" in stderr and stdout == ""
+    assert list(out.iterdir()) == []  # neither input finished: nothing of either, no temporary file
