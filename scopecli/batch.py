@@ -193,7 +193,7 @@ class Batch:
             items.append(Item(path, self._targets(name)))
         return items
 
-    def _fingerprint(self, source: Path | str) -> dict[str, object]:
+    def fingerprint(self, source: Path | str) -> dict[str, object]:
         return {"source": identity(source), "settings": self.settings}
 
     def _complete(self, item: Item, fingerprint: dict[str, object]) -> bool:
@@ -211,10 +211,17 @@ class Batch:
     def skip_record(self, item: Item) -> dict[str, object] | None:
         """The record of an input `--skip-existing` skips, else None. A stream or camera is
         never skipped: what it shows now is not what it showed."""
-        if not self.skip_existing or is_stream(item.path) or not self._complete(item, self._fingerprint(Path(item.path))):
+        if not self.skip_existing or is_stream(item.path) or not self._complete(item, self.fingerprint(Path(item.path))):
             return None
         log.info(f"{item.path}: outputs complete for these settings, skipped")
         return {"input": item.path, "status": "skipped", "outputs": {k: str(p) for k, p in item.targets.items()}}
+
+    def done_record(self, targets: dict[str, Path], fingerprint: dict[str, object],
+                    stats: pipeline.RunStats) -> dict[str, object]:
+        """What the record of an input that ran says besides its status."""
+        return {"outputs": {k: str(p) for k, p in targets.items()}, "policy": self.settings["policy"],
+                "detector": self.settings["detector"]["path"], "tracker": self.settings["tracker"],
+                **fingerprint, **stats.summary()}
 
     def process(self, item: Item) -> dict[str, object]:
         """Run one input; the JSON record of what happened (also its summary file)."""
@@ -226,7 +233,7 @@ class Batch:
         except ScopeError as exc:
             log.error(str(exc))
             return {**record, "status": "failed", "error": str(exc)}
-        fingerprint = self._fingerprint(source.path)
+        fingerprint = self.fingerprint(source.path)
         if (skipped := self.skip_record(item)) is not None:
             return skipped
         targets = dict(item.targets)
@@ -260,9 +267,7 @@ class Batch:
                 log.error(f"{exc}; kept the {stats.frames} frames done")
             if source.ended:
                 record["ended"] = "interrupted"  # by Ctrl-C or SIGTERM, as a live input ends
-            record.update(outputs={k: str(p) for k, p in targets.items()}, policy=self.settings["policy"],
-                          detector=self.settings["detector"]["path"], tracker=self.settings["tracker"],
-                          **fingerprint, **stats.summary())
+            record.update(self.done_record(targets, fingerprint, stats))
             summary = {targets[SUMMARY]: summary_text(record)} if SUMMARY in targets else {}
             writers.commit(summary)
         except BaseException as exc:

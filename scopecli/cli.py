@@ -308,6 +308,8 @@ def _unused_policy_model(o: dict, learned: bool) -> None:
               help="CPUs each input's task asks Ray for; the detector's threads follow it.")
 @click.option("--task-gpus", type=click.FloatRange(0), default=0.0, show_default=True,
               help="GPUs (a fraction) each task asks Ray for, with --device cuda.")
+@click.option("--segment-seconds", type=click.FloatRange(1), help="With --workers or --ray: split videos longer than "
+              "this into segments, one task each, their track ids stitched (segments overlap by 2 s).")
 @click.option("--return-outputs", is_flag=True, help="Workers send the files back and this process writes them "
               "(a cluster without storage the workers share).")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar or log lines; errors still go to stderr.")
@@ -323,11 +325,13 @@ def detect(ctx: click.Context, inputs: tuple[str, ...], output: Path, quiet: boo
     """
     _setup_logging(quiet)
     where = cluster.Cluster(o.pop("workers"), o.pop("ray_address"), o.pop("task_cpus"), o.pop("task_gpus"),
-                            o.pop("return_outputs"))
+                            o.pop("return_outputs"), o.pop("segment_seconds"))
     if where.workers or where.address:
         cluster.need_ray()
-    elif where.return_outputs:
-        raise ScopeError("--return-outputs goes with --workers or --ray")
+    elif where.return_outputs or where.segment_seconds:
+        raise ScopeError(f"{'--return-outputs' if where.return_outputs else '--segment-seconds'} goes with --workers or --ray")
+    if where.segment_seconds and (o["frames"] or where.return_outputs):
+        raise ScopeError(f"--segment-seconds does not go with {'--save-frames' if o['frames'] else '--return-outputs'}")
     with batch.Interrupt().installed() as interrupt:
         try:
             job, runner, items = _detect_batch(ctx, list(inputs), output, quiet, o, interrupt)
@@ -363,6 +367,7 @@ class DetectJob:
     given: frozenset[str]
     output: Path
     quiet: bool = False
+    cwd: str | None = None  # where relative paths start; a Ray worker moves there
 
     def stages(self) -> tuple[batch.Stages, dict[str, object]]:
         """The stages every input runs through, and the settings its summary records; models

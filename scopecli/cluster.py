@@ -15,6 +15,10 @@ local run's. Records stream out as tasks finish.
   input that fails (a bad video) returns its failed record and is not run again.
 - **Ctrl-C** cancels every task, stops the local Ray, and sweeps the cancelled tasks'
   temporary files, so the folder holds finished inputs only.
+- **Long videos** (`segment_seconds`) become overlapping segments (`segments.py`), one task
+  each; this process stitches their track ids and writes the box files; the annotated video is
+  rendered per segment by a second round of tasks, with the stitched ids, and the parts are
+  joined without re-encoding.
 """
 
 from __future__ import annotations
@@ -32,9 +36,14 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from scopecli import batch
+from scopecli import batch, pipeline, segments
 from scopecli.core.errors import ScopeError
 from scopecli.core.files import publish, temporary_name
+from scopecli.core.result import FrameResult
+from scopecli.sources.frames import VideoSource, frame_span, open_source
+from scopecli.writers import WRITERS, BackgroundWriters, Clip
+from scopecli.writers.encoder import concat_mp4
+from scopecli.writers.video import VideoWriter
 
 log = logging.getLogger("scope")
 
@@ -51,6 +60,7 @@ class Cluster:
     task_cpus: float = 1.0  # CPUs each task asks for; the detector's and policy's threads follow it
     task_gpus: float = 0.0  # the fraction of a GPU each task asks for (a CUDA device)
     return_outputs: bool = False  # workers return the files' bytes; this process commits them
+    segment_seconds: float | None = None  # split videos longer than this into segments, one task each
 
 
 def need_ray():
@@ -79,12 +89,18 @@ def _files(path: Path) -> dict[str, bytes]:
     return {path.name: path.read_bytes()}
 
 
-def _task(job: object, item: batch.Item, return_outputs: bool) -> tuple[dict, dict[str, bytes]]:
-    """One input, in a worker: the record, and with `return_outputs` its files' bytes."""
-    key = json.dumps([str(job.output), job.o], sort_keys=True, default=str)
+def _runner(job: object) -> batch.Batch:
+    if job.cwd and os.path.isdir(job.cwd):
+        os.chdir(job.cwd)  # the inputs and -o as given, relative to where scope was run
+    key = json.dumps([job.cwd, str(job.output), job.o], sort_keys=True, default=str)
     if key not in _RUNNERS:
         _RUNNERS[key] = job.runner(*job.stages(), sweep=False)  # the driver sweeps: pids are per machine
-    runner = _RUNNERS[key]
+    return _RUNNERS[key]
+
+
+def _task(job: object, item: batch.Item, return_outputs: bool) -> tuple[dict, dict[str, bytes]]:
+    """One input, in a worker: the record, and with `return_outputs` its files' bytes."""
+    runner = _runner(job)
     runner.on_frame = lambda frames: frames == 3 and _die_once()
     if not return_outputs:
         return runner.process(item), {}
@@ -99,6 +115,122 @@ def _task(job: object, item: batch.Item, return_outputs: bool) -> tuple[dict, di
         return record, files
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
+
+
+def _track_part(job: object, path: str, first: int, stop: int) -> tuple[segments.Part, pipeline.RunStats]:
+    """One segment of a long video through the whole pipeline, from a fresh policy and tracker."""
+    stages = _runner(job).stages
+    source = open_source(path, stages.fps, stages.reconnect).part(first, stop)
+    part, stats = segments.Part(first, stop), pipeline.RunStats()
+    for result in pipeline.results(source, source.name, stages.make_policy(), stages.detector, stages.make_tracker(),
+                                   stages.grid, stages.obs_size, stats, first=first):
+        part.frames.append((result.index, result.tracks, result.regions))
+    return part, stats
+
+
+def _render_part(job: object, path: str, clip: Clip, frames: list) -> bytes:
+    """The annotated video of one segment's frames, with the stitched ids: an mp4's bytes."""
+    stages = _runner(job).stages
+    source = open_source(path, stages.fps, stages.reconnect).part(frames[0][0], frames[-1][0] + 1)
+    scratch = Path(tempfile.mkdtemp(prefix="scope-part-"))
+    try:
+        writer = VideoWriter.open(scratch / "part.mp4", clip)
+        for image, (index, tracks, regions) in zip(source, frames):
+            writer.write(FrameResult(index, image, tracks, regions))
+        ((temp, _),) = writer.finish()
+        return temp.read_bytes()
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+
+
+class _Ready:
+    """A file already complete under its temporary name, committed with the writers' files."""
+
+    def __init__(self, temp: Path, target: Path) -> None:
+        self.temp, self.target = temp, target
+
+    def write(self, result: FrameResult) -> None:
+        pass
+
+    def finish(self) -> list[tuple[Path, Path]]:
+        return [(self.temp, self.target)]
+
+    def abort(self) -> None:
+        self.temp.unlink(missing_ok=True)
+
+
+class _Split:
+    """One long input through its two rounds of tasks: its segments tracked, then (with a
+    video) their videos rendered with the stitched ids; then its files, written here."""
+
+    def __init__(self, item: batch.Item, source: VideoSource, spans: list[tuple[int, int]], clip: Clip) -> None:
+        self.item, self.source, self.spans, self.clip = item, source, spans, clip
+        self.parts: list = [None] * len(spans)
+        self.videos: list = [None] * len(spans)
+        self.stitched: list = []
+        self.stats = pipeline.RunStats()
+        self.failed = False
+
+    def tracked(self, k: int, value: tuple[segments.Part, pipeline.RunStats]) -> bool:
+        self.parts[k] = value[0]
+        self.stats.add(value[1])
+        if any(p is None for p in self.parts):
+            return False
+        self.stitched = segments.stitch(self.parts)
+        return True
+
+    def pieces(self) -> list[list]:
+        """The stitched frames cut where the segments start (the parts of the video)."""
+        starts = [a for a, _ in self.spans] + [self.stitched[-1][0] + 1]
+        return [[f for f in self.stitched if a <= f[0] < b] for a, b in zip(starts, starts[1:])]
+
+    def write(self, runner: batch.Batch) -> dict:
+        targets = dict(self.item.targets)
+        writers: list = [WRITERS[k].open(p, self.clip) for k, p in targets.items() if k in WRITERS and k != "video"]
+        if "video" in targets:
+            scratch = [temporary_name(targets["video"].with_name(f"{targets['video'].stem}-{k}.mp4"))
+                       for k in range(len(self.videos))]
+            try:
+                for path, data in zip(scratch, self.videos):
+                    path.write_bytes(data)
+                joined = temporary_name(targets["video"])
+                concat_mp4(scratch, joined)
+            finally:
+                for path in scratch:
+                    path.unlink(missing_ok=True)
+            writers.append(_Ready(joined, targets["video"]))
+        out = BackgroundWriters(writers)
+        try:
+            for index, tracks, regions in self.stitched:
+                out.write(FrameResult(index, None, tracks, regions))
+            self.stats.frames = len(self.stitched)  # the overlaps ran twice; the input has each frame once
+            record = {"input": self.item.path, "status": "ok",
+                      **runner.done_record(targets, runner.fingerprint(Path(self.item.path)), self.stats),
+                      "segments": len(self.spans)}
+            out.commit({targets[batch.SUMMARY]: batch.summary_text(record)} if batch.SUMMARY in targets else {})
+        except BaseException:
+            out.abort()
+            raise
+        return record
+
+
+def _split(runner: batch.Batch, item: batch.Item, seconds: float) -> _Split | None:
+    """The segments of a video longer than `seconds` (and its overlap), else None."""
+    if not item.targets or "frames" in item.targets:
+        return None
+    try:
+        source = open_source(item.path, runner.stages.fps)
+        first, stop = frame_span(source.fps, *runner.stages.span)
+    except ScopeError:
+        return None  # the task fails it, as a local run would
+    if not isinstance(source, VideoSource) or source.live or source.count is None:
+        return None
+    spans = segments.spans(first, min(stop or source.count, source.count), source.fps, seconds)
+    if len(spans) < 2:
+        return None
+    clip = Clip(source.name, runner.stages.names, source.width, source.height, source.fps, runner.stages.video_width,
+                runner.stages.encoding)
+    return _Split(item, source, spans, clip)
 
 
 def _commit(runner: batch.Batch, item: batch.Item, record: dict, files: dict[str, bytes]) -> dict:
@@ -149,28 +281,57 @@ def run(job: object, runner: batch.Batch, items: list[batch.Item], cluster: Clus
         ray.init(num_cpus=cluster.workers, num_gpus=None if cluster.task_gpus else 0, include_dashboard=False,
                  log_to_driver=False, configure_logging=False)
     threads = job.o["threads"] or max(1, int(cluster.task_cpus))  # the detector's threads follow the task's CPUs
-    worker_job = replace(job, o={**job.o, "threads": threads}, quiet=True)
+    worker_job = replace(job, o={**job.o, "threads": threads}, quiet=True, cwd=os.getcwd())
     task = ray.remote(_task).options(num_cpus=cluster.task_cpus, num_gpus=cluster.task_gpus, max_retries=RETRIES)
     bar = tqdm(total=len(items), desc="inputs", unit="input", file=sys.stderr, disable=runner.quiet)
-    pending: dict = {}
+    pending: dict = {}  # task -> what it is: ("input", item, None), ("part" or "video", split, k)
     frames = 0
     try:
         shared_job = ray.put(worker_job)
+        track = ray.remote(_track_part).options(num_cpus=cluster.task_cpus, num_gpus=cluster.task_gpus,
+                                                max_retries=RETRIES)
+        render = ray.remote(_render_part).options(num_cpus=cluster.task_cpus, max_retries=RETRIES)
         for item in items:
             skipped = runner.skip_record(item) if item.targets else None
+            split = _split(runner, item, cluster.segment_seconds) if cluster.segment_seconds and not skipped else None
             if skipped is not None:
                 bar.update(1)
                 yield skipped
+            elif split is not None:
+                for k, (a, b) in enumerate(split.spans):
+                    pending[track.remote(shared_job, item.path, a, b)] = ("part", split, k)
             else:
-                pending[task.remote(shared_job, item, cluster.return_outputs)] = item
+                pending[task.remote(shared_job, item, cluster.return_outputs)] = ("input", item, None)
         while pending:
             interrupt.check()
             done, _ = ray.wait(list(pending), num_returns=1, timeout=0.2)
             for ref in done:
-                item = pending.pop(ref)
-                record, files = ray.get(ref)
-                if cluster.return_outputs:
-                    record = _commit(runner, item, record, files)
+                kind, what, k = pending.pop(ref)
+                record = None
+                if kind == "input":
+                    record, files = ray.get(ref)
+                    if cluster.return_outputs:
+                        record = _commit(runner, what, record, files)
+                elif not what.failed:
+                    try:
+                        value = ray.get(ref)
+                        if kind == "part" and what.tracked(k, value):
+                            if "video" in what.item.targets:
+                                for j, piece in enumerate(what.pieces()):
+                                    pending[render.remote(shared_job, what.item.path, what.clip, piece)] = ("video", what, j)
+                            else:
+                                record = what.write(runner)
+                        elif kind == "video":
+                            what.videos[k] = value
+                            if all(v is not None for v in what.videos):
+                                record = what.write(runner)
+                    except (ray.exceptions.RayTaskError, ScopeError, OSError) as exc:
+                        what.failed = True
+                        cause = exc.cause if isinstance(exc, ray.exceptions.RayTaskError) else exc
+                        message = str(cause) if isinstance(cause, ScopeError) else f"{what.item.path}: {cause}"
+                        record = {"input": what.item.path, "status": "failed", "error": message, "outputs": {}}
+                if record is None:
+                    continue
                 if record.get("error"):
                     log.error(record["error"])
                 frames += record.get("frames", 0) or 0

@@ -6,11 +6,14 @@ from __future__ import annotations
 import json
 import os
 
+import cv2
+import numpy as np
 import pytest
 from click.testing import CliRunner
 
 from scopecli.cli import main
 from scopecli.cluster import KILL_ONCE
+from scopecli.core.detections import Detections
 from scopecli.data.synth import ProceduralScene, write_video
 
 pytest.importorskip("ray", reason="Ray (the 'ray' extra, in the test extra) is not installed")
@@ -75,15 +78,25 @@ def test_a_worker_killed_mid_task_is_retried_and_the_outputs_are_complete(clips,
     assert not list(out.glob(".*"))  # what the killed worker had begun is gone
 
 
-def test_returned_outputs_are_committed_by_the_driver(clips, detector, sequential, tmp_path):
-    result = detect([*sorted(clips.glob("flight*.mp4")), "-o", tmp_path, "--workers", "2", "--return-outputs",
+def test_returned_outputs_are_committed_by_the_driver(clips, detector, sequential, tmp_path, monkeypatch):
+    monkeypatch.chdir(clips)  # inputs and -o given relative to here, as a shell user gives them
+    result = detect(["flight1.mp4", "flight2.mp4", "flight3.mp4", "-o", tmp_path, "--workers", "2", "--return-outputs",
                      "--save-frames"], detector)
     assert result.exit_code == 0, result.output
     assert same_box_files(sequential, tmp_path)
     summary = json.loads((tmp_path / "flight2.summary.json").read_text())
     assert summary["outputs"]["mot"] == str(tmp_path / "flight2.mot.txt") and summary["status"] == "ok"
+    assert summary["input"] == "flight2.mp4" and summary["source"]["path"] == str(clips / "flight2.mp4")
     assert len(list((tmp_path / "flight2").glob("*.jpg"))) == 20
     assert not list(tmp_path.glob(".*"))
+
+
+def test_relative_inputs_and_output_mean_the_same_to_the_workers(clips, detector, sequential, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "in").symlink_to(clips)
+    result = detect(["in/flight1.mp4", "in/flight2.mp4", "in/flight3.mp4", "-o", "out", "--workers", "2"], detector)
+    assert result.exit_code == 0, result.output
+    assert same_box_files(sequential, tmp_path / "out")
 
 
 def test_return_outputs_without_a_cluster_is_refused(clips, detector, tmp_path):
@@ -111,3 +124,34 @@ def test_ctrl_c_on_the_driver_cancels_the_tasks_and_leaves_no_partial_files(dete
     assert run.returncode == 130, stderr
     assert "interrupted" in stderr and stdout == ""
     assert list(out.iterdir()) == []  # neither input finished: nothing of either, no temporary file
+
+
+def test_a_long_video_split_across_workers_keeps_its_ids_across_the_borders(detector, tmp_path):
+    """A 1280x720 clip (a 2x3 grid, so a segment's look schedule differs from the unsplit
+    run's) in 3 segments: its tracks, scored against the true boxes, as good as unsplit."""
+    from scopecli.data.datasets import open_dataset
+    from scopecli.data.synth import write_visdrone
+    from scopecli.evaluate.metrics import mot_metrics
+    from scopecli.writers.encoder import Encoding
+
+    scene = ProceduralScene(1280, 720, 12, seed=4, size_range=(30, 50), speed=2)
+    write_visdrone(tmp_path / "data", "long", scene, 90, fps=10, encoding=Encoding(crf=18))
+    truth = open_dataset(tmp_path / "data")[0].truth
+    clip = tmp_path / "data" / "long.mp4"
+    scores = {}
+    for name, extra in (("whole", []), ("split", ["--workers", "2", "--segment-seconds", "3.3"])):
+        result = CliRunner().invoke(main, ["detect", str(clip), "-o", str(tmp_path / name), "--policy", "round-robin:4",
+                                           "-q", *extra])  # the shipped detector: real boxes
+        assert result.exit_code == 0, result.output
+        rows = np.loadtxt(tmp_path / name / "long.mot.txt", delimiter=",", ndmin=2)
+        tracks = []
+        for i in range(90):
+            mine = rows[rows[:, 0] == i + 1]
+            tracks.append(Detections(np.c_[mine[:, 2:4], mine[:, 2:4] + mine[:, 4:6]], mine[:, 6],
+                                     np.zeros(len(mine)), mine[:, 1].astype(int)))
+        scores[name] = mot_metrics([truth], [tracks])
+        scores[name]["record"] = records(result)[0]
+    assert scores["split"]["record"]["segments"] == 3 and scores["split"]["record"]["frames"] == 90
+    assert scores["whole"]["IDF1"] > 0.6  # there is something to keep
+    assert scores["split"]["IDF1"] >= scores["whole"]["IDF1"] - 0.02 and scores["split"]["MOTA"] >= scores["whole"]["MOTA"] - 0.02
+    assert cv2.VideoCapture(str(tmp_path / "split" / "long.mp4")).get(cv2.CAP_PROP_FRAME_COUNT) == 90

@@ -121,3 +121,30 @@ class Mp4Encoder:
         except (av.error.FFmpegError, OSError):
             pass  # the file goes anyway
         self.path.unlink(missing_ok=True)
+
+
+def concat_mp4(parts: list[Path], path: Path) -> int:
+    """Join mp4 files of one encoding (segments encoded apart, each from a key frame) into one,
+    packets copied, not re-encoded; the frame count."""
+    with av.open(str(parts[0])) as first:
+        template = first.streams.video[0]
+        out = av.open(str(path), "w", format="mp4", options={"movflags": "+faststart"})
+        stream = out.add_stream_from_template(template)
+    frames, offset = 0, 0
+    try:
+        for part in parts:
+            with av.open(str(part)) as source:
+                video = source.streams.video[0]
+                end = offset
+                for packet in source.demux(video):
+                    if packet.dts is None:  # the flush packet at the end
+                        continue
+                    packet.pts, packet.dts = packet.pts + offset, packet.dts + offset
+                    end = max(end, packet.pts + packet.duration)
+                    packet.stream = stream
+                    out.mux(packet)
+                    frames += 1
+                offset = end
+    finally:
+        out.close()
+    return frames
