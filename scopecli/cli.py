@@ -8,7 +8,7 @@ import logging
 import sys
 import tempfile
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import click
@@ -328,6 +328,8 @@ def detect(ctx: click.Context, inputs: tuple[str, ...], output: Path, quiet: boo
                             o.pop("return_outputs"), o.pop("segment_seconds"))
     if where.workers or where.address:
         cluster.need_ray()
+        if where.address:
+            where = replace(where, address=cluster.reachable(where.address))
     elif where.return_outputs or where.segment_seconds:
         raise ScopeError(f"{'--return-outputs' if where.return_outputs else '--segment-seconds'} goes with --workers or --ray")
     if where.segment_seconds and (o["frames"] or where.return_outputs):

@@ -28,6 +28,7 @@ import logging
 import os
 import shutil
 import signal
+import socket
 import sys
 import tempfile
 from collections.abc import Iterator
@@ -48,6 +49,7 @@ from scopecli.writers.video import VideoWriter
 log = logging.getLogger("scope")
 
 RETRIES = 3  # runs of a task whose worker process died, after the first
+CONNECT_TIMEOUT = 5.0  # seconds for a cluster's address to answer
 KILL_ONCE = "SCOPE_TEST_KILL_WORKER_ONCE"  # tests only: a marker file; the first task to see it missing dies
 
 
@@ -56,7 +58,7 @@ class Cluster:
     """Where and how the tasks run."""
 
     workers: int | None = None  # a local Ray of this many CPUs, started for the run
-    address: str | None = None  # an existing cluster ("auto": RAY_ADDRESS)
+    address: str | None = None  # an existing cluster's (`reachable` turns "auto" into RAY_ADDRESS's)
     task_cpus: float = 1.0  # CPUs each task asks for; the detector's and policy's threads follow it
     task_gpus: float = 0.0  # the fraction of a GPU each task asks for (a CUDA device)
     return_outputs: bool = False  # workers return the files' bytes; this process commits them
@@ -270,13 +272,30 @@ def _commit(runner: batch.Batch, item: batch.Item, record: dict, files: dict[str
     return record
 
 
+def reachable(address: str) -> str:
+    """The cluster's address (`auto`: RAY_ADDRESS), checked to answer: Ray itself would wait
+    minutes on an address where nothing listens."""
+    given = address
+    if address == "auto":
+        address = os.environ.get("RAY_ADDRESS", "")
+        if not address:
+            raise ScopeError("--ray auto: the RAY_ADDRESS environment variable is not set")
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    if not host or not port.isdigit():
+        raise ScopeError(f"--ray {given}: not an address (HOST:PORT or ray://HOST:PORT)")
+    try:
+        socket.create_connection((host, int(port)), timeout=CONNECT_TIMEOUT).close()
+    except OSError as exc:
+        raise ScopeError(f"--ray {given}: cannot connect to {host}:{port} ({exc.strerror or exc})") from None
+    return address
+
+
 def run(job: object, runner: batch.Batch, items: list[batch.Item], cluster: Cluster,
         interrupt: batch.Interrupt) -> Iterator[dict]:
     """Every input's record, as its task finishes (skipped ones first)."""
     ray = need_ray()
     if cluster.address:
-        ray.init(address=None if cluster.address == "auto" else cluster.address, log_to_driver=False,
-                 configure_logging=False)  # None: RAY_ADDRESS
+        ray.init(address=cluster.address, log_to_driver=False, configure_logging=False)
     else:
         ray.init(num_cpus=cluster.workers, num_gpus=None if cluster.task_gpus else 0, include_dashboard=False,
                  log_to_driver=False, configure_logging=False)

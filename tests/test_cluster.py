@@ -155,3 +155,44 @@ def test_a_long_video_split_across_workers_keeps_its_ids_across_the_borders(dete
     assert scores["whole"]["IDF1"] > 0.6  # there is something to keep
     assert scores["split"]["IDF1"] >= scores["whole"]["IDF1"] - 0.02 and scores["split"]["MOTA"] >= scores["whole"]["MOTA"] - 0.02
     assert cv2.VideoCapture(str(tmp_path / "split" / "long.mp4")).get(cv2.CAP_PROP_FRAME_COUNT) == 90
+
+
+@pytest.mark.parametrize("address, env, message", [
+    ("127.0.0.1:{port}", None, "--ray 127.0.0.1:{port}: cannot connect to 127.0.0.1:{port} (Connection refused)"),
+    ("auto", {"RAY_ADDRESS": ""}, "--ray auto: the RAY_ADDRESS environment variable is not set"),
+    ("nonsense", None, "--ray nonsense: not an address (HOST:PORT or ray://HOST:PORT)"),
+])
+def test_a_cluster_address_that_does_not_answer_is_one_line_at_once(clips, detector, tmp_path, address, env, message):
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]  # nothing listens once closed
+    result = detect([clips / "flight1.mp4", "-o", tmp_path / "out", "--ray", address.format(port=port)], detector, env=env)
+    assert result.exit_code == 2 and result.stderr.strip() == f"scope: {message.format(port=port)}"
+    assert not (tmp_path / "out").exists()
+
+
+def test_an_existing_cluster_runs_the_tasks(clips, detector, sequential, tmp_path):
+    """`ray start --head` as a cluster would have it, and `--ray HOST:PORT` joining it."""
+    import shutil
+    import socket
+    import subprocess
+    import tempfile
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    ray_cli = shutil.which("ray")
+    assert ray_cli, "Ray's command line is not on PATH"
+    temp = tempfile.mkdtemp(prefix="ray", dir="/tmp")  # short: Ray's socket paths must fit 107 bytes
+    started = subprocess.run([ray_cli, "start", "--head", f"--port={port}", "--num-cpus=2", "--include-dashboard=false",
+                              "--disable-usage-stats", f"--temp-dir={temp}"], capture_output=True, text=True)
+    assert started.returncode == 0, started.stderr
+    try:
+        result = detect([*sorted(clips.glob("flight*.mp4")), "-o", tmp_path / "out", "--ray", f"127.0.0.1:{port}"], detector)
+        assert result.exit_code == 0, result.output
+        assert same_box_files(sequential, tmp_path / "out")
+    finally:
+        subprocess.run([ray_cli, "stop", "--force"], capture_output=True)
+        shutil.rmtree(temp, ignore_errors=True)
