@@ -164,6 +164,7 @@ Examples:
   find footage -name '*.mp4' | scope detect - -o out/ --skip-existing --config detect.yaml
   scope detect rtsp://192.168.1.10:8554/live -o out/ --reconnect 10    # a drone's feed, until Ctrl-C
   scope detect --camera 0 -o out/ --max-frames 900
+  find archive -name '*.mp4' | scope detect - -o out/ --workers 8 --segment-seconds 60   # on a local Ray
 """
 
 
