@@ -165,8 +165,8 @@ class _Split:
     """One long input through its two rounds of tasks: its segments tracked, then (with a
     video) their videos rendered with the stitched ids; then its files, written here."""
 
-    def __init__(self, item: batch.Item, source: VideoSource, spans: list[tuple[int, int]], clip: Clip) -> None:
-        self.item, self.source, self.spans, self.clip = item, source, spans, clip
+    def __init__(self, item: batch.Item, spans: list[tuple[int, int]], clip: Clip) -> None:
+        self.item, self.spans, self.clip = item, spans, clip
         self.parts: list = [None] * len(spans)
         self.videos: list = [None] * len(spans)
         self.stitched: list = []
@@ -225,6 +225,7 @@ def _split(runner: batch.Batch, item: batch.Item, seconds: float) -> _Split | No
         first, stop = frame_span(source.fps, *runner.stages.span)
     except ScopeError:
         return None  # the task fails it, as a local run would
+    source.close()  # the tasks read it; a batch of thousands must not hold a file each here
     if not isinstance(source, VideoSource) or source.live or source.count is None:
         return None
     spans = segments.spans(first, min(stop or source.count, source.count), source.fps, seconds)
@@ -232,7 +233,7 @@ def _split(runner: batch.Batch, item: batch.Item, seconds: float) -> _Split | No
         return None
     clip = Clip(source.name, runner.stages.names, source.width, source.height, source.fps, runner.stages.video_width,
                 runner.stages.encoding)
-    return _Split(item, source, spans, clip)
+    return _Split(item, spans, clip)
 
 
 def _commit(runner: batch.Batch, item: batch.Item, record: dict, files: dict[str, bytes]) -> dict:

@@ -93,6 +93,9 @@ class FrameSource:
         """Stop after the frame being read (a live source's normal end: Ctrl-C, SIGTERM)."""
         self.ended = True
 
+    def close(self) -> None:
+        """Let go of what opening it holds, for a source read for its size and count only."""
+
     def __iter__(self) -> Iterator[np.ndarray]:
         raise NotImplementedError
 
@@ -128,6 +131,11 @@ class VideoSource(FrameSource):
             raise ScopeError(f"{path}: not a readable video (no decodable video stream{served})")
         self.live = self.network and self.count is None
         self.opened: av.container.InputContainer | None = container  # the first pass reads it: one connection, not two
+
+    def close(self) -> None:
+        if self.opened is not None:
+            self.opened.close()
+            self.opened = None
 
     def _open(self) -> av.container.InputContainer:
         if not self.network:
