@@ -62,7 +62,7 @@ def main() -> None:
         long_clip = root / "long.mp4"
         truth = write_video(str(long_clip), roads(1280, 720, 60, 99, frames), frames, 30.0)
 
-        print(f"| run | inputs | frames | wall s | frames/s | ratio |")
+        print("| run | inputs | frames | wall s | frames/s | ratio |")
         print("|---|---|---|---|---|---|")
         seq_s, seq = detect(clips, root / "seq")
         par_s, par = detect(clips, root / "par", "--workers", str(args.workers))

@@ -39,7 +39,7 @@ from tqdm import tqdm
 
 from scopecli import batch, pipeline, segments
 from scopecli.core.errors import ScopeError
-from scopecli.core.files import publish, temporary_name
+from scopecli.core.files import temporary_name
 from scopecli.core.result import FrameResult
 from scopecli.sources.frames import VideoSource, frame_span, open_source
 from scopecli.writers import WRITERS, BackgroundWriters, Clip
@@ -146,7 +146,8 @@ def _render_part(job: object, path: str, clip: Clip, frames: list) -> bytes:
 
 
 class _Ready:
-    """A file already complete under its temporary name, committed with the writers' files."""
+    """A file (or folder) already complete under its temporary name, committed with the
+    writers' files."""
 
     def __init__(self, temp: Path, target: Path) -> None:
         self.temp, self.target = temp, target
@@ -158,7 +159,10 @@ class _Ready:
         return [(self.temp, self.target)]
 
     def abort(self) -> None:
-        self.temp.unlink(missing_ok=True)
+        if self.temp.is_dir():
+            shutil.rmtree(self.temp, ignore_errors=True)
+        else:
+            self.temp.unlink(missing_ok=True)
 
 
 class _Split:
@@ -186,21 +190,33 @@ class _Split:
         starts = [a for a, _ in self.spans] + [self.stitched[-1][0] + 1]
         return [[f for f in self.stitched if a <= f[0] < b] for a, b in zip(starts, starts[1:])]
 
+    def _joined_video(self, target: Path) -> _Ready:
+        """The segments' videos joined, under a temporary name beside `target`."""
+        parts = [temporary_name(target.with_name(f"{target.stem}-{k}.mp4")) for k in range(len(self.videos))]
+        joined = temporary_name(target)
+        try:
+            for path, data in zip(parts, self.videos):
+                path.write_bytes(data)
+            concat_mp4(parts, joined)
+        except BaseException:
+            joined.unlink(missing_ok=True)
+            raise
+        finally:
+            for path in parts:
+                path.unlink(missing_ok=True)
+        return _Ready(joined, target)
+
     def write(self, runner: batch.Batch) -> dict:
         targets = dict(self.item.targets)
-        writers: list = [WRITERS[k].open(p, self.clip) for k, p in targets.items() if k in WRITERS and k != "video"]
-        if "video" in targets:
-            scratch = [temporary_name(targets["video"].with_name(f"{targets['video'].stem}-{k}.mp4"))
-                       for k in range(len(self.videos))]
-            try:
-                for path, data in zip(scratch, self.videos):
-                    path.write_bytes(data)
-                joined = temporary_name(targets["video"])
-                concat_mp4(scratch, joined)
-            finally:
-                for path in scratch:
-                    path.unlink(missing_ok=True)
-            writers.append(_Ready(joined, targets["video"]))
+        writers: list = []
+        try:
+            if "video" in targets:
+                writers.append(self._joined_video(targets["video"]))
+            writers += [WRITERS[k].open(p, self.clip) for k, p in targets.items() if k in WRITERS and k != "video"]
+        except BaseException:
+            for writer in writers:
+                writer.abort()
+            raise
         out = BackgroundWriters(writers)
         try:
             for index, tracks, regions in self.stitched:
@@ -237,37 +253,26 @@ def _split(runner: batch.Batch, item: batch.Item, seconds: float) -> _Split | No
 
 
 def _commit(runner: batch.Batch, item: batch.Item, record: dict, files: dict[str, bytes]) -> dict:
-    """A returned input's files into the output folder, together, the summary (rewritten with
-    the paths here) last; the record as a local run gives it."""
+    """A returned input's files into the output folder as a local run commits them: all
+    together, the summary (rewritten with the paths here) last, nothing left on a failure."""
     if record.get("outputs"):
         record = {**record, "outputs": {k: str(p) for k, p in item.targets.items() if k in record["outputs"]}}
-    pairs, temps = [], []
+    ready: dict[str, _Ready] = {}  # file or folder name -> it, complete under a temporary name
     try:
-        folders: dict[str, Path] = {}
         for name, data in files.items():
-            folder, _, inner = name.rpartition("/")
-            if folder:
-                if folder not in folders:
-                    folders[folder] = temporary_name(runner.output / folder)
-                    folders[folder].mkdir()
-                    temps.append(folders[folder])
-                    pairs.append((folders[folder], runner.output / folder))
-                (folders[folder] / inner).write_bytes(data)
-            else:
-                temp = temporary_name(runner.output / name)
-                temps.append(temp)
-                temp.write_bytes(data)
-                pairs.append((temp, runner.output / name))
-        if batch.SUMMARY in item.targets and record.get("status") in ("ok", "partial"):
-            temp = temporary_name(item.targets[batch.SUMMARY])
-            temps.append(temp)
-            temp.write_text(batch.summary_text(record))
-            pairs.append((temp, item.targets[batch.SUMMARY]))
-        publish(pairs)
-    except OSError as exc:
-        for temp in temps:
-            shutil.rmtree(temp, ignore_errors=True) if temp.is_dir() else temp.unlink(missing_ok=True)
-        message = f"{item.path}: cannot write ({exc.strerror or exc})"
+            top, _, inner = name.partition("/")
+            if top not in ready:
+                ready[top] = _Ready(temporary_name(runner.output / top), runner.output / top)
+                if inner:
+                    ready[top].temp.mkdir()
+            (ready[top].temp / inner if inner else ready[top].temp).write_bytes(data)
+        summary = ({item.targets[batch.SUMMARY]: batch.summary_text(record)}
+                   if batch.SUMMARY in item.targets and record["status"] in ("ok", "partial") else {})
+        BackgroundWriters(list(ready.values())).commit(summary)
+    except (OSError, ScopeError) as exc:
+        for file in ready.values():
+            file.abort()
+        message = str(exc) if isinstance(exc, ScopeError) else f"{item.path}: cannot write ({exc.strerror or exc})"
         log.error(message)
         return {"input": item.path, "status": "failed", "error": message, "outputs": {}}
     return record
