@@ -278,6 +278,21 @@ def _commit(runner: batch.Batch, item: batch.Item, record: dict, files: dict[str
     return record
 
 
+def _finished(kind: str, what: object, k: int | None, value: object, runner: batch.Batch,
+              return_outputs: bool) -> dict | list | None:
+    """What a finished task leads to: an input's record; for a split, None while its tasks run,
+    the pieces of its video to render once its tracks are stitched, its record at the end."""
+    if kind == "input":
+        record, files = value
+        return _commit(runner, what, record, files) if return_outputs else record
+    if kind == "part":
+        if not what.tracked(k, value):
+            return None
+        return what.pieces() if "video" in what.item.targets else what.write(runner)
+    what.videos[k] = value
+    return what.write(runner) if all(v is not None for v in what.videos) else None
+
+
 def reachable(address: str) -> str:
     """The cluster's address (`auto`: RAY_ADDRESS), checked to answer: Ray itself would wait
     minutes on an address where nothing listens."""
@@ -332,29 +347,22 @@ def run(job: object, runner: batch.Batch, items: list[batch.Item], cluster: Clus
             done, _ = ray.wait(list(pending), num_returns=1, timeout=0.2)
             for ref in done:
                 kind, what, k = pending.pop(ref)
-                record = None
-                if kind == "input":
-                    record, files = ray.get(ref)
-                    if cluster.return_outputs:
-                        record = _commit(runner, what, record, files)
-                elif not what.failed:
-                    try:
-                        value = ray.get(ref)
-                        if kind == "part" and what.tracked(k, value):
-                            if "video" in what.item.targets:
-                                for j, piece in enumerate(what.pieces()):
-                                    pending[render.remote(shared_job, what.item.path, what.clip, piece)] = ("video", what, j)
-                            else:
-                                record = what.write(runner)
-                        elif kind == "video":
-                            what.videos[k] = value
-                            if all(v is not None for v in what.videos):
-                                record = what.write(runner)
-                    except (ray.exceptions.RayTaskError, ScopeError, OSError) as exc:
+                item = what if kind == "input" else what.item
+                if kind != "input" and what.failed:
+                    continue  # another of its tasks failed it already
+                try:
+                    record = _finished(kind, what, k, ray.get(ref), runner, cluster.return_outputs)
+                    if isinstance(record, list):  # a split's tracks are stitched: its video parts next
+                        for j, piece in enumerate(record):
+                            pending[render.remote(shared_job, item.path, what.clip, piece)] = ("video", what, j)
+                        record = None
+                except (ray.exceptions.RayError, ScopeError, OSError) as exc:
+                    if kind != "input":
                         what.failed = True
-                        cause = exc.cause if isinstance(exc, ray.exceptions.RayTaskError) else exc
-                        message = str(cause) if isinstance(cause, ScopeError) else f"{what.item.path}: {cause}"
-                        record = {"input": what.item.path, "status": "failed", "error": message, "outputs": {}}
+                    cause = getattr(exc, "cause", None) or exc  # a task's own error, else Ray's (a worker died)
+                    detail = str(cause).strip().splitlines()[0] if str(cause).strip() else type(cause).__name__
+                    message = str(cause) if isinstance(cause, ScopeError) else f"{item.path}: {detail}"
+                    record = {"input": item.path, "status": "failed", "error": message, "outputs": {}}
                 if record is None:
                     continue
                 if record.get("error"):

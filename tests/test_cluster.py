@@ -196,3 +196,20 @@ def test_an_existing_cluster_runs_the_tasks(clips, detector, sequential, tmp_pat
     finally:
         subprocess.run([ray_cli, "stop", "--force"], capture_output=True)
         shutil.rmtree(temp, ignore_errors=True)
+
+
+def test_a_long_video_whose_segment_fails_fails_alone_in_one_line(clips, detector, tmp_path):
+    from scopecli.writers.encoder import Encoding
+
+    whole = tmp_path / "whole.mp4"
+    write_video(str(whole), ProceduralScene(320, 240, 6, seed=5, size_range=(20, 30)), 60, fps=10, encoding=Encoding(crf=10))
+    cut = tmp_path / "cut.mp4"
+    cut.write_bytes(whole.read_bytes()[: whole.stat().st_size // 2])  # the index says 60 frames; half are there
+    result = detect([cut, clips / "flight1.mp4", "-o", tmp_path / "out", "--workers", "2", "--segment-seconds", "2"],
+                    detector)
+    assert result.exit_code == 1
+    by_input = {os.path.basename(r["input"]): r for r in records(result)}
+    assert by_input["flight1.mp4"]["status"] == "ok"
+    assert by_input["cut.mp4"]["status"] == "failed" and "cut.mp4: decoding stopped at frame" in by_input["cut.mp4"]["error"]
+    assert "\n" not in by_input["cut.mp4"]["error"]
+    assert not list((tmp_path / "out").glob("cut*")) and not list((tmp_path / "out").glob(".*"))
