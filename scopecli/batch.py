@@ -44,7 +44,7 @@ from scopecli import pipeline
 from scopecli.core.errors import DecodeError, ScopeError
 from scopecli.core.files import PARTIAL
 from scopecli.policies.base import Policy
-from scopecli.sources.frames import frame_span, is_stream, open_source, source_name
+from scopecli.sources.frames import FrameSource, frame_span, is_stream, open_source, source_name
 from scopecli.tracking.tracker import Tracker
 from scopecli.writers import WRITERS, Clip, open_writers
 from scopecli.writers.encoder import Encoding
@@ -72,6 +72,10 @@ class Stages:
     span: tuple[float, float | None, int | None] = (0.0, None, None)  # --start, --end (s), --max-frames
     encoding: Encoding = Encoding()  # the annotated video's codec, quality and speed
     reconnect: int = 0  # times a stream that fails is opened again before it counts as lost
+
+    def clip(self, source: FrameSource) -> Clip:
+        """What the writers of this source's outputs need to know of it."""
+        return Clip(source.name, self.names, source.width, source.height, source.fps, self.video_width, self.encoding)
 
 
 @dataclass
@@ -208,10 +212,12 @@ class Batch:
         for item in items:
             yield self.process(item)
 
-    def skip_record(self, item: Item) -> dict[str, object] | None:
+    def skip_record(self, item: Item, fingerprint: dict[str, object] | None = None) -> dict[str, object] | None:
         """The record of an input `--skip-existing` skips, else None. A stream or camera is
         never skipped: what it shows now is not what it showed."""
-        if not self.skip_existing or is_stream(item.path) or not self._complete(item, self.fingerprint(Path(item.path))):
+        if not self.skip_existing or is_stream(item.path):
+            return None
+        if not self._complete(item, fingerprint or self.fingerprint(Path(item.path))):
             return None
         log.info(f"{item.path}: outputs complete for these settings, skipped")
         return {"input": item.path, "status": "skipped", "outputs": {k: str(p) for k, p in item.targets.items()}}
@@ -234,16 +240,14 @@ class Batch:
             log.error(str(exc))
             return {**record, "status": "failed", "error": str(exc)}
         fingerprint = self.fingerprint(source.path)
-        if (skipped := self.skip_record(item)) is not None:
+        if (skipped := self.skip_record(item, fingerprint)) is not None:
             return skipped
         targets = dict(item.targets)
         stats = pipeline.RunStats()
         bar = tqdm(total=source.count, desc=source.name, unit="frame", file=sys.stderr, disable=self.quiet, leave=False)
         writers = None
         try:
-            clip = Clip(source.name, self.stages.names, source.width, source.height, source.fps,
-                        self.stages.video_width, self.stages.encoding)
-            writers = open_writers(targets, clip)
+            writers = open_writers(targets, self.stages.clip(source))
 
             def progress(s: pipeline.RunStats) -> None:
                 if source.live and self.interrupt.requested:

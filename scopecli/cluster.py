@@ -247,9 +247,7 @@ def _split(runner: batch.Batch, item: batch.Item, seconds: float) -> _Split | No
     spans = segments.spans(first, min(stop or source.count, source.count), source.fps, seconds)
     if len(spans) < 2:
         return None
-    clip = Clip(source.name, runner.stages.names, source.width, source.height, source.fps, runner.stages.video_width,
-                runner.stages.encoding)
-    return _Split(item, spans, clip)
+    return _Split(item, spans, runner.stages.clip(source))
 
 
 def _commit(runner: batch.Batch, item: batch.Item, record: dict, files: dict[str, bytes]) -> dict:

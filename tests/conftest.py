@@ -3,7 +3,9 @@ real video files written by the tests."""
 
 from __future__ import annotations
 
+import json
 import os
+import socket
 from pathlib import Path
 
 import cv2
@@ -14,6 +16,18 @@ SHARED = Path(os.environ.get("SCOPE_SHARED", Path(__file__).resolve().parents[1]
 YOLOX = SHARED / "models" / "yolox_nano" / "yolox_nano.onnx"
 FASTESTDET = SHARED / "models" / "fastestdet" / "FastestDet.onnx"
 KIT_MOS = SHARED / "data" / "aerial-cars" / "kit-ais" / "MOS"
+
+
+def records(result) -> list[dict]:
+    """The JSON lines `scope detect` printed on stdout."""
+    return [json.loads(line) for line in result.stdout.splitlines() if line.startswith("{")]
+
+
+def free_port() -> int:
+    """A local TCP port nothing listens on (bound, then let go)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 def need(path: Path) -> Path:

@@ -21,7 +21,7 @@ from scopecli.cli import main
 from scopecli.core import files
 from scopecli.pipeline import prefetch
 
-from conftest import constant_model, write_video
+from conftest import constant_model, records, write_video
 
 SUFFIXES = (".mot.txt", ".visdrone.txt", ".coco.json", ".mp4", ".summary.json")
 
@@ -32,9 +32,6 @@ def detect(args, detector, **kwargs):
     assert "Traceback" not in result.output, result.output
     return result
 
-
-def records(result):
-    return [json.loads(line) for line in result.stdout.splitlines() if line.startswith("{")]
 
 
 def scope_process(args, detector, **kwargs):

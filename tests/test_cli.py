@@ -13,7 +13,7 @@ from click.testing import CliRunner
 from scopecli.cli import main
 from scopecli.core.shipped import shipped_model
 
-from conftest import constant_model, write_video
+from conftest import constant_model, records, write_video
 
 def run(args, detector, input=None):
     """`scope detect` with a fixed schedule unless args name a policy or a config: these tests
@@ -24,9 +24,6 @@ def run(args, detector, input=None):
     assert "Traceback" not in result.output
     return result
 
-
-def records(result):
-    return [json.loads(line) for line in result.stdout.splitlines() if line.startswith("{")]
 
 
 def error_lines(result):

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
+from conftest import free_port, records
 from scopecli.cli import main
 from scopecli.cluster import KILL_ONCE
 from scopecli.core.detections import Detections
@@ -36,9 +37,6 @@ def detect(args, detector, env=None):
     return CliRunner().invoke(main, ["detect", *args, "--policy", "round-robin:4", "--detector", str(detector), "-q"],
                               env=env)
 
-
-def records(result):
-    return [json.loads(line) for line in result.stdout.splitlines() if line.startswith("{")]
 
 
 @pytest.fixture(scope="module")
@@ -163,11 +161,7 @@ def test_a_long_video_split_across_workers_keeps_its_ids_across_the_borders(dete
     ("nonsense", None, "--ray nonsense: not an address (HOST:PORT or ray://HOST:PORT)"),
 ])
 def test_a_cluster_address_that_does_not_answer_is_one_line_at_once(clips, detector, tmp_path, address, env, message):
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]  # nothing listens once closed
+    port = free_port()  # nothing listens there
     result = detect([clips / "flight1.mp4", "-o", tmp_path / "out", "--ray", address.format(port=port)], detector, env=env)
     assert result.exit_code == 2 and result.stderr.strip() == f"scope: {message.format(port=port)}"
     assert not (tmp_path / "out").exists()
@@ -176,13 +170,10 @@ def test_a_cluster_address_that_does_not_answer_is_one_line_at_once(clips, detec
 def test_an_existing_cluster_runs_the_tasks(clips, detector, sequential, tmp_path):
     """`ray start --head` as a cluster would have it, and `--ray HOST:PORT` joining it."""
     import shutil
-    import socket
     import subprocess
     import tempfile
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()  # for the head to listen on
     ray_cli = shutil.which("ray")
     assert ray_cli, "Ray's command line is not on PATH"
     temp = tempfile.mkdtemp(prefix="ray", dir="/tmp")  # short: Ray's socket paths must fit 107 bytes

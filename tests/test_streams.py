@@ -6,7 +6,6 @@ from __future__ import annotations
 import http.server
 import json
 import signal
-import socket
 import subprocess
 import threading
 import time
@@ -19,6 +18,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
+from conftest import free_port, records
 from scopecli.cli import main
 from scopecli.data.synth import ProceduralScene, write_video
 from scopecli.sources import frames as sources
@@ -88,9 +88,6 @@ def detect(args, detector, quiet=True):
     return CliRunner().invoke(main, ["detect", *args, "--policy", "round-robin:4", "--detector", str(detector)])
 
 
-def records(result):
-    return [json.loads(line) for line in result.stdout.splitlines() if line.startswith("{")]
-
 
 def test_a_video_served_over_http_gives_the_files_the_local_file_gives(server, tmp_path, detector):
     root, url = server
@@ -133,9 +130,7 @@ def test_without_reconnects_a_dropped_connection_keeps_the_frames_done_as_partia
 
 
 def test_an_unreachable_stream_fails_alone_in_one_line(tmp_path, detector):
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]  # closed once the with ends: nothing listens there
+    port = free_port()  # nothing listens there
     good = clip(tmp_path / "good.mp4", 6)
     result = detect([f"http://127.0.0.1:{port}/x.mp4", good, "-o", tmp_path / "out"], detector)
     assert result.exit_code == 1
@@ -176,9 +171,7 @@ def test_a_live_stream_runs_until_ctrl_c_and_keeps_its_outputs(server, tmp_path,
 
 def test_a_live_rtsp_stream_is_read_as_it_comes(tmp_path, detector):
     rtsp = pytest.importorskip("rtsp", reason="the RTSP test server (rtsp-rs, in the test extra) is not installed")
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()  # nothing listens there
     server = rtsp.Server(f"127.0.0.1:{port}")
     server.start()
     encoder = av.CodecContext.create("libx264", "w")
