@@ -5,9 +5,12 @@ Part 1, the default (shipped policy and detector, all writers on), as a user run
 detect` in a subprocess on `scope synth` clips, 1080p with 100 vehicles and 4K with 200,
 each row `--repeats` times, interleaved, medians. fps and ms per stage come from the
 summary, CPU ms per frame from the process (start-up included). With `--baseline DIR` (a
-checkout of another version, e.g. `git worktree add /tmp/base v0.9`), its `scope detect`
-runs beside, in the same run. A GPU row runs when onnxruntime has the CUDA provider.
-In-process, the same 1080p clip with and without the work done ahead on the decode thread.
+checkout of another version, e.g. `git worktree add /tmp/base v0.9`; repeat it for several),
+its `scope detect` runs beside, in the same run. A GPU row runs when onnxruntime has the CUDA
+provider. In-process, the same clips with and without the work done ahead on the decode
+thread, and each stage alone (`--stages`): CPU ms per frame of decoding, the grey image and
+policy view, the tracker (carrying the true boxes of the first frame), the policy, one
+detector call on a tile and the annotated video, one after the other on 30 frames of each clip.
 
 Part 2, policies with YOLOX-Nano, in-process. Two groups of rows:
 - "yolox": the real YOLOX-Nano on the crops, its own boxes to the tracker;
@@ -17,7 +20,7 @@ Part 2, policies with YOLOX-Nano, in-process. Two groups of rows:
 All writers are on. "overhead" is decode + observation + policy + tracking + writing per
 frame. Fixed schedules need no observation; the "+obs" row renders it anyway, to count it.
 
-    python benchmarks/bench_detect.py [--frames 300] [--repeats 3] [--baseline DIR] [--memory]
+    python benchmarks/bench_detect.py [--frames 300] [--repeats 3] [--baseline DIR ...] [--stages] [--memory]
 """
 
 from __future__ import annotations
@@ -26,25 +29,31 @@ import argparse
 import json
 import os
 import resource
+import itertools
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
 import onnxruntime as ort
 
 from scopecli import pipeline
+from scopecli.core.grid import region
+from scopecli.core.result import FrameResult
 from scopecli.core.shipped import shipped_model
+from scopecli.data.datasets import read_visdrone
 from scopecli.data.synth import ProceduralScene, write_video
 from scopecli.detectors.ideal import IdealDetector
 from scopecli.detectors.onnx import OnnxDetector
+from scopecli.policies import observation
 from scopecli.policies.base import Recording
 from scopecli.policies.registry import make_policy
 from scopecli.sources.frames import VideoSource
 from scopecli.tracking.motion import make_motion
 from scopecli.tracking.tracker import Tracker
-from scopecli.writers import WRITERS, Clip, open_writers
+from scopecli.writers import WRITERS, Clip, VideoWriter, open_writers
 
 YOLOX = Path(__file__).resolve().parents[2] / "shared" / "models" / "yolox_nano" / "yolox_nano.onnx"
 
@@ -98,7 +107,7 @@ def cli_row(clip: Path, out: Path, args: list[str], checkout: Path | None = None
             "tracks": len(mot) / summary["frames"], **summary["ms_per_frame"]}
 
 
-def default_pipeline(tmp: Path, frames: int, repeats: int, baseline: Path | None) -> None:
+def default_pipeline(tmp: Path, frames: int, repeats: int, baselines: list[Path], stages: bool) -> None:
     clips = {}
     for label, size, objects in (("1080p", "1920x1080", 100), ("4K", "3840x2160", 200)):
         subprocess.run([sys.executable, "-m", "scopecli.cli", "synth", str(tmp / label), "--seed", "11", "--size", size,
@@ -107,8 +116,7 @@ def default_pipeline(tmp: Path, frames: int, repeats: int, baseline: Path | None
         clips[label] = tmp / label / f"{label}.mp4"
     rows = [("1080p", "default", [], None), ("4K", "default", [], None),
             ("4K", "default, full-size video (--video-width 0)", ["--video-width", "0"], None)]
-    if baseline:
-        rows += [(label, f"baseline ({baseline.name})", [], baseline) for label in clips]
+    rows += [(label, f"baseline ({base.name})", [], base) for base in baselines for label in clips]
     if "CUDAExecutionProvider" in ort.get_available_providers():
         rows += [(label, "default, GPU (CUDA provider)", ["--providers", "CUDAExecutionProvider,CPUExecutionProvider"],
                   None) for label in clips]
@@ -133,6 +141,54 @@ def default_pipeline(tmp: Path, frames: int, repeats: int, baseline: Path | None
     print()
     for label, clip in clips.items():
         ahead(label, clip, tmp, repeats)
+    if stages:
+        alone = {label: stages_alone(clip, tmp) for label, clip in clips.items()}
+        print("\nEach stage alone, one after the other, CPU ms per frame (all threads of the process)\n")
+        print(f"| stage | {' | '.join(alone)} |\n|---|{'---|' * len(alone)}")
+        for stage in next(iter(alone.values())):
+            cells = [f"{a[stage]:.1f}" if isinstance(a[stage], float) else str(a[stage]) for a in alone.values()]
+            print(f"| {stage} | {' | '.join(cells)} |", flush=True)
+
+
+def stages_alone(clip: Path, tmp: Path, frames: int = 30) -> dict[str, float | int]:
+    """The default pipeline's stages one by one on the first `frames` frames of `clip`, with
+    its true boxes as the tracks: CPU ms per frame of each (the stage's own threads too)."""
+    def cpu(work, items) -> float:
+        start = time.process_time()
+        for item in items:
+            work(item)
+        return (time.process_time() - start) / len(items) * 1000
+
+    start = time.process_time()
+    for _ in itertools.islice(VideoSource(clip), frames):  # frames dropped: decoding alone
+        pass
+    decode = (time.process_time() - start) / frames * 1000
+    source = VideoSource(clip)
+    images = list(itertools.islice(source, frames))
+    truth = read_visdrone(clip.parent, clip.stem).truth
+    detector = OnnxDetector(shipped_model())
+    policy = make_policy("scopenet", detector_input=detector.size)
+    grid = policy.fit(pipeline.GridSpec(tile=detector.size).build(source.width, source.height, clip.stem))
+    policy.reset(grid)
+    x0, y0, x1, y1 = region(grid, 0)
+    views = [observation.render(image, t.xyxy) for image, t in zip(images, truth)]
+    tracker = Tracker(make_motion("flow"))
+    greys = [tracker.motion.prepare(image) for image in images]
+    tracker.advance(images[0], greys[0])
+    tracker.update(truth[0], [])
+    writer = VideoWriter(tmp / f"alone-{clip.stem}.mp4", detector.names, source.width, source.height, source.fps, 1920)
+    row = {"objects tracked": len(truth[0]), "decode": decode,
+           "grey work image and policy view": cpu(lambda im: (tracker.motion.prepare(im), observation.downsample(im)),
+                                                  images),
+           "tracker, the main thread's part (flow and association)":
+               cpu(lambda i: (tracker.advance(images[i], greys[i]), tracker.update(None)), range(1, len(images))),
+           "policy": cpu(lambda i: policy(i, views[i]), range(len(views))),
+           "detector, one tile call": cpu(lambda im: detector([im[y0:y1, x0:x1]]), images[:20]),
+           # last: it draws on the frames
+           "annotate and encode the video (at most 1920 wide)":
+               cpu(lambda i: writer.write(FrameResult(i, images[i], truth[i], [])), range(len(images)))}
+    writer.abort()
+    return row
 
 
 def ahead(label: str, clip: Path, tmp: Path, repeats: int) -> None:
@@ -164,15 +220,17 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=300)
     parser.add_argument("--repeats", type=int, default=3, help="runs of each default-pipeline row (medians)")
-    parser.add_argument("--baseline", type=Path, help="a checkout of another version, run beside the default")
+    parser.add_argument("--baseline", type=Path, action="append", default=[],
+                        help="a checkout of another version, run beside the default (repeatable)")
     parser.add_argument("--skip-policies", action="store_true", help="only the default pipeline (part 1)")
+    parser.add_argument("--stages", action="store_true", help="also time each stage alone")
     parser.add_argument("--memory", action="store_true", help="also compare peak RSS on a 30 s and a 5 min clip")
     args = parser.parse_args()
     if not args.skip_policies and not YOLOX.exists():
         sys.exit(f"needs {YOLOX} (../shared beside the checkout), or --skip-policies")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        default_pipeline(tmp, args.frames, args.repeats, args.baseline)
+        default_pipeline(tmp, args.frames, args.repeats, args.baseline, args.stages)
         if not args.skip_policies:
             policies(tmp, args.frames)
         if args.memory:

@@ -7,8 +7,8 @@ Prints, per size and encoder, frames per second, file size (MB per minute at 30 
 quality (PSNR of the decoded frames against the rendered ones, dB), and the decode speed of
 OpenCV's reader and of scope's (`VideoSource`, PyAV) on that file (median of `--repeats`
 decodes, the two readers taking turns). The encoders: OpenCV's
-MPEG-4 part 2 at its default rate (what scope wrote before), then scope's own `Mp4Encoder`
-settings. Each runs on one thread of the pipeline's two cores, so these are upper bounds for
+MPEG-4 part 2 at its default rate (what scope wrote before), `Mp4Encoder` with FFmpeg's own
+BGR-to-yuv420p conversion (before OpenCV's did it), then scope's own `Mp4Encoder` settings. Each runs on one thread of the pipeline's two cores, so these are upper bounds for
 the writer thread and the decode thread.
 """
 
@@ -19,6 +19,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import av
 import cv2
 import numpy as np
 
@@ -36,6 +37,13 @@ ENCODINGS = {
 }
 
 
+class SwscaleEncoder(Mp4Encoder):
+    """The encoder as it was: BGR frames handed to FFmpeg, which converts them (swscale)."""
+
+    def write(self, image: np.ndarray) -> None:
+        self.container.mux(self.stream.encode(av.VideoFrame.from_ndarray(image, format="bgr24")))
+
+
 def frames_of(width: int, height: int, count: int) -> list[np.ndarray]:
     scene = ProceduralScene(width, height, 100 if width < 3000 else 200, seed=1, roads=True, frames_hint=count)
     return [image for image, _ in scene.frames(count)]
@@ -51,10 +59,11 @@ def encode_opencv(path: Path, frames: list[np.ndarray], fps: float) -> float:
     return time.perf_counter() - start
 
 
-def encode_scope(path: Path, frames: list[np.ndarray], fps: float, encoding: Encoding) -> float:
+def encode_scope(path: Path, frames: list[np.ndarray], fps: float, encoding: Encoding,
+                 kind: type[Mp4Encoder] = Mp4Encoder) -> float:
     h, w = frames[0].shape[:2]
     start = time.perf_counter()
-    encoder = Mp4Encoder(path, fps, w, h, encoding)
+    encoder = kind(path, fps, w, h, encoding)
     for f in frames:
         encoder.write(f)
     encoder.close()
@@ -86,7 +95,9 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for w, h in ((1920, 1080), (3840, 2160)):
             frames = frames_of(w, h, args.frames)
-            runs = [("OpenCV mp4v (before)", lambda p: encode_opencv(p, frames, 30.0))]
+            runs = [("OpenCV mp4v (before)", lambda p: encode_opencv(p, frames, 30.0)),
+                    ("h264 ultrafast, FFmpeg's conversion (before)",
+                     lambda p: encode_scope(p, frames, 30.0, Encoding(), SwscaleEncoder))]
             runs += [(name, lambda p, e=e: encode_scope(p, frames, 30.0, e)) for name, e in ENCODINGS.items()]
             for k, (name, encode) in enumerate(runs):
                 path = Path(tmp) / f"{w}-{k}.mp4"

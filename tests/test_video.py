@@ -52,6 +52,19 @@ def test_each_codec_writes_an_mp4_opencv_reads_back_frame_for_frame(tmp_path, co
     assert 0 < head.find(b"moov") < 100  # +faststart: the index leads, so a browser plays it as it loads
 
 
+@pytest.mark.parametrize("codec", list(CODECS))
+def test_colours_survive_the_encoder_in_the_right_planes(tmp_path, codec):
+    # saturated patches: swapped chroma planes (YV12 for I420) or a wrong matrix shows at once
+    colours = [(0, 0, 255), (0, 255, 0), (255, 0, 0), (0, 255, 255), (255, 0, 255), (128, 128, 128)]
+    image = np.zeros((96, 64 * len(colours), 3), np.uint8)
+    for i, bgr in enumerate(colours):
+        image[:, 64 * i:64 * (i + 1)] = bgr
+    back = next(iter(VideoSource(encode(tmp_path / f"{codec}.mp4", [image] * 3, Encoding(codec)))))
+    for i, bgr in enumerate(colours):
+        seen = back[16:80, 64 * i + 16:64 * i + 48].reshape(-1, 3).mean(0)
+        assert np.abs(seen - bgr).max() < 8, (bgr, seen)
+
+
 def test_h264_quality_and_speed_settings_trade_size_as_documented(tmp_path):
     images = frames(20)
     size = {}

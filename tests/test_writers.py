@@ -225,6 +225,14 @@ def test_a_video_wider_than_its_width_limit_is_scaled_with_its_marks(tmp_path):
     narrow.abort()
 
 
+@pytest.mark.parametrize("size, max_width, threads", [((1920, 1080), None, 1), ((3840, 2160), 1920, 1),
+                                                     ((3840, 2160), 0, 0)])
+def test_the_video_encodes_on_one_thread_up_to_1080p_and_on_ffmpegs_choice_above(tmp_path, size, max_width, threads):
+    writer = VideoWriter(tmp_path / "a.mp4", NAMES, *size, 10, max_width=max_width)
+    assert writer.encoder.stream.codec_context.thread_count == threads
+    writer.abort()
+
+
 def test_a_failing_writer_surfaces_its_error_and_leaves_no_files(tmp_path):
     from scopecli.writers import BackgroundWriters
 

@@ -15,6 +15,7 @@ from fractions import Fraction
 from pathlib import Path
 
 import av
+import cv2
 import numpy as np
 
 from scopecli.core.errors import ScopeError
@@ -84,7 +85,9 @@ class Mp4Encoder:
     """BGR frames in, an mp4 out. Write errors (a full disk) raise `OSError` from `write` or
     `close`, as FFmpeg reports them."""
 
-    def __init__(self, path: Path, fps: float, width: int, height: int, encoding: Encoding = Encoding()) -> None:
+    def __init__(self, path: Path, fps: float, width: int, height: int, encoding: Encoding = Encoding(),
+                 threads: int = 0) -> None:
+        """`threads`: the encoder's own threads (0: FFmpeg's choice, about one per core)."""
         codec = CODECS[encoding.codec]
         if max(width, height) > codec.max_side or width % 2 or height % 2:
             raise VideoEncoderError(f"the {encoding.codec} encoder cannot take {width}x{height} frames "
@@ -95,6 +98,7 @@ class Mp4Encoder:
             self.stream = self.container.add_stream(codec.encoder, rate=Fraction(fps).limit_denominator(1001),
                                                     options=encoding.options())
             self.stream.width, self.stream.height, self.stream.pix_fmt = width, height, "yuv420p"
+            self.stream.codec_context.thread_count = threads
             self.stream.codec_context.open()  # refusals surface here, not at the first frame
         except av.error.FFmpegError as exc:
             self.container.close()
@@ -106,7 +110,13 @@ class Mp4Encoder:
             raise
 
     def write(self, image: np.ndarray) -> None:
-        self.container.mux(self.stream.encode(av.VideoFrame.from_ndarray(image, format="bgr24")))
+        # BGR to yuv420p by OpenCV, not by FFmpeg, whose swscale has no fast path from bgr24:
+        # a 1080p frame took 25 ms of CPU to encode with its conversion, 20 with OpenCV's, which
+        # uses the same BT.601 studio-range matrix (within one level). I420's planes are
+        # yuv420p's: Y, then U, then V. The frame wraps the array, no copy; FFmpeg keeps a
+        # reference to it as long as it needs one.
+        yuv = cv2.cvtColor(image, cv2.COLOR_BGR2YUV_I420)
+        self.container.mux(self.stream.encode(av.VideoFrame.from_numpy_buffer(yuv, format="yuv420p")))
 
     def close(self) -> None:
         """Flush the frames the encoder holds and write the index."""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 import cv2
@@ -14,7 +15,11 @@ from scopecli.writers.base import Clip
 from scopecli.writers.encoder import Encoding, Mp4Encoder
 
 
+@functools.lru_cache(maxsize=4096)
 def _colour(track_id: int) -> tuple[int, int, int]:
+    """A track's colour, the same in every frame and every run. Cached: seeding a generator
+    costs 70 us, and the writer thread would hold the interpreter lock for it, per track and
+    frame, while the main thread waits for the lock."""
     rng = np.random.default_rng(track_id)
     return tuple(int(v) for v in rng.integers(64, 256, 3))
 
@@ -50,6 +55,18 @@ def video_size(width: int, height: int, max_width: int | None) -> tuple[int, int
     return max(2, width // 2 * 2), max(2, height // 2 * 2)
 
 
+ONE_THREAD_PIXELS = 1920 * 1088
+
+
+def encoder_threads(size: tuple[int, int]) -> int:
+    """x264's threads for the annotated video. Up to 1080p, one: the cores are already busy
+    with decoding, the policy and the tracker, and x264's frame threads only take turns with
+    them (2 cores, 1080p, 100 vehicles, `scope detect` interleaved: 21.3 fps against 20.0
+    with FFmpeg's choice). Larger, FFmpeg's choice (0): one thread encodes a 4K frame
+    in about four times as long, and the writer becomes the slowest stage (8.1 fps against 8.3)."""
+    return 1 if size[0] * size[1] <= ONE_THREAD_PIXELS else 0
+
+
 class VideoWriter:
     """Annotated mp4, at most `max_width` wide (None or 0: the frames' size). `finish` reads
     the file back and counts its frames: a video cut short is an error, not a result."""
@@ -60,7 +77,7 @@ class VideoWriter:
         self.temp = temporary_name(target)
         self.frames = 0
         self.size = video_size(width, height, max_width)
-        self.encoder = Mp4Encoder(self.temp, fps, *self.size, encoding)
+        self.encoder = Mp4Encoder(self.temp, fps, *self.size, encoding, threads=encoder_threads(self.size))
 
     @classmethod
     def open(cls, target: Path, clip: Clip) -> VideoWriter:
