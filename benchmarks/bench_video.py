@@ -6,10 +6,10 @@ video and the frame source cost through each encoder and reader.
 Prints, per size and encoder, frames per second, file size (MB per minute at 30 fps) and
 quality (PSNR of the decoded frames against the rendered ones, dB), and the decode speed of
 OpenCV's reader and of scope's (`VideoSource`, PyAV) on that file (median of `--repeats`
-decodes, the two readers taking turns). The encoders: OpenCV's
-MPEG-4 part 2 at its default rate (what scope wrote before), `Mp4Encoder` with FFmpeg's own
-BGR-to-yuv420p conversion (before OpenCV's did it), then scope's own `Mp4Encoder` settings. Each runs on one thread of the pipeline's two cores, so these are upper bounds for
-the writer thread and the decode thread.
+decodes, the two readers taking turns). The encoders: OpenCV's MPEG-4 part 2 at its default
+rate (what scope wrote before), `Mp4Encoder` with FFmpeg's own BGR-to-yuv420p conversion (before
+OpenCV's did it), then scope's own `Mp4Encoder` settings. Each runs alone, so these are upper
+bounds for the writer thread and the decode thread.
 """
 
 from __future__ import annotations
