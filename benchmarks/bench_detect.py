@@ -17,7 +17,7 @@ Part 2, policies with YOLOX-Nano, in-process. Two groups of rows:
 - "yolox cost, true boxes": YOLOX-Nano still runs on every crop (same compute), but the boxes
   handed to the tracker are the true ones inside the crop, so the tracker really carries
   ~100 objects: that is the load the speed targets are stated for.
-All writers are on. "overhead" is decode + observation + policy + tracking + writing per
+The writers are `scope detect`'s defaults (box files and video). "overhead" is decode + observation + policy + tracking + writing per
 frame. Fixed schedules need no observation; the "+obs" row renders it anyway, to count it.
 
     python benchmarks/bench_detect.py [--frames 300] [--repeats 3] [--baseline DIR ...] [--stages] [--memory]
@@ -60,9 +60,10 @@ YOLOX = Path(__file__).resolve().parents[2] / "shared" / "models" / "yolox_nano"
 
 def in_process(clip: Path, out: Path, name: str, policy, detector, tracker: Tracker, grid: pipeline.GridSpec,
                names: list[str], ahead: int = 3, video_width: int | None = None) -> pipeline.RunStats:
-    """One clip through the pipeline in this process, all writers on (into `out`)."""
+    """One clip through the pipeline in this process, the writers `scope detect` runs by default
+    (into `out`): the box files and the video, not `--save-frames`."""
     source = VideoSource(clip)
-    targets = {k: out / f"{name}{w.suffix}" for k, w in WRITERS.items()}
+    targets = {k: out / f"{name}{w.suffix}" for k, w in WRITERS.items() if w.default}
     writers = open_writers(targets, Clip(name, names, source.width, source.height, source.fps, video_width))
     stats = pipeline.run(source, name, policy, detector, tracker, writers, grid, ahead=ahead)
     writers.commit()
@@ -247,7 +248,7 @@ def policies(tmp: Path, frames: int) -> None:
     rows += [run_row(clip, p, detector, truth, tmp) for p in ("tiles", "interval:5", "round-robin", "round-robin:4")]
     rows.append(run_row(clip, "round-robin:4", detector, truth, tmp, observe=True))
     print(f"1920x1080, {frames} frames, {np.mean([len(t.xyxy) for t in truth]):.0f} vehicles in view; "
-          "YOLOX-Nano 416; 2 cores; all writers on\n")
+          "YOLOX-Nano 416; 2 cores; the default writers\n")
     print("| boxes | policy | fps | detector calls / frame | tracks / frame | detect ms | overhead ms | "
           "decode | observe | track | write |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")

@@ -660,7 +660,16 @@ def train(ctx: click.Context, target: str, quiet: bool, **options: object) -> No
     click.echo(json.dumps({"checkpoint": str(checkpoint), "metrics": str(Path(cfg.output) / "metrics.csv")}))
 
 
-@main.command(name="export-onnx")
+EXPORT_EXAMPLES = """
+\b
+Examples:
+  scope export-onnx runs/d/checkpoints/best.pt -o policy.onnx
+  scope export-onnx runs/det/checkpoints/best.pt -o vehicles.onnx --weights vehicles.pt
+  scope export-onnx old-policy.onnx -o policy.onnx
+"""
+
+
+@main.command(name="export-onnx", epilog=EXPORT_EXAMPLES)
 @click.argument("checkpoint", type=click.Path(path_type=Path))
 @click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), required=True, help="ONNX file to write.")
 @click.option("--fp16", is_flag=True, help="Store weights in half precision (half the size), if parity holds.")
@@ -671,7 +680,9 @@ def train(ctx: click.Context, target: str, quiet: bool, **options: object) -> No
 def export_onnx(ctx: click.Context, checkpoint: Path, output: Path, fp16: bool, weights: Path | None) -> None:
     """Export a `scope train` checkpoint (policy or detector) to the ONNX model `scope detect` runs.
 
-    Checks that onnxruntime and torch agree; prints the parity as JSON.
+    Checks that onnxruntime and torch agree; prints the parity as JSON. Given an exported model
+    (.onnx, e.g. from an earlier version), writes it again with this version's graph rewrites
+    (the same function, faster), after checking that both give the same outputs.
     """
     _need("torch", "onnx", extra="train")
     from scopecli.training.export import export, write_weights

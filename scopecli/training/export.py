@@ -6,7 +6,9 @@ logits, value, h1, c1, counts); a detector checkpoint becomes an ultralytics-lay
 dynamic batch axis and metadata on how they were trained. After export, onnxruntime and
 torch must agree on a set of inputs (same action; same detections), and the largest output
 difference is reported. `--fp16` halves the file (weights stored in half precision, computed
-in float32) if parity still holds.
+in float32) if parity still holds. Every export goes through the function-preserving graph
+rewrites of `graph.py`; given an exported model (.onnx) instead of a checkpoint, `export`
+applies them to it, so a model exported by an earlier version runs as fast as a new one.
 """
 
 from __future__ import annotations
@@ -19,12 +21,12 @@ import numpy as np
 import onnx
 import onnxruntime as ort
 import torch
-from onnx import numpy_helper
 
 from scopecli.core.errors import ScopeError
 from scopecli.core.files import replacing
 from scopecli.core.grid import parse_grid
 from scopecli.policies.scopenet import INTERFACE
+from scopecli.training import graph
 from scopecli.training.checkpoints import load_checkpoint
 from scopecli.training.detector_net import VehicleNet
 from scopecli.training.hyperparameters import REWARDS
@@ -64,32 +66,20 @@ def build_model(ckpt: dict, path: Path) -> ScopeNet | VehicleNet:
     return model.eval()
 
 
-def _fp16_weights(model: onnx.ModelProto) -> None:
-    """Store float initializers as float16 with a Cast back to float32 before use."""
-    graph = model.graph
-    casts = []
-    for init in list(graph.initializer):
-        if init.data_type != onnx.TensorProto.FLOAT or len(init.dims) < 2:
-            continue
-        half = numpy_helper.from_array(numpy_helper.to_array(init).astype(np.float16), init.name + "_fp16")
-        graph.initializer.remove(init)
-        graph.initializer.append(half)
-        casts.append(onnx.helper.make_node("Cast", [half.name], [init.name], to=onnx.TensorProto.FLOAT))
-    for node in reversed(casts):
-        graph.node.insert(0, node)
-
-
 def export(checkpoint: Path, target: Path, fp16: bool = False, samples: int = 32) -> Parity:
     """Write `target` from `checkpoint` (policy or detector, told by the checkpoint), or nothing
-    if onnxruntime and torch disagree."""
+    if onnxruntime and torch disagree. An exported model (.onnx) is rewritten instead (`rewrite`)."""
+    if checkpoint.suffix.lower() == ".onnx":
+        return rewrite(checkpoint, target, fp16, samples)
     ckpt = load_checkpoint(checkpoint, "checkpoint", ("policy", "detector"))
     model = build_model(ckpt, checkpoint)
     is_detector = isinstance(model, VehicleNet)
     with replacing(target) as tmp:  # nothing is written unless parity holds
         (_export_detector if is_detector else _export_policy)(model, ckpt, tmp)
         proto = onnx.load(str(tmp))
+        graph.optimise(proto)
         if fp16:
-            _fp16_weights(proto)
+            graph.fp16_weights(proto)
         meta = _detector_metadata(ckpt) if is_detector else _policy_metadata(ckpt)
         for key, value in meta.items():
             entry = proto.metadata_props.add()
@@ -103,6 +93,50 @@ def export(checkpoint: Path, target: Path, fp16: bool = False, samples: int = 32
             raise ScopeError(f"{checkpoint}: exported model disagrees with torch on {parity.total - parity.agree} "
                              f"of {parity.total} inputs (max output diff {parity.max_abs_diff:.2e}); nothing written")
     return parity
+
+
+def rewrite(source: Path, target: Path, fp16: bool = False, samples: int = 32) -> Parity:
+    """An exported model (policy or detector, from this or an earlier version) with this
+    version's graph rewrites (`graph.py`): the same metadata, and the same outputs as
+    `source` on random inputs, or nothing is written."""
+    if source.resolve() == target.resolve():
+        raise ScopeError(f"{target}: the rewrite would replace its own source; write it elsewhere")
+    try:
+        proto = onnx.load(str(source))
+        inputs = ort.InferenceSession(str(source), providers=["CPUExecutionProvider"]).get_inputs()
+    except Exception as exc:  # onnx and onnxruntime raise their own types for a damaged file
+        raise ScopeError(f"{source}: not an ONNX model ({str(exc).strip().splitlines()[0][:120]})") from None
+    other = [f"{i.name} ({i.type})" for i in inputs if i.type != "tensor(float)"]
+    if other:
+        raise ScopeError(f"{source}: only models with float32 inputs are rewritten (it has {', '.join(other)})")
+    graph.optimise(proto)
+    if fp16:
+        graph.fp16_weights(proto)
+    with replacing(target) as tmp:
+        onnx.save(proto, str(tmp))
+        parity = check_rewrite_parity(source, tmp, samples, 5e-2 if fp16 else 1e-4)
+        if parity.agree != parity.total:
+            raise ScopeError(f"{source}: the rewritten model differs on {parity.total - parity.agree} of {parity.total} "
+                             f"inputs (max output diff {parity.max_abs_diff:.2e}); nothing written")
+    return parity
+
+
+def check_rewrite_parity(source: Path, rewritten: Path, samples: int = 32, tolerance: float = 1e-4) -> Parity:
+    """Both models on the same random inputs (every input uniform in 0..1, dynamic axes 1):
+    every output within `tolerance` of the source's, its largest entry at the same place."""
+    before, after = (ort.InferenceSession(str(p), providers=["CPUExecutionProvider"]) for p in (source, rewritten))
+    rng = np.random.default_rng(0)
+    agree, worst = 0, 0.0
+    for _ in range(samples):
+        feed = {i.name: rng.random([d if isinstance(d, int) else 1 for d in i.shape], dtype=np.float32)
+                for i in before.get_inputs()}
+        ok = True
+        for a, b in zip(before.run(None, feed), after.run(None, feed)):
+            diff = float(np.abs(a - b).max()) if a.size else 0.0
+            worst = max(worst, diff)
+            ok &= diff <= tolerance * max(1.0, float(np.abs(a).max())) and (not a.size or a.argmax() == b.argmax())
+        agree += int(ok)
+    return Parity(agree, samples, worst)
 
 
 def write_weights(checkpoint: Path, target: Path) -> None:
