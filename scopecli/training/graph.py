@@ -100,7 +100,8 @@ def pad_concat_convs(model: onnx.ModelProto) -> int:
         missing = -w.shape[1] % BLOCK
         single = [name for name in (concat.input if concat is not None else []) if channels.get(name) == 1]
         if (not missing or concat is None or concat.op_type != "Concat" or _attribute(concat, "axis", 0) != 1
-                or not single or len(_consumers(graph, concat.output[0])) != 1):
+                or not single or len(_consumers(graph, concat.output[0])) != 1
+                or concat.output[0] in {o.name for o in graph.output}):
             continue
         concat.input.extend([single[-1]] * missing)
         _set_initializer(graph, conv.input[1], np.concatenate([w, np.zeros((w.shape[0], missing, *w.shape[2:]), w.dtype)], 1))
