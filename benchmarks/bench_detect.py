@@ -17,8 +17,9 @@ Part 2, policies with YOLOX-Nano, in-process. Two groups of rows:
 - "yolox cost, true boxes": YOLOX-Nano still runs on every crop (same compute), but the boxes
   handed to the tracker are the true ones inside the crop, so the tracker really carries
   ~100 objects: that is the load the speed targets are stated for.
-The writers are `scope detect`'s defaults (box files and video). "overhead" is decode + observation + policy + tracking + writing per
-frame. Fixed schedules need no observation; the "+obs" row renders it anyway, to count it.
+The writers are `scope detect`'s defaults (box files and video). "overhead" is decode +
+observation + policy + tracking + writing per frame. Fixed schedules need no observation;
+the "+obs" row renders it anyway, to count it.
 
     python benchmarks/bench_detect.py [--frames 300] [--repeats 3] [--baseline DIR ...] [--stages] [--memory]
 """
@@ -26,10 +27,10 @@ frame. Fixed schedules need no observation; the "+obs" row renders it anyway, to
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import resource
-import itertools
 import subprocess
 import sys
 import tempfile
@@ -155,15 +156,12 @@ def stages_alone(clip: Path, tmp: Path, frames: int = 30) -> dict[str, float | i
     """The default pipeline's stages one by one on the first `frames` frames of `clip`, with
     its true boxes as the tracks: CPU ms per frame of each (the stage's own threads too)."""
     def cpu(work, items) -> float:
-        start = time.process_time()
-        for item in items:
+        start, n = time.process_time(), 0
+        for n, item in enumerate(items, 1):
             work(item)
-        return (time.process_time() - start) / len(items) * 1000
+        return (time.process_time() - start) / n * 1000
 
-    start = time.process_time()
-    for _ in itertools.islice(VideoSource(clip), frames):  # frames dropped: decoding alone
-        pass
-    decode = (time.process_time() - start) / frames * 1000
+    decode = cpu(lambda frame: None, itertools.islice(VideoSource(clip), frames))  # frames dropped: decoding alone
     source = VideoSource(clip)
     images = list(itertools.islice(source, frames))
     truth = read_visdrone(clip.parent, clip.stem).truth
