@@ -21,6 +21,9 @@ The writers are `scope detect`'s defaults (box files and video). "overhead" is d
 observation + policy + tracking + writing per frame. Fixed schedules need no observation;
 the "+obs" row renders it anyway, to count it.
 
+The subprocess rows run this checkout's CLI; the in-process rows run the `scopecli` Python
+imports (`pip install -e .` makes it this checkout).
+
     python benchmarks/bench_detect.py [--frames 300] [--repeats 3] [--baseline DIR ...] [--stages] [--memory]
 """
 
@@ -56,7 +59,8 @@ from scopecli.tracking.motion import make_motion
 from scopecli.tracking.tracker import Tracker
 from scopecli.writers import WRITERS, Clip, VideoWriter, open_writers
 
-YOLOX = Path(__file__).resolve().parents[2] / "shared" / "models" / "yolox_nano" / "yolox_nano.onnx"
+REPO = Path(__file__).resolve().parents[1]
+YOLOX = REPO.parent / "shared" / "models" / "yolox_nano" / "yolox_nano.onnx"
 
 
 def in_process(clip: Path, out: Path, name: str, policy, detector, tracker: Tracker, grid: pipeline.GridSpec,
@@ -93,9 +97,10 @@ def run_row(clip: Path, spec: str, detector: OnnxDetector, truth: list | None, o
 
 
 def cli_row(clip: Path, out: Path, args: list[str], checkout: Path | None = None) -> dict:
-    """One `scope detect` process (of `checkout`, else this one) on the clip: its summary's
-    fps and ms per stage, tracks per frame from its MOT file, and its CPU time per frame."""
-    env = dict(os.environ, PYTHONPATH=str(checkout)) if checkout else None
+    """One `scope detect` process (of `checkout`, else this one, whatever is installed) on the
+    clip: its summary's fps and ms per stage, tracks per frame from its MOT file, and its CPU
+    time per frame."""
+    env = dict(os.environ, PYTHONPATH=str(checkout or REPO))
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     # run from the clip's folder: `python -m` puts the working directory first on the path,
     # and from a checkout that would be this version whatever PYTHONPATH says

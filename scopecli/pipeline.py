@@ -11,6 +11,7 @@ import queue
 import threading
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import TypeVar
 
@@ -186,6 +187,28 @@ def prefetch(frames: Iterable[np.ndarray], depth: int = 3,
         thread.join()
 
 
+def with_next(items: Iterable[T]) -> Iterator[tuple[T, T | None]]:
+    """Each item with the one after it (None with the last), so that work on the next frame
+    can start while this one is handled. An error from the source comes after the item before
+    it, as it would without the look ahead."""
+    items = iter(items)
+    try:
+        current = next(items)
+    except StopIteration:
+        return
+    while True:
+        try:
+            following = next(items)
+        except StopIteration:
+            yield current, None
+            return
+        except Exception:
+            yield current, None
+            raise
+        yield current, following
+        current = following
+
+
 def results(
     frames: Iterable[np.ndarray],
     name: str,
@@ -201,10 +224,13 @@ def results(
     """The frame loop: one `FrameResult` per frame, as the frames come. `stats` (pass your own
     to keep it when a decode error ends the run midway) counts what was done.
 
-    Two cores' worth of work: the decode thread, `ahead` frames in front (0: none, all on
+    Three threads' worth of work: the decode thread, `ahead` frames in front (0: none, all on
     this thread), also does what needs only the frame (the tracker's grey work image, the
     policy's downsampled view); this thread does what depends on the last frame's tracks
-    (track, observe, plan, detect). The results do not depend on `ahead`. Times per stage are
+    (track, observe, plan, detect); and while it plans, detects and updates frame t, a flow
+    thread moves the tracks as they stand to frame t+1 (`Tracker.forecast`), which on a
+    frame without detections is all of t+1's flow. The results do not depend on `ahead`
+    (with 0, no flow thread either). Times per stage are
     this thread's, so "decode" counts only the waits for the decode thread, and "write" the
     time the consumer held each result. `first` is the source index of the first frame (a part
     of a video): results carry source indices, the policy counts frames from the part's start."""
@@ -219,15 +245,22 @@ def results(
         view = observation.downsample(frame, obs_size) if policy.needs_observation else None
         return frame, tracker.motion.prepare(frame), view
 
-    with contextlib.closing(prefetch(frames, ahead, prepare)) as stream:
-        for index, (frame, motion_input, view) in enumerate(stream):
+    forecast = None
+    with contextlib.closing(prefetch(frames, ahead, prepare)) as stream, \
+            ThreadPoolExecutor(1, thread_name_prefix="scope-flow") as pool:
+        pairs = with_next(stream) if ahead else ((item, None) for item in stream)
+        for index, ((frame, motion_input, view), following) in enumerate(pairs):
             clock.lap("decode")
             if grid is None:
                 grid = policy.fit(grid_spec.build(frame.shape[1], frame.shape[0], name, check=policy.uses_tiles))
                 stats.grid = f"{grid.rows}x{grid.cols}"
                 stats.fallback = policy.fallback.name if policy.fallback is not None else ""
                 policy.reset(grid)
-            tracks = tracker.advance(frame, motion_input)
+            tracks = tracker.advance(frame, motion_input, forecast.result() if forecast else None)
+            # the tracks' flow to the next frame starts now, beside the policy: on a frame
+            # without detections it is the next frame's flow, whole (`Tracker.forecast`)
+            job = tracker.forecast(following[0], following[1]) if following else None
+            forecast = pool.submit(job) if job else None
             clock.lap("track")
             obs = None
             if policy.needs_observation:

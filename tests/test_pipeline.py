@@ -1,9 +1,10 @@
-"""The frame loop on a real video: work done ahead on the decode thread changes no output."""
+"""The frame loop on a real video: work done ahead (on the decode and flow threads) changes no output."""
 
 from pathlib import Path
 
 import cv2
 import numpy as np
+import pytest
 
 from scopecli import pipeline
 from scopecli.core.shipped import shipped_model
@@ -28,9 +29,10 @@ def _run(clip: Path, out: Path, ahead: int) -> tuple[pipeline.RunStats, dict[str
     return stats, targets
 
 
-def test_work_ahead_on_the_decode_thread_gives_the_sequential_run_byte_for_byte(tmp_path):
+def test_work_ahead_on_the_decode_and_flow_threads_gives_the_sequential_run_byte_for_byte(tmp_path):
     # 1280x720 is wider than the flow's 960 px work image, so the grey image made ahead is a
-    # resized one; the shipped policy and detector run on the auto 1x2 grid
+    # resized one; the shipped policy and detector run on the auto 1x2 grid. With ahead=0 the
+    # flow thread does not run either: each frame's flow starts after the last one's update
     clip = tmp_path / "clip.mp4"
     write_video(str(clip), ProceduralScene(1280, 720, n_objects=40, seed=3, size_range=(24, 40), roads=True,
                                            frames_hint=60), 60)
@@ -43,3 +45,16 @@ def test_work_ahead_on_the_decode_thread_gives_the_sequential_run_byte_for_byte(
         assert files[kind].read_bytes() == ahead_files[kind].read_bytes(), kind
     frames = [cv2.VideoCapture(str(p)).get(cv2.CAP_PROP_FRAME_COUNT) for p in (files["video"], ahead_files["video"])]
     assert frames == [60, 60]
+
+
+def test_each_frame_comes_with_the_next_and_a_source_error_after_the_frame_before_it():
+    def frames():
+        yield from (1, 2, 3)
+        raise OSError("cut short")
+
+    seen = []
+    with pytest.raises(OSError, match="cut short"):
+        for pair in pipeline.with_next(frames()):
+            seen.append(pair)
+    assert seen == [(1, 2), (2, 3), (3, None)]
+    assert list(pipeline.with_next(iter([7]))) == [(7, None)] and list(pipeline.with_next(iter([]))) == []

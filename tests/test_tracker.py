@@ -53,6 +53,31 @@ def test_flow_keeps_boxes_on_objects_and_ids_stable(clip):
     assert switches <= 2  # vehicles that pass over each other may swap once
 
 
+def test_flow_started_before_the_update_moves_every_box_as_flow_after_it(clip):
+    # the pipeline starts frame t+1's flow while frame t is planned and updated
+    # (`Tracker.forecast`); boxes the update changed or added are redone at t+1, the rest kept
+    path, truth = clip
+    images = list(zip(range(FRAMES), VideoSource(path)))
+    greys = [FlowMotion().prepare(image) for _, image in images]
+    waits, starts = Tracker(FlowMotion()), Tracker(FlowMotion())
+    job, kept, redone = None, 0, 0
+    for i, image in images:
+        forecast = job() if job else None
+        if forecast is not None:
+            held = forecast.rows(starts.tracks.tracker_id, starts.tracks.xyxy)  # 960 wide: work pixels
+            kept, redone = kept + (held >= 0).sum(), redone + (held < 0).sum()
+        waits.advance(image, greys[i])
+        starts.advance(image, greys[i], forecast)
+        job = starts.forecast(images[i + 1][1], greys[i + 1]) if i + 1 < len(images) else None
+        # key frames look at the left half only: tracks on the right keep the boxes flow gave them
+        dets = truth_detections(truth[i])[truth[i].xyxy[:, 2] < 480] if i % KEY_EVERY == 0 else None
+        regions = [(0, 0, 480, 540)] if dets is not None else []
+        a, b = waits.update(dets, regions), starts.update(dets, regions)
+        assert a.tracker_id.tolist() == b.tracker_id.tolist(), i
+        assert np.array_equal(a.xyxy, b.xyxy), i
+    assert kept > redone > 0  # both paths ran
+
+
 def test_csrt_follows_the_same_clip(clip):
     overlaps, _ = follow(clip, OpenCVMotion("csrt"), frames=2 * KEY_EVERY)  # ~20 ms per object per frame
     assert np.median(overlaps) > 0.6
@@ -141,9 +166,12 @@ class Scripted:
     def prepare(self, frame):
         return None
 
-    def advance(self, frame, ids, xyxy, prepared=None):
+    def advance(self, frame, ids, xyxy, prepared=None, forecast=None):
         dx, dy = self.shift
         return xyxy + np.array([dx, dy, dx, dy], np.float32), np.full(len(ids), self.seen)
+
+    def forecast(self, frame, ids, xyxy, prepared=None):
+        return None
 
     def anchor(self, frame, ids, xyxy):
         self.anchored += ids.tolist()

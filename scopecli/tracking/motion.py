@@ -6,7 +6,8 @@ The tracker (`tracker.py`) owns track identity and lifecycle; a motion model onl
 - `FlowMotion` (default): pyramidal Lucas-Kanade on a 3x3 grid of points inside each box,
   with a forward-backward check, plus global camera motion from a sparse grid over the whole
   frame. All points of all boxes go through one LK call forwards and one backwards, so cost is
-  two pyramid builds plus a few microseconds per object.
+  two pyramid builds plus a few microseconds per object. `forecast` hands that work to another
+  thread a frame early.
 - `OpenCVMotion("csrt" | "kcf")`: one OpenCV single-object tracker per box, as in the thesis.
   CSRT is accurate but costs tens of milliseconds per object per 1080p frame.
 """
@@ -14,6 +15,8 @@ The tracker (`tracker.py`) owns track identity and lifecycle; a motion model onl
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Protocol
 
 import cv2
@@ -28,15 +31,45 @@ class MotionModel(Protocol):
         pipeline runs it on the decode thread, frames ahead, and hands it to `advance`."""
 
     def advance(self, frame: np.ndarray, ids: np.ndarray, xyxy: np.ndarray,
-                prepared: object = None) -> tuple[np.ndarray, np.ndarray]:
+                prepared: object = None, forecast: object = None) -> tuple[np.ndarray, np.ndarray]:
         """Boxes (as of the previous frame) moved to `frame`, and a mask of boxes still seen;
-        `prepared` is `prepare(frame)`, or None to do that here."""
+        `prepared` is `prepare(frame)`, or None to do that here; `forecast` what a job from
+        `forecast` returned, or None."""
+
+    def forecast(self, frame: np.ndarray, ids: np.ndarray, xyxy: np.ndarray,
+                 prepared: object = None) -> Callable[[], object] | None:
+        """Part of `advance(frame)` as a job for another thread, started before the previous
+        frame's update is known (None: nothing this model can do ahead). `advance` gives the
+        same result with or without it."""
 
     def anchor(self, frame: np.ndarray, ids: np.ndarray, xyxy: np.ndarray) -> None:
         """These boxes were just (re)set from detections on `frame`."""
 
     def forget(self, ids: np.ndarray) -> None:
         """These tracks ended."""
+
+
+@dataclass
+class Forecast:
+    """`FlowMotion`'s flow of some boxes from `prev` to `gray`, computed ahead."""
+
+    prev: np.ndarray
+    gray: np.ndarray
+    ids: np.ndarray
+    work: np.ndarray  # the boxes it moved, work pixels
+    moved: np.ndarray
+    ok: np.ndarray
+    camera: np.ndarray
+
+    def rows(self, ids: np.ndarray, work: np.ndarray) -> np.ndarray:
+        """For each of these boxes, its row here if it is here unchanged (same id, same box),
+        else -1."""
+        if not len(self.ids):
+            return np.full(len(ids), -1)
+        order = np.argsort(self.ids)
+        at = order[np.minimum(np.searchsorted(self.ids, ids, sorter=order), len(order) - 1)]
+        same = (self.ids[at] == ids) & (self.work[at] == work).all(1)
+        return np.where(same, at, -1)
 
 
 class FlowMotion:
@@ -84,37 +117,66 @@ class FlowMotion:
         ys, xs = np.mgrid[0:9, 0:16]
         return np.stack([(xs.ravel() + 0.5) * w / 16, (ys.ravel() + 0.5) * h / 9], 1)
 
-    def advance(self, frame: np.ndarray, ids: np.ndarray, xyxy: np.ndarray,
-                prepared: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def advance(self, frame: np.ndarray, ids: np.ndarray, xyxy: np.ndarray, prepared: np.ndarray | None = None,
+                forecast: Forecast | None = None) -> tuple[np.ndarray, np.ndarray]:
         gray = self.prepare(frame) if prepared is None else prepared
         scale = self._scale(frame.shape[1])
         prev, self.prev = self.prev, gray
-        ok = np.ones(len(xyxy), dtype=bool)
         if prev is None or prev.shape != gray.shape:
-            return xyxy, ok
+            return xyxy, np.ones(len(xyxy), dtype=bool)
         work = xyxy * scale
-        bg = self._background_points(gray.shape)
+        if forecast is None or forecast.prev is not prev or forecast.gray is not gray:
+            moved, ok, self.camera = self._flow(prev, gray, work)
+        else:
+            moved, ok = np.empty_like(work), np.zeros(len(work), dtype=bool)
+            self.camera = forecast.camera
+            held = forecast.rows(ids, work)  # boxes this frame's update left as they were
+            moved[held >= 0], ok[held >= 0] = forecast.moved[held[held >= 0]], forecast.ok[held[held >= 0]]
+            if (held < 0).any():  # new or re-detected boxes: their own flow, the same camera
+                moved[held < 0], ok[held < 0], _ = self._flow(prev, gray, work[held < 0], self.camera)
+        if not len(xyxy):
+            return xyxy, ok
+        return (moved / scale).astype(np.float32), ok
+
+    def forecast(self, frame: np.ndarray, ids: np.ndarray, xyxy: np.ndarray,
+                 prepared: np.ndarray | None = None) -> Callable[[], Forecast] | None:
+        """`advance(frame)`'s flow for these boxes (the tracks as they stand, before this
+        frame's update), as a job to run on another thread while the policy plans; None
+        before the first frame. It reads only what it is handed here."""
+        gray = self.prepare(frame) if prepared is None else prepared
+        prev = self.prev
+        if prev is None or prev.shape != gray.shape:
+            return None
+        work, ids = xyxy * self._scale(frame.shape[1]), ids.copy()
+        return lambda: Forecast(prev, gray, ids, work, *self._flow(prev, gray, work))
+
+    def _flow(self, prev: np.ndarray, gray: np.ndarray, work: np.ndarray,
+              camera: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Boxes (work pixels) moved from `prev` to `gray`, a mask of those still seen, and the
+        camera motion, measured on the background points unless given. LK follows every point
+        on its own, so a box moves the same whichever other boxes share the call."""
+        bg = self._background_points(gray.shape) if camera is None else np.zeros((0, 2))
         start = np.concatenate([bg, self._box_points(work)]).astype(np.float32)[:, None]
         fwd, st_f, _ = cv2.calcOpticalFlowPyrLK(prev, gray, start, None, **self.lk)
         back, st_b, _ = cv2.calcOpticalFlowPyrLK(gray, prev, fwd, start.copy(), flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **self.lk)
         good = (st_f[:, 0] == 1) & (st_b[:, 0] == 1) & (np.linalg.norm((back - start)[:, 0], axis=1) < self.fb)
         start, fwd = start[:, 0], fwd[:, 0]
-        self.camera = self._camera_motion(start[: len(bg)], fwd[: len(bg)], good[: len(bg)])
-        if not len(xyxy):
-            return xyxy, ok
+        if camera is None:
+            camera = self._camera_motion(start[: len(bg)], fwd[: len(bg)], good[: len(bg)])
+        if not len(work):
+            return work, np.ones(0, dtype=bool), camera
         n = self.k * self.k
         disp = np.where(good[len(bg):, None], fwd[len(bg):] - start[len(bg):], np.nan).reshape(-1, n, 2)
         n_good = good[len(bg):].reshape(-1, n).sum(1)
         ok = n_good >= self.min_good
         centres = (work[:, :2] + work[:, 2:]) / 2
-        camera_shift = centres @ self.camera[:, :2].T + self.camera[:, 2] - centres
+        camera_shift = centres @ camera[:, :2].T + camera[:, 2] - centres
         disp[n_good == 0] = 0.0  # all-NaN rows: replaced by camera motion below anyway
         own = _median_of_valid(disp)
         shift = np.where(ok[:, None], own, camera_shift)
-        zoom = float(np.sqrt(abs(np.linalg.det(self.camera[:, :2]))))
+        zoom = float(np.sqrt(abs(np.linalg.det(camera[:, :2]))))
         half = (work[:, 2:] - work[:, :2]) / 2 * zoom
-        moved = np.concatenate([centres + shift - half, centres + shift + half], 1) / scale
-        return moved.astype(np.float32), ok
+        return np.concatenate([centres + shift - half, centres + shift + half], 1), ok, camera
 
     @staticmethod
     def _camera_motion(src: np.ndarray, dst: np.ndarray, good: np.ndarray) -> np.ndarray:
@@ -158,8 +220,11 @@ class OpenCVMotion:
     def prepare(self, frame: np.ndarray) -> None:
         """Nothing: each tracker reads the frame itself."""
 
+    def forecast(self, frame: np.ndarray, ids: np.ndarray, xyxy: np.ndarray, prepared: object = None) -> None:
+        """Nothing ahead: each tracker's state moves with every frame it sees."""
+
     def advance(self, frame: np.ndarray, ids: np.ndarray, xyxy: np.ndarray,
-                prepared: object = None) -> tuple[np.ndarray, np.ndarray]:
+                prepared: object = None, forecast: object = None) -> tuple[np.ndarray, np.ndarray]:
         out = xyxy.copy()
         ok = np.ones(len(ids), dtype=bool)
         for i, tid in enumerate(ids):

@@ -16,7 +16,7 @@ Lifecycle, in source frames:
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -51,11 +51,12 @@ class Tracker:
         self.motion.forget(self.tracks.tracker_id[~mask])
         self.tracks, self.misses, self.lost = self.tracks[mask], self.misses[mask], self.lost[mask]
 
-    def advance(self, frame: np.ndarray, prepared: object = None) -> Detections:
+    def advance(self, frame: np.ndarray, prepared: object = None, forecast: object = None) -> Detections:
         """Move all tracks to `frame`; end those lost or gone out of view. Returns live tracks.
-        `prepared`: the motion model's `prepare(frame)`, if it was done ahead."""
+        `prepared`: the motion model's `prepare(frame)`, if it was done ahead; `forecast`: what
+        the job `forecast(frame)` gave, if one ran."""
         self.frame = frame
-        moved, seen = self.motion.advance(frame, self.tracks.tracker_id, self.tracks.xyxy, prepared)
+        moved, seen = self.motion.advance(frame, self.tracks.tracker_id, self.tracks.xyxy, prepared, forecast)
         self.tracks.xyxy = moved
         self.lost = np.where(seen, 0, self.lost + 1)
         h, w = frame.shape[:2]
@@ -63,6 +64,13 @@ class Tracker:
         inside = (c[:, 0] >= 0) & (c[:, 0] < w) & (c[:, 1] >= 0) & (c[:, 1] < h)
         self._keep(inside & (self.lost <= self.max_lost))
         return self.tracks
+
+    def forecast(self, frame: np.ndarray, prepared: object = None) -> Callable[[], object] | None:
+        """The motion of the tracks as they stand now to `frame` (the next frame), as a job to
+        run on another thread while this frame is planned, detected and updated; None if the
+        motion model has nothing to do ahead. `advance` keeps what still holds after the
+        update (on a frame without detections, all of it) and redoes the rest."""
+        return self.motion.forecast(frame, self.tracks.tracker_id, self.tracks.xyxy, prepared)
 
     def update(self, detections: Detections | None, regions: Sequence[Rect] = ()) -> Detections:
         """Associate this frame's detections (frame pixels) with the tracks; `regions` are the
