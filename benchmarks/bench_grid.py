@@ -4,7 +4,7 @@ detector and the real tracker (AP@0.5, detector calls per frame in brackets).
 
 Real data in ../shared: KIT AIS MunichStreet02 (1284x377; held out of the shipped detector's
 training), KIT AIS MOS (684x547; in its training), DJI-00760 (1920x1080; held out), HIT-UAV
-val (640x512 thermal; the shipped detector saw no thermal frames). Attribution: KIT AIS Data
+val (640x512 thermal; held out, its training had HIT-UAV train). Attribution: KIT AIS Data
 Set (CC-BY 3.0); DJI images by Yauhen Kharuzhy and the Minsk OSM community (CC-BY-SA);
 HIT-UAV (CC BY 4.0, Suo et al., Scientific Data 10, 227, 2023).
 

@@ -257,6 +257,8 @@ def results(
                 stats.fallback = policy.fallback.name if policy.fallback is not None else ""
                 policy.reset(grid)
             tracks = tracker.advance(frame, motion_input, forecast.result() if forecast else None)
+            if tracker.cut:
+                policy.new_scene()
             # the tracks' flow to the next frame starts now, beside the policy: on a frame
             # without detections it is the next frame's flow, whole (`Tracker.forecast`)
             job = tracker.forecast(following[0], following[1]) if following else None

@@ -15,6 +15,7 @@ from scopecli.sources.frames import VideoSource
 from scopecli.tracking.motion import FlowMotion
 from scopecli.tracking.tracker import Tracker
 from scopecli.writers import WRITERS, Clip, open_writers
+from scopecli.writers.encoder import Mp4Encoder
 
 
 def _run(clip: Path, out: Path, ahead: int) -> tuple[pipeline.RunStats, dict[str, Path]]:
@@ -58,3 +59,22 @@ def test_each_frame_comes_with_the_next_and_a_source_error_after_the_frame_befor
             seen.append(pair)
     assert seen == [(1, 2), (2, 3), (3, None)]
     assert list(pipeline.with_next(iter([7]))) == [(7, None)] and list(pipeline.with_next(iter([]))) == []
+
+
+def test_at_a_cut_every_track_ends_and_the_default_policy_looks_at_every_tile(tmp_path):
+    # two scenes in one real video: the shipped policy under its floor, the real tracker
+    clip = tmp_path / "edited.mp4"
+    encoder = Mp4Encoder(clip, 30, 1920, 1080)
+    for seed in (3, 4):
+        scene = ProceduralScene(1920, 1080, n_objects=40, seed=seed, size_range=(24, 40), roads=True, frames_hint=20)
+        for _ in range(20):
+            encoder.write(scene.step().image)
+    encoder.close()
+    detector = OnnxDetector(shipped_model())
+    out = list(pipeline.results(VideoSource(clip), "edited", make_policy("scopenet", detector_input=detector.size),
+                                detector, Tracker(FlowMotion()), pipeline.GridSpec(tile=detector.size)))
+    everywhere = [r.index for r in out if len(r.regions) == 6]  # 1080p: the 2x3 grid
+    assert everywhere == [20]
+    before = {int(i) for r in out[:20] for i in r.tracks.tracker_id}
+    after = {int(i) for r in out[20:] for i in r.tracks.tracker_id}
+    assert len(before) >= 10 and len(after) >= 10 and not before & after

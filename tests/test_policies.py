@@ -162,6 +162,20 @@ def test_the_default_floor_is_round_robin_4_on_every_grid(size, grid):
     assert _longest_gap(plans, tiles) <= 4 * tiles
 
 
+def test_at_a_new_scene_the_floor_looks_at_every_tile_and_starts_the_policy_afresh():
+    from scopecli.policies.floor import Floor
+
+    inner, resets = _Scripted([]), []
+    inner.reset = resets.append
+    floor = Floor(inner, gap=None)
+    floor.reset(TileGrid(1920, 1080))
+    before = [floor(i, None) for i in range(10)]
+    floor.new_scene()
+    cut, after = floor(10, None), [floor(i, None) for i in range(11, 40)]
+    assert cut == tuple(range(6)) and len(resets) == 2  # every tile; the policy's state reset
+    assert sum(bool(p) for p in before) == 3 and not any(after[:23]) and after[23]  # every tile's clock restarted
+
+
 def test_look_floor_breaks_a_fixation_on_one_tile():
     plans = _looks(_Scripted([(0,)] * 240))
     assert _longest_gap(plans) <= 24

@@ -78,6 +78,20 @@ def test_flow_started_before_the_update_moves_every_box_as_flow_after_it(clip):
     assert kept > redone > 0  # both paths ran
 
 
+def test_every_track_ends_where_the_frames_change_scene_and_not_between_frames_of_one():
+    one, other = (ProceduralScene(960, 540, n_objects=10, seed=s, size_range=(30, 50), pan=(3.0, 1.5)) for s in (1, 2))
+    frames = [one.step() for _ in range(3)] + [other.step() for _ in range(3)]
+    frames.append(ProceduralScene(640, 360, n_objects=5, seed=3).step())  # another size
+    tracker, cuts, alive = Tracker(FlowMotion()), [], []
+    for i, frame in enumerate(frames):
+        tracker.advance(frame.image)
+        cuts.append(tracker.cut)
+        alive.append(len(tracker.update(truth_detections(frame.truth) if i in (0, 3) else None)))
+    assert cuts == [False, False, False, True, False, False, True]
+    assert alive == [10, 10, 10, 10, 10, 10, 0]  # frame 3: the old tracks ended, the detections start new ones
+    assert tracker.next_id == 21
+
+
 def test_csrt_follows_the_same_clip(clip):
     overlaps, _ = follow(clip, OpenCVMotion("csrt"), frames=2 * KEY_EVERY)  # ~20 ms per object per frame
     assert np.median(overlaps) > 0.6
@@ -159,6 +173,8 @@ def test_the_median_of_the_points_that_tracked_is_numpys_nanmedian():
 class Scripted:
     """A motion model that moves every box by a set offset and reports what it is told it
     saw: the tracker's bookkeeping, apart from any optical flow."""
+
+    cut = False
 
     def __init__(self) -> None:
         self.shift, self.seen, self.anchored = (0.0, 0.0), True, []

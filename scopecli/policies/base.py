@@ -1,6 +1,6 @@
 """What a policy is: on each frame, where (if anywhere) the detector looks.
 
-A policy has `needs_observation`, `fit(grid)`, `reset(grid)` and
+A policy has `needs_observation`, `fit(grid)`, `reset(grid)`, `new_scene()` and
 `__call__(frame_index, observation) -> plan`, where a plan is a tuple of tile indices
 (`FULL_FRAME` for the whole frame downsampled); the empty tuple skips detection. A new
 policy is a subclass with a `plan` method, in its own module, plus one entry in
@@ -36,6 +36,10 @@ class Policy:
     def __call__(self, frame_index: int, observation: np.ndarray | None) -> Plan:
         return self.plan(frame_index, observation)
 
+    def new_scene(self) -> None:
+        """The frame about to be planned does not follow the last one (`Tracker.cut`): every
+        track ended. Fixed schedules go on as they were; `Floor` looks everywhere."""
+
     def plan(self, frame_index: int, observation: np.ndarray | None) -> Plan:
         raise NotImplementedError
 
@@ -62,6 +66,9 @@ class Recording(Policy):
         super().reset(grid)
         self.inner.reset(grid)
         self.needs_observation = self.inner.needs_observation or self.observe
+
+    def new_scene(self) -> None:
+        self.inner.new_scene()
 
     def plan(self, frame_index: int, observation: np.ndarray | None) -> Plan:
         self.index, self.last = frame_index, self.inner(frame_index, observation)

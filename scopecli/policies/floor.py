@@ -45,6 +45,14 @@ class Floor(Policy):
        1x2), so on every grid a policy that stops zooming becomes round-robin:4, not a
        schedule that grows with the tile count (24 frames on 24 tiles would be a look on
        every frame).
+    3. **A new scene.** When a frame does not follow the one before (a cut in an edited
+       video, a folder of unrelated stills: the tracker found almost none of the last
+       frame's background in it and ended every track, `Tracker.cut`), nothing tracked
+       carries over and the learned policy's memory is of another scene. The floor then
+       looks at every tile of that frame and starts the policy afresh (`new_scene`).
+       Measured on HIT-UAV's validation images (independent thermal stills), with the
+       tracker ending its tracks at each cut: 0.104 AP@0.5 without this look, against
+       0.274 for full-frame.
 
     The learned policy's own attributes (model path, grid, observation size) read through.
     """
@@ -88,6 +96,7 @@ class Floor(Policy):
 
     def reset(self, grid: TileGrid) -> None:
         super().reset(grid)
+        self.scene_look = False
         self.needs_observation = self.fallback is None and self.inner.needs_observation
         if self.fallback is not None:
             self.fallback.reset(grid)
@@ -98,10 +107,19 @@ class Floor(Policy):
         # tile k is first due at frame k * gap / n
         self.last_look = np.array([k * self.effective_gap // n - self.effective_gap for k in range(n)])
 
+    def new_scene(self) -> None:
+        self.scene_look = True
+        if self.fallback is None:
+            self.inner.reset(self.grid)
+
     def plan(self, frame_index: int, observation: np.ndarray | None) -> Plan:
+        every, self.scene_look = self.scene_look, False
         if self.fallback is not None:
-            return self.fallback(frame_index, observation)
-        plan = self.inner(frame_index, observation)
+            plan = self.fallback(frame_index, observation)
+            return tuple(range(len(self.grid))) if every else plan
+        plan = self.inner(frame_index, observation)  # it sees the new scene's first frame too
+        if every:
+            plan = tuple(range(len(self.grid)))
         stale = frame_index - self.last_look
         oldest = int(np.argmax(stale))
         if stale[oldest] >= self.effective_gap and oldest not in plan:

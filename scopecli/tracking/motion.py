@@ -26,6 +26,8 @@ from scopecli.core.errors import ScopeError
 
 
 class MotionModel(Protocol):
+    cut: bool  # the frame `advance` last saw does not follow the one before (another scene)
+
     def prepare(self, frame: np.ndarray) -> object:
         """The part of the work on `frame` that needs nothing but the frame (no state): the
         pipeline runs it on the decode thread, frames ahead, and hands it to `advance`."""
@@ -60,6 +62,7 @@ class Forecast:
     moved: np.ndarray
     ok: np.ndarray
     camera: np.ndarray
+    background: float
 
     def rows(self, ids: np.ndarray, work: np.ndarray) -> np.ndarray:
         """For each of these boxes, its row here if it is here unchanged (same id, same box),
@@ -70,6 +73,15 @@ class Forecast:
         at = order[np.minimum(np.searchsorted(self.ids, ids, sorter=order), len(order) - 1)]
         same = (self.ids[at] == ids) & (self.work[at] == work).all(1)
         return np.where(same, at, -1)
+
+
+# A frame is a cut when, of the background points with texture enough for LK to follow (at
+# least CUT_TEXTURE of them; fewer, and a flat frame could not be told from a new one),
+# fewer than CUT_SHARE pass the forward-backward check, and fewer than CUT_SHARE of the boxes
+# follow (3 of their 9 points). Between consecutive frames of the real sequences at least
+# 0.23 of the textured background passes (KIT MOS; 0.35 on MunichStreet02, 0.40 on DJI-00760's
+# sparse frames, 0.87 on the example clip); between HIT-UAV's validation stills, 0.00 (median).
+CUT_SHARE, CUT_TEXTURE = 0.1, 8
 
 
 class FlowMotion:
@@ -89,6 +101,7 @@ class FlowMotion:
                        criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.03))
         self.prev: np.ndarray | None = None
         self.camera = np.eye(2, 3, dtype=np.float32)  # last frame-to-frame motion, work pixels
+        self.cut = False
 
     def _scale(self, width: int) -> float:
         return min(1.0, self.work_width / width)
@@ -122,18 +135,22 @@ class FlowMotion:
         gray = self.prepare(frame) if prepared is None else prepared
         scale = self._scale(frame.shape[1])
         prev, self.prev = self.prev, gray
-        if prev is None or prev.shape != gray.shape:
+        if prev is None:
             return xyxy, np.ones(len(xyxy), dtype=bool)
+        if prev.shape != gray.shape:  # an image of another size: another scene
+            self.cut = True
+            return xyxy, np.zeros(len(xyxy), dtype=bool)
         work = xyxy * scale
         if forecast is None or forecast.prev is not prev or forecast.gray is not gray:
-            moved, ok, self.camera = self._flow(prev, gray, work)
+            moved, ok, self.camera, background = self._flow(prev, gray, work)
         else:
             moved, ok = np.empty_like(work), np.zeros(len(work), dtype=bool)
-            self.camera = forecast.camera
+            self.camera, background = forecast.camera, forecast.background
             held = forecast.rows(ids, work)  # boxes this frame's update left as they were
             moved[held >= 0], ok[held >= 0] = forecast.moved[held[held >= 0]], forecast.ok[held[held >= 0]]
             if (held < 0).any():  # new or re-detected boxes: their own flow, the same camera
-                moved[held < 0], ok[held < 0], _ = self._flow(prev, gray, work[held < 0], self.camera)
+                moved[held < 0], ok[held < 0], *_ = self._flow(prev, gray, work[held < 0], self.camera)
+        self.cut = background < CUT_SHARE and (not len(ok) or ok.mean() < CUT_SHARE)
         if not len(xyxy):
             return xyxy, ok
         return (moved / scale).astype(np.float32), ok
@@ -151,20 +168,24 @@ class FlowMotion:
         return lambda: Forecast(prev, gray, ids, work, *self._flow(prev, gray, work))
 
     def _flow(self, prev: np.ndarray, gray: np.ndarray, work: np.ndarray,
-              camera: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Boxes (work pixels) moved from `prev` to `gray`, a mask of those still seen, and the
-        camera motion, measured on the background points unless given. LK follows every point
-        on its own, so a box moves the same whichever other boxes share the call."""
+              camera: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        """Boxes (work pixels) moved from `prev` to `gray`, a mask of those still seen, the
+        camera motion and the share of textured background points that followed (1 where too
+        few have texture to tell), both measured on the background points unless the camera
+        is given (then the share is 1). LK follows every point on its own, so a box moves the
+        same whichever other boxes share the call."""
         bg = self._background_points(gray.shape) if camera is None else np.zeros((0, 2))
         start = np.concatenate([bg, self._box_points(work)]).astype(np.float32)[:, None]
         fwd, st_f, _ = cv2.calcOpticalFlowPyrLK(prev, gray, start, None, **self.lk)
         back, st_b, _ = cv2.calcOpticalFlowPyrLK(gray, prev, fwd, start.copy(), flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **self.lk)
         good = (st_f[:, 0] == 1) & (st_b[:, 0] == 1) & (np.linalg.norm((back - start)[:, 0], axis=1) < self.fb)
         start, fwd = start[:, 0], fwd[:, 0]
+        textured = int((st_f[: len(bg), 0] == 1).sum())
+        background = float(good[: len(bg)].sum() / textured) if textured >= CUT_TEXTURE else 1.0
         if camera is None:
             camera = self._camera_motion(start[: len(bg)], fwd[: len(bg)], good[: len(bg)])
         if not len(work):
-            return work, np.ones(0, dtype=bool), camera
+            return work, np.ones(0, dtype=bool), camera, background
         n = self.k * self.k
         disp = np.where(good[len(bg):, None], fwd[len(bg):] - start[len(bg):], np.nan).reshape(-1, n, 2)
         n_good = good[len(bg):].reshape(-1, n).sum(1)
@@ -176,7 +197,7 @@ class FlowMotion:
         shift = np.where(ok[:, None], own, camera_shift)
         zoom = float(np.sqrt(abs(np.linalg.det(camera[:, :2]))))
         half = (work[:, 2:] - work[:, :2]) / 2 * zoom
-        return np.concatenate([centres + shift - half, centres + shift + half], 1), ok, camera
+        return np.concatenate([centres + shift - half, centres + shift + half], 1), ok, camera, background
 
     @staticmethod
     def _camera_motion(src: np.ndarray, dst: np.ndarray, good: np.ndarray) -> np.ndarray:
@@ -212,6 +233,8 @@ _OPENCV_TRACKERS = {
 
 class OpenCVMotion:
     """One OpenCV single-object tracker per box, re-initialised on every detection."""
+
+    cut = False  # each tracker follows its own box; none judges the whole frame
 
     def __init__(self, kind: str) -> None:
         self.create = _OPENCV_TRACKERS[kind]

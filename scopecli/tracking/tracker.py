@@ -11,7 +11,9 @@ Lifecycle, in source frames:
 - a track lying inside a region the detector just looked at, that no detection matched, is
   counted a miss; `max_misses` misses in a row end it (the detector should have seen it);
 - a track the motion model cannot see for `max_lost` frames in a row ends (tracker failure);
-- a track whose centre leaves the frame ends.
+- a track whose centre leaves the frame ends;
+- every track ends at a cut: a frame that does not follow the one before (the motion
+  model's `cut`: an edit, or the next of a folder of unrelated stills).
 """
 
 from __future__ import annotations
@@ -45,6 +47,7 @@ class Tracker:
         self.misses = np.zeros(0, dtype=np.int64)
         self.lost = np.zeros(0, dtype=np.int64)
         self.next_id = 1
+        self.cut = False  # the last frame advanced to did not follow the one before; every track ended
         self.frame: np.ndarray | None = None
 
     def _keep(self, mask: np.ndarray) -> None:
@@ -59,6 +62,9 @@ class Tracker:
         moved, seen = self.motion.advance(frame, self.tracks.tracker_id, self.tracks.xyxy, prepared, forecast)
         self.tracks.xyxy = moved
         self.lost = np.where(seen, 0, self.lost + 1)
+        self.cut = self.motion.cut
+        if self.cut:  # a frame of another scene: no box of the last one says anything about it
+            self._keep(np.zeros(len(self.tracks), dtype=bool))
         h, w = frame.shape[:2]
         c = self.tracks.center
         inside = (c[:, 0] >= 0) & (c[:, 0] < w) & (c[:, 1] >= 0) & (c[:, 1] < h)
