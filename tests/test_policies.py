@@ -173,7 +173,10 @@ def test_at_a_new_scene_the_floor_looks_at_every_tile_and_starts_the_policy_afre
     floor.new_scene()
     cut, after = floor(10, None), [floor(i, None) for i in range(11, 40)]
     assert cut == tuple(range(6)) and len(resets) == 2  # every tile; the policy's state reset
-    assert sum(bool(p) for p in before) == 3 and not any(after[:23]) and after[23]  # every tile's clock restarted
+    assert [i for i, p in enumerate(before) if p] == [0, 4, 8]
+    # then the tiles fall due in turn again, each within the gap of the cut's look
+    assert [(i, p) for i, p in enumerate(after, 11) if p][:6] == [(14, (0,)), (18, (1,)), (22, (2,)), (26, (3,)),
+                                                                 (30, (4,)), (34, (5,))]
 
 
 def test_look_floor_breaks_a_fixation_on_one_tile():

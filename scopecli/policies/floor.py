@@ -49,10 +49,11 @@ class Floor(Policy):
        video, a folder of unrelated stills: the tracker found almost none of the last
        frame's background in it and ended every track, `Tracker.cut`), nothing tracked
        carries over and the learned policy's memory is of another scene. The floor then
-       looks at every tile of that frame and starts the policy afresh (`new_scene`).
+       looks at every tile of that frame and starts the policy afresh (`new_scene`); the
+       tiles then fall due in turn again.
        Measured on HIT-UAV's validation images (independent thermal stills), with the
-       tracker ending its tracks at each cut: 0.104 AP@0.5 without this look, against
-       0.274 for full-frame.
+       tracker ending its tracks at each cut: 0.104 AP@0.5 without this look, 0.269 with
+       it, against 0.274 for full-frame.
 
     The learned policy's own attributes (model path, grid, observation size) read through.
     """
@@ -119,7 +120,13 @@ class Floor(Policy):
             return tuple(range(len(self.grid))) if every else plan
         plan = self.inner(frame_index, observation)  # it sees the new scene's first frame too
         if every:
-            plan = tuple(range(len(self.grid)))
+            # every tile seen; their clocks staggered again, tile k due (k + 1) * gap / n frames
+            # on, so that a policy that never zooms goes on as round-robin, each tile within the
+            # gap (all clocks at this frame would bunch the looks a gap later, and the floor's
+            # one look a frame would keep the last tiles waiting longer than the gap)
+            n = len(self.grid)
+            self.last_look = frame_index + (np.arange(n) + 1) * self.effective_gap // n - self.effective_gap
+            return tuple(range(n))
         stale = frame_index - self.last_look
         oldest = int(np.argmax(stale))
         if stale[oldest] >= self.effective_gap and oldest not in plan:
