@@ -114,12 +114,12 @@ class Floor(Policy):
             self.inner.reset(self.grid)
 
     def plan(self, frame_index: int, observation: np.ndarray | None) -> Plan:
-        every, self.scene_look = self.scene_look, False
+        everywhere, self.scene_look = self.scene_look, False
         if self.fallback is not None:
             plan = self.fallback(frame_index, observation)
-            return tuple(range(len(self.grid))) if every else plan
+            return tuple(range(len(self.grid))) if everywhere else plan
         plan = self.inner(frame_index, observation)  # it sees the new scene's first frame too
-        if every:
+        if everywhere:
             # every tile seen; their clocks staggered again, tile k due (k + 1) * gap / n frames
             # on, so that a policy that never zooms goes on as round-robin, each tile within the
             # gap (all clocks at this frame would bunch the looks a gap later, and the floor's
