@@ -60,13 +60,13 @@ def fold_channel_order(model: onnx.ModelProto) -> int:
     (conv(x[:, p], W) = conv(x, W') with W'[:, p[j]] = W[:, j]). Returns how many it folded."""
     graph = model.graph
     weights = {i.name for i in graph.initializer}
-    inputs = {i.name for i in graph.input}
+    inputs, outputs = {i.name for i in graph.input}, {o.name for o in graph.output}
     folded = 0
     for gather in [n for n in graph.node if n.op_type == "Gather" and n.input[0] in inputs]:
         order = _constant(graph, gather.input[1])
         readers = _consumers(graph, gather.output[0])
         if (order is None or order.ndim != 1 or sorted(order.tolist()) != list(range(len(order)))
-                or _attribute(gather, "axis", 0) != 1 or gather.output[0] in {o.name for o in graph.output}
+                or _attribute(gather, "axis", 0) != 1 or gather.output[0] in outputs
                 or not readers or any(n.op_type != "Conv" or n.input[0] != gather.output[0] or n.input[1] not in weights
                                       or _attribute(n, "group", 1) != 1 for n in readers)):
             continue
@@ -91,7 +91,7 @@ def pad_concat_convs(model: onnx.ModelProto) -> int:
     channels = {v.name: v.type.tensor_type.shape.dim[1].dim_value
                 for v in [*inferred.value_info, *inferred.input, *inferred.output]
                 if len(v.type.tensor_type.shape.dim) > 1}
-    weights = {i.name for i in graph.initializer}
+    weights, outputs = {i.name for i in graph.initializer}, {o.name for o in graph.output}
     producers = {o: n for n in graph.node for o in n.output}
     padded = 0
     for conv in [n for n in graph.node if n.op_type == "Conv" and n.input[1] in weights and _attribute(n, "group", 1) == 1]:
@@ -101,7 +101,7 @@ def pad_concat_convs(model: onnx.ModelProto) -> int:
         single = [name for name in (concat.input if concat is not None else []) if channels.get(name) == 1]
         if (not missing or concat is None or concat.op_type != "Concat" or _attribute(concat, "axis", 0) != 1
                 or not single or len(_consumers(graph, concat.output[0])) != 1
-                or concat.output[0] in {o.name for o in graph.output}):
+                or concat.output[0] in outputs):
             continue
         concat.input.extend([single[-1]] * missing)
         _set_initializer(graph, conv.input[1], np.concatenate([w, np.zeros((w.shape[0], missing, *w.shape[2:]), w.dtype)], 1))
