@@ -6,8 +6,9 @@ detect` in a subprocess on `scope synth` clips, 1080p with 100 vehicles and 4K w
 each row `--repeats` times, interleaved, medians. fps and ms per stage come from the
 summary, CPU ms per frame from the process (start-up included). With `--baseline DIR` (a
 checkout of another version, e.g. `git worktree add /tmp/base v0.9`; repeat it for several),
-its `scope detect` runs beside, in the same run. A GPU row runs when onnxruntime has the CUDA
-provider. In-process, the same clips with and without the work done ahead on the decode
+its `scope detect` runs beside, in the same run. Ceiling rows run the 1080p clip with no
+policy network (round-robin:4) and without the video, to show what the other stages allow. A
+GPU row runs when onnxruntime has the CUDA provider. In-process, the same clips with and without the work done ahead on the decode
 thread, and each stage alone (`--stages`): CPU ms per frame of decoding, the grey image and
 policy view, the tracker (carrying the true boxes of the first frame), the policy, one
 detector call on a tile and the annotated video, one after the other on 30 frames of each clip.
@@ -123,6 +124,12 @@ def default_pipeline(tmp: Path, frames: int, repeats: int, baselines: list[Path]
         clips[label] = tmp / label / f"{label}.mp4"
     rows = [("1080p", "default", [], None), ("4K", "default", [], None),
             ("4K", "default, full-size video (--video-width 0)", ["--video-width", "0"], None)]
+    # what the rest of the pipeline allows: the same detector, tracker and writers with no policy
+    # network (round-robin:4, the schedule the floor falls back to), then without the video
+    rows += [("1080p", name, args, None) for name, args in (
+        ("ceiling: round-robin:4", ["--policy", "round-robin:4"]),
+        ("default, --no-video", ["--no-video"]),
+        ("ceiling: round-robin:4, --no-video", ["--policy", "round-robin:4", "--no-video"]))]
     rows += [(label, f"baseline ({base.name})", [], base) for base in baselines for label in clips]
     if "CUDAExecutionProvider" in ort.get_available_providers():
         rows += [(label, "default, GPU (CUDA provider)", ["--providers", "CUDAExecutionProvider,CPUExecutionProvider"],
