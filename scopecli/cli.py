@@ -23,7 +23,7 @@ from scopecli.detectors.onnx import OnnxDetector
 from scopecli.detectors.session import DEVICES
 from scopecli.policies.base import Policy
 from scopecli.policies.registry import POLICY_NAMES, Spec, make_policy
-from scopecli.policies.scopenet import shipped_policy
+from scopecli.policies.scopenet import policy_threads, shipped_policy
 from scopecli.sources.frames import expand_inputs
 from scopecli.tracking.motion import TRACKERS, check_opencv
 from scopecli.tracking.tracker import Tracker
@@ -199,7 +199,7 @@ DETECTOR_OPTIONS = [
     click.option("--providers", help="onnxruntime execution providers by name, in order (instead of --device)."),
     click.option("--threads", type=click.IntRange(0), default=0,
                  help="onnxruntime intra-op threads of the detector and the policy (0: the detector one per core, "
-                      "the policy one: it runs on every frame beside the decode and writer threads)."),
+                      "the policy one beside the video's encoding, else two)."),
 ]
 VIEW_OPTIONS = [
     click.option("--policy-model", type=click.Path(exists=True, dir_okay=False, path_type=Path),
@@ -244,11 +244,12 @@ def build_detector(o: dict, path: Path | None) -> OnnxDetector:
                               device=o["device"], provider_names=_csv(o["providers"]), threads=o["threads"])
 
 
-def _policy_options(o: dict, detector_input: tuple[int, int]) -> dict[str, object]:
-    """The keyword arguments of `make_policy` that come from options and the detector."""
+def _policy_options(o: dict, detector_input: tuple[int, int], video: bool) -> dict[str, object]:
+    """The keyword arguments of `make_policy` that come from options and the detector; the
+    policy's threads follow whether a video is encoded beside it."""
     return {"model": o["policy_model"], "providers": api.providers(o["device"], _csv(o["providers"])),
             "max_look_gap": o["max_look_gap"],
-            "detector_input": detector_input, "threads": o["threads"]}
+            "detector_input": detector_input, "threads": o["threads"] or policy_threads(video)}
 
 
 def build_tracker(o: dict) -> Tracker:
@@ -377,7 +378,7 @@ class DetectJob:
         and options are checked here, each failure one line."""
         o = self.o
         detector = build_detector(o, o["detector"])
-        policy_options = _policy_options(o, detector.size)
+        policy_options = _policy_options(o, detector.size, o["video"])
         policy = make_policy(o["policy"], **policy_options)
         grid, obs_size = api.view(policy, o["grid"], o["overlap"], detector.size, o["obs_size"], self.given)
         _unused_policy_model(o, hasattr(policy, "obs_size"))
@@ -534,7 +535,7 @@ def evaluate(ctx: click.Context, data: tuple[Path, ...], detector: str, policies
     specs = list(policies or DEFAULT_EVAL_POLICIES)
     det = None if detector == "ideal" else build_detector(o, Path(detector) if detector else None)
     tile = det.size if det is not None else IDEAL_TILE
-    policy_options = _policy_options(o, tile)
+    policy_options = _policy_options(o, tile, video=False)
     probe = next((s for s in specs if Spec.parse(s).learned), None)
     view_policy = make_policy(probe, **policy_options) if probe else None
     for spec in specs:  # fail early on a bad name

@@ -1,3 +1,5 @@
+import os
+
 import numpy as np
 import pytest
 
@@ -297,3 +299,14 @@ def test_a_policy_with_a_cell_map_runs_on_any_grid_and_zooms_where_its_best_cell
     assert bare(0, obs) == (3,)
     bare.reset(TileGrid(1920, 1080, 2, 3))  # where it was trained: its own tile choice
     assert bare(0, obs) == (0,)
+
+
+@pytest.mark.parametrize("flags, threads", [([], 1), (["--no-video"], min(2, os.cpu_count() or 1))])
+def test_scope_detect_gives_the_policy_one_thread_beside_the_video_and_two_without(tmp_path, flags, threads):
+    from scopecli import cli
+
+    ctx = cli.detect.make_context("detect", ["clip.mp4", "-o", str(tmp_path), *flags])
+    stages, _ = cli.DetectJob(ctx.params, frozenset(), tmp_path).stages()
+    policy = stages.make_policy()
+    assert policy.session.get_session_options().intra_op_num_threads == threads
+    assert stages.make_policy().session.get_session_options().intra_op_num_threads == threads  # every input's

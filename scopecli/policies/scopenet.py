@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -25,10 +26,18 @@ def shipped_policy() -> Path | None:
 
 
 SKIP_THRESHOLD = 0.5  # the default of `decide`, and of `scopenet:P`
-# The policy runs on every frame, on the main thread, while the decode and writer threads keep
-# the other cores busy: a pool of its own would only wait for them. Measured on 2 cores (1080p,
-# 100 vehicles): 1 thread 44 fps, 2 threads 39-42 (benchmarks/bench_detect.py).
+# The policy runs on every frame, on the main thread. Beside a video being encoded, the decode
+# and writer threads keep the other cores busy: a pool of its own would only wait for them.
+# Measured on 2 cores (1080p, 100 vehicles): 1 thread 44 fps, 2 threads 39-42
+# (benchmarks/bench_detect.py). Without a video the writer thread idles, and 2 threads pay:
+# `scope detect --no-video` 31.8 fps against 29.9, every one of 4 interleaved pairs faster.
 POLICY_THREADS = 1
+POLICY_THREADS_NO_VIDEO = 2  # more were not measured
+
+
+def policy_threads(video: bool) -> int:
+    """The policy's onnxruntime threads where none are asked for: one beside a video encoding."""
+    return POLICY_THREADS if video else min(POLICY_THREADS_NO_VIDEO, os.cpu_count() or 1)
 
 
 def decide(logits: np.ndarray, threshold: float = SKIP_THRESHOLD) -> Plan:
