@@ -27,8 +27,9 @@ from scopecli.data.datasets import open_dataset
 from scopecli.policies.observation import render
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data" / "aerial-cars"
-# calibration: frames the shipped models trained on; check: the policy's validation frames and
-# the detector's validation frames of KIT MOS (docs in weights_export/*.manifest.json)
+# check: the frames the detector was validated on (DJI_0005 0187, 0202-0204; MOS90-MOS93) and
+# those of the policy's validation fly-overs (DJI_0005 0118, 0176); calibration: the rest of
+# DJI_0005 and MOS74-MOS89, frames the detector trained on (weights_export/*.manifest.json)
 CHECK = {"DJI_0005": ("0118", "0176", "0187", "0202", "0203", "0204"), "MOS": ("MOS90", "MOS91", "MOS92", "MOS93")}
 VIEWS_PER_FRAME = 5
 
