@@ -7,11 +7,12 @@ each row `--repeats` times, interleaved, medians. fps and ms per stage come from
 summary, CPU ms per frame from the process (start-up included). With `--baseline DIR` (a
 checkout of another version, e.g. `git worktree add /tmp/base v0.9`; repeat it for several),
 its `scope detect` runs beside, in the same run. Ceiling rows run the 1080p clip with no
-policy network (round-robin:4) and without the video, to show what the other stages allow. A
-GPU row runs when onnxruntime has the CUDA provider. In-process, the same clips with and without the work done ahead on the decode
-thread, and each stage alone (`--stages`): CPU ms per frame of decoding, the grey image and
-policy view, the tracker (carrying the true boxes of the first frame), the policy, one
-detector call on a tile and the annotated video, one after the other on 30 frames of each clip.
+policy network (round-robin:4) and without the video, to show what the other stages allow.
+A GPU row runs when onnxruntime has the CUDA provider. In-process, the same clips with and
+without the work done ahead on the decode thread, and each stage alone (`--stages`): CPU ms
+per frame of decoding, the grey image and policy view, the tracker (carrying the true boxes
+of the first frame), the policy, one detector call on a tile and the annotated video, one
+after the other on 30 frames of each clip.
 
 Part 2, policies with YOLOX-Nano, in-process. Two groups of rows:
 - "yolox": the real YOLOX-Nano on the crops, its own boxes to the tracker;
