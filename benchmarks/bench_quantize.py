@@ -18,12 +18,12 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import onnxruntime as ort
 from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
 from onnxruntime.quantization.shape_inference import quant_pre_process
 
 from scopecli.core.shipped import POLICY, shipped_model
 from scopecli.data.datasets import open_dataset
+from scopecli.detectors.session import open_session
 from scopecli.policies.observation import render
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data" / "aerial-cars"
@@ -63,12 +63,6 @@ class Views(CalibrationDataReader):
         return None if obs is None else feed(obs, self.hidden)
 
 
-def session(path: Path) -> ort.InferenceSession:
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = options.inter_op_num_threads = 1
-    return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rounds", type=int, default=7, help="interleaved timing rounds (medians)")
@@ -76,7 +70,7 @@ def main() -> None:
     if not SHARED.is_dir():
         sys.exit(f"needs {SHARED} (../shared beside the checkout)")
     model = shipped_model(POLICY)
-    hidden = session(model).get_inputs()[1].shape[2]
+    hidden = open_session(model, None, 1, "policy").get_inputs()[1].shape[2]
     rng = np.random.default_rng(0)
     calibration, check = views(False, rng), views(True, rng)
     with tempfile.TemporaryDirectory() as tmp:
@@ -88,7 +82,7 @@ def main() -> None:
             quantize_static(str(prepared), str(paths[name]), Views(calibration, hidden), quant_format=form,
                             op_types_to_quantize=["Conv"], per_channel=True, activation_type=QuantType.QUInt8,
                             weight_type=QuantType.QInt8)
-        sessions = {name: session(path) for name, path in paths.items()}
+        sessions = {name: open_session(path, None, 1, "policy") for name, path in paths.items()}
         outputs = {name: [s.run(None, feed(obs, hidden)) for obs in check] for name, s in sessions.items()}
         times: dict[str, list[float]] = {name: [] for name in sessions}
         for _ in range(args.rounds):  # interleaved: machine noise spreads over every row alike
