@@ -10,8 +10,10 @@ frame's result, with the command line's defaults. The command line builds its st
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from pathlib import Path
+
+import numpy as np
 
 from scopecli import pipeline
 from scopecli.core.defaults import DETECTOR_INPUT, OBS_SIZE
@@ -24,7 +26,7 @@ from scopecli.detectors.session import device_providers
 from scopecli.policies.base import Policy
 from scopecli.policies.registry import make_policy
 from scopecli.policies.scopenet import shipped_policy
-from scopecli.sources.frames import frame_span, open_source
+from scopecli.sources.frames import ArraySource, frame_span, open_source
 from scopecli.tracking.motion import make_motion
 from scopecli.tracking.tracker import Tracker
 
@@ -82,13 +84,14 @@ def view(policy: Policy, grid: tuple[int, int] = AUTO, overlap: float = 0.0, til
     return spec, tuple(obs)
 
 
-def track(source: str | Path, *, detector: str | Path | OnnxDetector | None = None, policy: str | Policy | None = None,
+def track(source: str | Path | Iterable[np.ndarray], *, detector: str | Path | OnnxDetector | None = None, policy: str | Policy | None = None,
           tracker: str | Tracker = "flow", conf: float | None = None, classes: list[str] | None = None,
           device: str | None = None, grid: tuple[int, int] | None = None, overlap: float = 0.0,
           max_look_gap: int | None = None, policy_model: str | Path | None = None, fps: float | None = None,
           start: float = 0.0, end: float | None = None, max_frames: int | None = None,
           reconnect: int = 3) -> Iterator[FrameResult]:
-    """Track the objects of a video, image folder, stream URL or camera (`camera:0`), one
+    """Track the objects of a video, image folder, stream URL or camera (`camera:0`), or of
+    frames the caller has (an iterable of uint8 BGR arrays, H x W x 3, at `fps`), one
     `FrameResult` per frame as it is done:
     `index` (the source's frame), `image` (BGR), `tracks` (`Detections` with `tracker_id` and
     `class_id`; class names in `detector.names`) and `regions` (the rectangles the detector looked
@@ -101,7 +104,7 @@ def track(source: str | Path, *, detector: str | Path | OnnxDetector | None = No
     else:
         chosen = make_policy(policy or DEFAULT_POLICY, policy_model, providers(device), max_look_gap, det.size)
     spec, obs_size = view(chosen, grid or AUTO, overlap, det.size, given=frozenset({"grid"} if grid else ()))
-    frames = open_source(source, fps, reconnect)
+    frames = open_source(source, fps, reconnect) if isinstance(source, (str, Path)) else ArraySource(source, fps)
     frames.part(*frame_span(frames.fps, start, end, max_frames))
     tracking = tracker if isinstance(tracker, Tracker) else build_tracker(tracker)
     yield from pipeline.results(frames, frames.name, chosen, det, tracking, spec, obs_size, first=frames.first)

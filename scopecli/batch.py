@@ -34,6 +34,7 @@ import shutil
 import signal
 import sys
 import threading
+import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,7 +43,8 @@ from tqdm import tqdm
 
 from scopecli import pipeline
 from scopecli.core.errors import DecodeError, ScopeError
-from scopecli.core.files import PARTIAL
+from scopecli.core.files import PARTIAL, fit_name
+from scopecli.core.redact import redact, redact_all
 from scopecli.policies.base import Policy
 from scopecli.sources.frames import FrameSource, frame_span, is_stream, open_source, source_name
 from scopecli.tracking.tracker import Tracker
@@ -98,7 +100,7 @@ def identity(path: Path | str) -> dict[str, object]:
     """What says an input is the same one: its real path and, for a file, size and mtime; a
     stream's URL or camera."""
     if isinstance(path, str) and is_stream(path):
-        return {"path": path}
+        return {"path": redact(path)}
     real = Path(path).resolve()
     if real.is_file():
         st = real.stat()
@@ -107,7 +109,26 @@ def identity(path: Path | str) -> dict[str, object]:
 
 
 def summary_text(record: dict[str, object]) -> str:
-    return json.dumps(record, indent=2) + "\n"
+    return json.dumps(redact_all(record), indent=2) + "\n"
+
+
+def file_facts(path: Path) -> dict[str, object]:
+    """Bytes and sha256 of a file (a folder: its file count), as a summary records each output."""
+    if path.is_dir():
+        return {"files": sum(1 for f in path.iterdir() if f.is_file())}
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return {"bytes": path.stat().st_size, "sha256": digest.hexdigest()}
+
+
+def summary_file(targets: dict[str, Path], record: dict[str, object]) -> dict[Path, Callable]:
+    """The summary as `commit` writes it last: the record, and the size and hash of every
+    other output as completed, so that `--skip-existing` can tell a file changed since."""
+    if SUMMARY not in targets:
+        return {}
+    return {targets[SUMMARY]: lambda pairs: summary_text({**record, "files": {t.name: file_facts(tmp) for tmp, t in pairs}})}
 
 
 def _read_summary(path: Path) -> dict | None:
@@ -128,17 +149,28 @@ def _alive(pid: int) -> bool:
     return True
 
 
-def sweep_partials(folder: Path) -> int:
-    """Remove temporary files that processes which no longer run left in `folder`."""
-    removed = 0
-    for file in folder.glob(f".*{PARTIAL}*"):
-        found = re.search(re.escape(PARTIAL) + r"(\d+)", file.name)
-        if found and int(found.group(1)) != os.getpid() and not _alive(int(found.group(1))):
-            if file.is_dir() and not file.is_symlink():  # --save-frames' folder
+def sweep_partials(folder: Path, settle: float = 0.0) -> int:
+    """Remove temporary files that processes which no longer run left in `folder`. With
+    `settle`, go on for up to that many seconds while other processes' files remain: workers
+    that were just told to stop (a cancelled Ray task) may still be exiting."""
+    removed, deadline = 0, time.monotonic() + settle
+    while True:
+        left = 0
+        for file in folder.glob(f".*{PARTIAL}*"):
+            found = re.search(re.escape(PARTIAL) + r"(\d+)", file.name)
+            if not found or int(found.group(1)) == os.getpid():
+                continue
+            if _alive(int(found.group(1))):
+                left += 1
+            elif file.is_dir() and not file.is_symlink():  # --save-frames' folder
                 shutil.rmtree(file, ignore_errors=True)
+                removed += 1
             else:
                 file.unlink(missing_ok=True)
-            removed += 1
+                removed += 1
+        if not left or time.monotonic() >= deadline:
+            break
+        time.sleep(0.1)
     if removed:
         log.info(f"{folder}: removed {removed} unfinished file(s) of earlier runs that did not end")
     return removed
@@ -180,17 +212,20 @@ class Batch:
             if not stream and not source.exists():
                 items.append(Item(path, {}))
                 continue
-            real, own = (path, source_name(path)) if stream else (str(source.resolve()), source_name(source))
+            real, own = (redact(path), source_name(path)) if stream else (str(source.resolve()), source_name(source))
             first = self._targets(own)
             hit = next((k for k, p in first.items() if p.resolve() in inputs), None)
             if hit is not None:
                 raise ScopeError(f"{path}: its {hit} output {first[hit]} would replace an input; "
                                  f"choose another -o folder{' or --no-video' if hit == 'video' else ''}")
             parent = "" if stream else source.resolve().parent.name
-            candidates = itertools.chain([own], [f"{parent}_{own}"] if parent else [],
-                                         (f"{own}-{k}" for k in itertools.count(2)))
+            short = fit_name(own)  # a name the file system can hold with its temporary names
+            candidates = itertools.chain([short], [fit_name(f"{parent}_{own}")] if parent else [],
+                                         (f"{short}-{k}" for k in itertools.count(2)))
             name = next(n for n in candidates if held.get(n, real) == real and self._owned(n, real))
-            if name != own:
+            if name == short != own:
+                log.warning(f"{path}: the name is too long for its output files; writing {name}.*")
+            elif name != own:
                 log.warning(f"{path}: {own}.* is taken (by another input or by files scope did not write for "
                             f"this one); writing {name}.*")
             held[name] = real
@@ -204,8 +239,11 @@ class Batch:
         summary = _read_summary(item.targets[SUMMARY]) if SUMMARY in item.targets else None
         if summary is None or summary.get("status") != "ok":
             return False
-        same = all(summary.get(k) == v for k, v in fingerprint.items())
-        return same and all(p.exists() for p in item.targets.values())
+        if not all(summary.get(k) == v for k, v in fingerprint.items()):
+            return False
+        files = summary.get("files") if isinstance(summary.get("files"), dict) else {}
+        outputs = [p for k, p in item.targets.items() if k != SUMMARY]
+        return all(p.exists() and p.name in files and file_facts(p) == files[p.name] for p in outputs)
 
     def run(self, items: list[Item]) -> Iterator[dict[str, object]]:
         """Every input in turn, here (`cluster.run` is the other executor)."""
@@ -272,8 +310,7 @@ class Batch:
             if source.ended:
                 record["ended"] = "interrupted"  # by Ctrl-C or SIGTERM, as a live input ends
             record.update(self.done_record(targets, fingerprint, stats))
-            summary = {targets[SUMMARY]: summary_text(record)} if SUMMARY in targets else {}
-            writers.commit(summary)
+            writers.commit(summary_file(targets, record))
         except BaseException as exc:
             if writers is not None:
                 writers.abort()

@@ -18,6 +18,7 @@ from scopecli import __version__, api, batch, cluster, configfile, pipeline
 from scopecli.core.defaults import DETECTOR_INPUT, OBS_SIZE_TEXT
 from scopecli.core.errors import ScopeError
 from scopecli.core.grid import parse_grid, parse_size
+from scopecli.core.redact import redact, redact_all
 from scopecli.detectors.decoders import FAMILIES
 from scopecli.detectors.onnx import OnnxDetector
 from scopecli.detectors.session import DEVICES
@@ -48,9 +49,14 @@ class _BarSafeHandler(logging.Handler):
             self.handleError(record)
 
 
+class _Redacted(logging.Formatter):
+    def format(self, record: logging.LogRecord) -> str:
+        return redact(super().format(record))
+
+
 def _setup_logging(quiet: bool) -> None:
     handler = _BarSafeHandler()
-    handler.setFormatter(logging.Formatter("scope: %(message)s"))
+    handler.setFormatter(_Redacted("scope: %(message)s"))
     log.handlers[:] = [handler]
     log.setLevel(logging.WARNING if quiet else logging.INFO)
     log.propagate = False
@@ -66,7 +72,7 @@ class ScopeGroup(click.Group):
         try:
             code = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
         except ScopeError as exc:
-            click.echo(f"scope: {exc}", err=True)
+            click.echo(f"scope: {redact(str(exc))}", err=True)
             code = getattr(exc, "exit_code", EXIT_USAGE)
         except click.UsageError as exc:
             where = f" (see '{exc.ctx.command_path} --help')" if exc.ctx is not None else ""
@@ -289,7 +295,8 @@ def _unused_policy_model(o: dict, learned: bool) -> None:
 @click.option("--camera", type=click.IntRange(0), multiple=True, help="Also read this camera (repeatable; as the input "
               "camera:N). Live: Ctrl-C ends it, keeping its outputs.")
 @click.option("--reconnect", type=click.IntRange(0), default=3, show_default=True,
-              help="Times to reconnect a stream URL whose connection is lost, before its outputs are kept as partial.")
+              help="Times in a row to reconnect a stream URL whose connection is lost, before its outputs are kept as "
+                   "partial (a connection that gives frames again starts the count afresh).")
 @click.option("--start", type=click.FloatRange(min=0), default=0.0, help="Begin this many seconds in (frame numbers in "
               "the box files stay the input's).")
 @click.option("--end", type=click.FloatRange(min=0, min_open=True), help="Stop at this many seconds in.")
@@ -320,7 +327,7 @@ def detect(ctx: click.Context, inputs: tuple[str, ...], output: Path, quiet: boo
     """Track objects in aerial videos or image-sequence folders.
 
     INPUTS are video files, image folders, globs, stream URLs (rtsp, rtmp, http(s), udp, srt),
-    camera:N, or - to read them from stdin. Per input,
+    camera:N, or - to read them from stdin (one a line; # starts a comment line). Per input,
     OUTPUT gets MOT, VisDrone and COCO box files, an annotated video and a summary; stdout
     gets one JSON line per input. Exit code 0: all inputs done; 1: some failed; 2: bad usage;
     130: interrupted (Ctrl-C or SIGTERM; unfinished files are removed).
@@ -346,11 +353,13 @@ def detect(ctx: click.Context, inputs: tuple[str, ...], output: Path, quiet: boo
         records = cluster.run(job, runner, items, where, interrupt) if where.workers or where.address else runner.run(items)
         try:
             for record in records:
-                click.echo(json.dumps(record))
+                click.echo(json.dumps(redact_all(record)))
                 failed += record["status"] in ("failed", "partial")
-            interrupt.check()  # a live input that a signal ended was the last one
         except KeyboardInterrupt:
             click.echo("scope: interrupted; unfinished outputs removed", err=True)
+            ctx.exit(EXIT_INTERRUPTED)
+        if interrupt.requested:  # a live input that a signal ended was the last one: its outputs stand
+            click.echo("scope: interrupted; the live input's outputs were kept", err=True)
             ctx.exit(EXIT_INTERRUPTED)
     ctx.exit(EXIT_INPUT_FAILED if failed else EXIT_OK)
 
@@ -626,6 +635,7 @@ Examples:
   scope train --config train.yaml --resume runs/c320/checkpoints/update-0005000.pt
   scope export-onnx runs/c320/checkpoints/update-0020000.pt -o policy.onnx --fp16
   scope train --target detector --data data/ --data frames/ --output runs/det --epochs 30
+  scope train --target detector --arch yolox-nano --pretrained yolox_nano.onnx --classes vehicle --data data/
 """
 
 
@@ -665,7 +675,7 @@ EXPORT_EXAMPLES = """
 \b
 Examples:
   scope export-onnx runs/d/checkpoints/best.pt -o policy.onnx
-  scope export-onnx runs/det/checkpoints/best.pt -o vehicles.onnx --weights vehicles.pt
+  scope export-onnx runs/det/checkpoints/best.pt -o vehicles.onnx --weights trunk.pt
   scope export-onnx old-policy.onnx -o policy.onnx
 """
 

@@ -48,6 +48,7 @@ from scopecli.writers.video import VideoWriter
 
 log = logging.getLogger("scope")
 
+SETTLE = 10.0  # s the sweep after a cancel waits for cancelled workers to exit
 RETRIES = 3  # runs of a task whose worker process died, after the first
 CONNECT_TIMEOUT = 5.0  # seconds for a cluster's address to answer
 KILL_ONCE = "SCOPE_TEST_KILL_WORKER_ONCE"  # tests only: a marker file; the first task to see it missing dies
@@ -225,7 +226,7 @@ class _Split:
             record = {"input": self.item.path, "status": "ok",
                       **runner.done_record(targets, runner.fingerprint(Path(self.item.path)), self.stats),
                       "segments": len(self.spans)}
-            out.commit({targets[batch.SUMMARY]: batch.summary_text(record)} if batch.SUMMARY in targets else {})
+            out.commit(batch.summary_file(targets, record))
         except BaseException:
             out.abort()
             raise
@@ -264,8 +265,7 @@ def _commit(runner: batch.Batch, item: batch.Item, record: dict, files: dict[str
                 if inner:
                     ready[top].temp.mkdir()
             (ready[top].temp / inner if inner else ready[top].temp).write_bytes(data)
-        summary = ({item.targets[batch.SUMMARY]: batch.summary_text(record)}
-                   if batch.SUMMARY in item.targets and record["status"] in ("ok", "partial") else {})
+        summary = batch.summary_file(item.targets, record) if record["status"] in ("ok", "partial") else {}
         BackgroundWriters(list(ready.values())).commit(summary)
     except (OSError, ScopeError) as exc:
         for file in ready.values():
@@ -373,5 +373,5 @@ def run(job: object, runner: batch.Batch, items: list[batch.Item], cluster: Clus
         for ref in pending:
             ray.cancel(ref, force=True)
         bar.close()
-        ray.shutdown()
-        batch.sweep_partials(runner.output)  # what killed or cancelled workers left
+        ray.shutdown()  # returns before the workers have exited: the sweep waits a little for cancelled ones
+        batch.sweep_partials(runner.output, SETTLE if pending else 0.0)  # what killed or cancelled workers left

@@ -102,6 +102,19 @@ def test_a_video_served_over_http_gives_the_files_the_local_file_gives(server, t
     assert cv2.VideoCapture(str(tmp_path / "http" / "flight.mp4")).get(cv2.CAP_PROP_FRAME_COUNT) == 30
 
 
+def test_credentials_in_a_url_are_never_written_or_logged(server, tmp_path, detector):
+    root, url = server
+    clip(root / "flight.mp4", frames=6)
+    secret = url.replace("http://", "http://pilot:s3cret@")
+    result = detect([f"{secret}/flight.mp4", f"{secret}/missing.mp4", "-o", tmp_path / "o"], detector, quiet=False)
+    assert result.exit_code == 1  # the missing one failed, alone
+    ok, failed = records(result)
+    assert ok["status"] == "ok" and ok["input"] == url.replace("http://", "http://***@") + "/flight.mp4"
+    assert failed["status"] == "failed" and "***@" in failed["error"]
+    written = result.output + "".join(p.read_text() for p in (tmp_path / "o").glob("*.json"))
+    assert "s3cret" not in written and "pilot" not in written and "***@" in written
+
+
 def test_a_dropped_connection_is_reconnected_and_resumes_at_the_frame_it_lost(server, tmp_path, detector, monkeypatch):
     root, url = server
     clip(root / "flight.mp4")
@@ -160,6 +173,7 @@ def test_a_live_stream_runs_until_ctrl_c_and_keeps_its_outputs(server, tmp_path,
     run.send_signal(signal.SIGINT)
     stdout, stderr = run.communicate(timeout=60)
     assert run.returncode == 130, stderr
+    assert "outputs were kept" in stderr and "removed" not in stderr  # what it says is what it did
     (record,) = [json.loads(line) for line in stdout.splitlines()]
     assert record["status"] == "ok" and record["ended"] == "interrupted" and record["frames"] > 10
     rows = np.loadtxt(out_dir / "live.mot.txt", delimiter=",", ndmin=2)

@@ -18,6 +18,26 @@ from typing import IO
 from scopecli.core.errors import ScopeError
 
 PARTIAL = ".partial-"  # marks a temporary file; the pid after it says whose
+# Bytes of an output name: file systems allow 255 a file name, and the hidden temporary name
+# of the longest output (".<name>.partial-<pid>.visdrone.txt") adds up to 32 to it
+NAME_BYTES = 200
+
+
+def fit_name(name: str) -> str:
+    """`name`, cut to `NAME_BYTES` of UTF-8 (at a character's boundary) where it is longer."""
+    data = name.encode("utf-8")
+    return name if len(data) <= NAME_BYTES else data[:NAME_BYTES].decode("utf-8", "ignore")
+
+
+def read_lines(path: Path, what: str) -> list[str]:
+    """The non-empty lines of a small UTF-8 text file (a names file), stripped; a file that
+    cannot be read, or is not text, is a ScopeError naming it and `what` it should hold."""
+    try:
+        return [line.strip() for line in path.read_text(encoding="utf-8").splitlines() if line.strip()]
+    except OSError as exc:
+        raise ScopeError(f"{path}: cannot read {what} ({exc.strerror})") from None
+    except UnicodeDecodeError as exc:
+        raise ScopeError(f"{path}: {what} must be UTF-8 text (byte {exc.start} is not)") from None
 
 
 def temporary_name(target: Path) -> Path:

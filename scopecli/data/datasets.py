@@ -25,6 +25,7 @@ import numpy as np
 
 from scopecli.core import boxes
 from scopecli.core.errors import ScopeError
+from scopecli.core.files import read_lines
 from scopecli.core.truth import FrameTruth
 from scopecli.sources.frames import IMAGE_SUFFIXES, ImageFolderSource
 
@@ -160,10 +161,20 @@ def read_visdrone(root: Path, seq: str) -> Sequence:
 
 
 def read_mot(folder: Path) -> Sequence:
+    ini = folder / "seqinfo.ini"
     info = configparser.ConfigParser()
-    info.read(folder / "seqinfo.ini")
+    try:
+        info.read(ini, encoding="utf-8")
+    except (configparser.Error, UnicodeDecodeError) as exc:
+        raise ScopeError(f"{ini}: not a MOTChallenge seqinfo.ini ({str(exc).splitlines()[0][:100]})") from None
     section = info["Sequence"] if info.has_section("Sequence") else {}
-    frames = ImageFolderSource(folder / section.get("imDir", "img1"), float(section.get("frameRate", 30)))
+    try:
+        fps = float(section.get("frameRate", 30))
+    except ValueError:
+        raise ScopeError(f"{ini}: frameRate {section.get('frameRate')!r} is not a number") from None
+    if not (math.isfinite(fps) and fps > 0):
+        raise ScopeError(f"{ini}: frameRate {section.get('frameRate')!r} must be a positive number")
+    frames = ImageFolderSource(folder / section.get("imDir", "img1"), fps)
     gt = folder / "gt" / "gt.txt"
     c = _Collector(frames.count, gt, frames.width, frames.height)
     for lineno, v in read_rows(gt, 6, integers=(0, 1, 7)):
@@ -179,7 +190,7 @@ def find_names(folder: Path) -> list[str] | None:
     for parent in [folder, *list(folder.parents)[:2]]:
         found = sorted(parent.glob("*.names"))
         if found:
-            return [l.strip() for l in found[0].read_text().splitlines() if l.strip()]
+            return read_lines(found[0], "class names, one a line")
     return None
 
 

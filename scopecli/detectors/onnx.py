@@ -21,6 +21,7 @@ import onnxruntime as ort
 from scopecli.core import boxes
 from scopecli.core.detections import Detections
 from scopecli.core.errors import ScopeError
+from scopecli.core.files import read_lines
 from scopecli.detectors.decoders import FAMILIES, Family, sniff
 from scopecli.detectors.session import open_session
 
@@ -87,7 +88,7 @@ def parse_names(raw: str) -> list[str] | None:
 
 
 def read_labels(path: Path) -> list[str]:
-    return [line.strip() for line in path.read_text().splitlines() if line.strip()]
+    return read_lines(path, "class names, one a line")
 
 
 def _labels_beside(model: Path, n_classes: int) -> list[str] | None:
@@ -95,7 +96,10 @@ def _labels_beside(model: Path, n_classes: int) -> list[str] | None:
     line per class; used when the model carries no names of its own."""
     for candidate in sorted(model.parent.iterdir()):
         if candidate.suffix in {".names", ".txt"} and candidate.is_file():
-            names = read_labels(candidate)
+            try:
+                names = read_labels(candidate)
+            except ScopeError:  # a text file of something else beside the model
+                continue
             if len(names) == n_classes:
                 return names
     return None
@@ -153,7 +157,7 @@ class OnnxDetector:
         except (ValueError, IndexError, StopIteration) as exc:
             raise ScopeError(f"{path}: outputs do not decode as {name} ({_describe(self.session)}; {exc})") from None
         if labels is not None:
-            model_names = _read_names_file(Path(labels))
+            model_names = read_labels(Path(labels))
         elif model_names is None:
             model_names = _labels_beside(path, n_classes)
         if model_names is not None and name != "end2end" and len(model_names) != n_classes:
@@ -223,26 +227,23 @@ def _names(text: str) -> list[str]:
     return names
 
 
+INPUT_SIDES = (16, 8192)  # px a side of a detector input this reads: larger ones are no tile detector
+
+
 def _imgsz(text: str) -> tuple[int, int]:
     value = ast.literal_eval(text)
     hw = list(value) if isinstance(value, (list, tuple)) else [value, value]
-    if len(hw) != 2 or not all(isinstance(v, int) and 16 <= v <= 8192 for v in hw):
+    if len(hw) != 2 or not all(isinstance(v, int) and INPUT_SIDES[0] <= v <= INPUT_SIDES[1] for v in hw):
         raise ValueError("expected an input size, px: 640 or [height, width]")
     return hw[1], hw[0]
-
-
-def _read_names_file(path: Path) -> list[str]:
-    try:
-        return read_labels(path)
-    except OSError as exc:
-        raise ScopeError(f"{path}: cannot read class names ({exc.strerror})") from None
-    except UnicodeDecodeError:
-        raise ScopeError(f"{path}: class names file is not UTF-8 text") from None
 
 
 def _input_size(shape: list[object], meta: dict[str, str], path: Path) -> tuple[int, int]:
     h, w = _static(shape[2]), _static(shape[3])
     if h and w:
+        if not all(INPUT_SIDES[0] <= v <= INPUT_SIDES[1] for v in (w, h)):
+            raise ScopeError(f"{path}: declares a {w}x{h} input; a detector's input is "
+                             f"{INPUT_SIDES[0]}-{INPUT_SIDES[1]} px a side")
         return w, h
     return _metadata(meta, "imgsz", path, _imgsz, (DEFAULT_INPUT, DEFAULT_INPUT))
 

@@ -46,8 +46,12 @@ def per_class_ap50(truth: list[FrameTruth], predictions: list[Detections], names
     detector_to_category = np.array([lower.get(n.lower(), 0) for n in names] or [0])
     if not categories:
         return {}
+    def scored(p: Detections) -> np.ndarray:  # a class id the names do not hold (negative too) is not scored
+        known = (p.class_id >= 0) & (p.class_id < len(names))
+        return np.where(known, detector_to_category[np.clip(p.class_id, 0, len(detector_to_category) - 1)], 0)
+
     ev = _coco_eval(truth, predictions, lambda t: np.array([lower.get(str(c).lower(), 0) for c in t.category], np.int64),
-                    lambda p: detector_to_category[p.class_id] if len(p) else np.zeros(0, np.int64), categories, max_dets)
+                    scored, categories, max_dets)
     if ev is None:
         return {c: 0.0 for c in categories}
     precision = ev.eval["precision"][0, :, :, 0, -1]  # IoU 0.5: recall x category

@@ -34,6 +34,9 @@ def read(path: Path, frames: int) -> tuple[list[Detections], list[str] | None]:
     for lineno, v in rows:
         if not 1 <= v[0] <= frames:
             raise ScopeError(f"{path}:{lineno}: frame {int(v[0])}, but the sequence has {frames} frames")
+        if visdrone and not 0 <= v[7] < len(VISDRONE_NAMES):
+            raise ScopeError(f"{path}:{lineno}: category {int(v[7])} is not a VisDrone category "
+                             f"(0-{len(VISDRONE_NAMES) - 1}: {', '.join(VISDRONE_NAMES)})")
         # id, left, top, width, height, score (1 where a MOT file has none), category
         per_frame[int(v[0]) - 1].append((*v[1:6], v[6] if len(v) > 6 else 1.0, v[7] if visdrone else 0.0))
     out = []

@@ -11,11 +11,12 @@ A live source (a stream or camera with no frame count) runs until it ends, the c
 from __future__ import annotations
 
 import glob
+import itertools
 import logging
 import re
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator, Sized
 from pathlib import Path
 from typing import TextIO
 
@@ -105,9 +106,12 @@ class VideoSource(FrameSource):
     or faster (`benchmarks/bench_video.py`), frame for frame the same frames, and opens every
     URL FFmpeg does.
 
-    A stream that fails or ends early is opened again, up to `reconnect` times: a file served
-    over the network resumes at the frame it stopped at; a live stream (no frame count) at
-    what it sends now, its frame numbers going on from the last one."""
+    A stream that fails or ends early is opened again, up to `reconnect` times in a row (a
+    connection that gives frames again starts the count afresh, so a long live stream that
+    drops now and then goes on): a file served over the network resumes at the frame it
+    stopped at; a live stream (no frame count) at what it sends now, its frame numbers going
+    on from the last one. A frame of another size than the first ends the input there
+    (`DecodeError`: the frames before it are kept), as an image folder's does."""
 
     def __init__(self, path: Path | str, reconnect: int = 0) -> None:
         self.path, self.reconnect = path, reconnect
@@ -165,6 +169,10 @@ class VideoSource(FrameSource):
                         continue
                     if self.ended or (self.stop is not None and self.first + done >= self.stop):
                         return
+                    if frame.shape[:2] != (self.height, self.width):  # joined parts, a stream that rescaled
+                        h, w = frame.shape[:2]
+                        raise DecodeError(f"{self.path}: the frame size changes at frame {self.first + done + 1} "
+                                          f"({w}x{h}, before it {self.width}x{self.height})")
                     done, tries = done + 1, 0  # a frame came: the connection works again
                     yield frame
                 if self.count is None or done >= self.count:
@@ -259,6 +267,44 @@ class ImageFolderSource(FrameSource):
             yield image
 
 
+class ArraySource(FrameSource):
+    """Frames a caller already has (its own capture, a simulator): an iterable of 8-bit BGR
+    arrays, H x W x 3, all of the first one's size. Anything else is refused at that frame
+    with what it is, rather than converted by a guess (a grey or float frame could be meant
+    many ways)."""
+
+    path = "frames"
+
+    def __init__(self, frames: Iterable[np.ndarray], fps: float | None = None) -> None:
+        self.frames = iter(frames)
+        self.fps = float(fps) if fps else DEFAULT_FPS
+        self.count = len(frames) if isinstance(frames, Sized) else None
+        try:
+            self.head = self._check(next(self.frames), 0)
+        except StopIteration:
+            raise ScopeError("frames: the iterable gave no frames") from None
+        self.height, self.width = self.head.shape[:2]
+
+    def _check(self, frame: object, index: int) -> np.ndarray:
+        if not isinstance(frame, np.ndarray) or frame.dtype != np.uint8 or frame.ndim != 3 or frame.shape[2] != 3:
+            what = (f"a {frame.dtype} array of shape {frame.shape}" if isinstance(frame, np.ndarray)
+                    else f"a {type(frame).__name__}")
+            raise ScopeError(f"frames: frame {index + 1} is {what}; each frame must be a uint8 BGR array, H x W x 3")
+        if index and frame.shape[:2] != (self.height, self.width):
+            h, w = frame.shape[:2]
+            raise ScopeError(f"frames: frame {index + 1} is {w}x{h}, the first was {self.width}x{self.height}")
+        return frame
+
+    def __iter__(self) -> Iterator[np.ndarray]:
+        frames = itertools.chain([self.head], self.frames)
+        for index, frame in enumerate(frames):
+            if self.stop is not None and index >= self.stop:
+                return
+            frame = self._check(frame, index)
+            if index >= self.first:
+                yield frame
+
+
 def frame_span(fps: float, start: float = 0.0, end: float | None = None,
                max_frames: int | None = None) -> tuple[int, int | None]:
     """`--start`/`--end` seconds and `--max-frames` as the first frame and the frame to stop
@@ -309,14 +355,15 @@ def open_source(path: str | Path, fps: float | None = None, reconnect: int = 0) 
 
 
 def expand_inputs(args: list[str], stdin: TextIO | None = None) -> list[str]:
-    """Command-line inputs to paths: `-` reads one path per line from stdin, globs expand
-    (sorted); anything else (a URL, camera:N) passes through, so a missing file fails as its
-    own input."""
+    """Command-line inputs to paths: `-` reads one path per line from stdin (blank lines and
+    lines starting with `#` skipped, as in a list file with comments; `./#name` reads a file
+    whose name starts with `#`), globs expand (sorted); anything else (a URL, camera:N)
+    passes through, so a missing file fails as its own input."""
     stdin = stdin or sys.stdin
     paths: list[str] = []
     for arg in args:
         if arg == "-":
-            paths.extend(line.strip() for line in stdin if line.strip())
+            paths.extend(line.strip() for line in stdin if line.strip() and not line.strip().startswith("#"))
         elif glob.has_magic(arg) and not is_stream(arg):  # a URL's "?" starts its query
             matches = sorted(glob.glob(arg, recursive=True))
             paths.extend(matches or [arg])

@@ -234,7 +234,6 @@ def metrics_row(update: int, env_steps: int, steps_per_s: float, r: Rollout, run
 def train(cfg: TrainConfig, quiet: bool = False) -> Path:
     """Train; returns the final checkpoint's path."""
     out = Path(cfg.output)
-    (out / "checkpoints").mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
     # RMSProp's running averages drift into subnormal floats over long runs (a third of them
     # after 1000 updates here); CPUs compute on those far slower. Flushing them costs nothing.
@@ -249,6 +248,7 @@ def train(cfg: TrainConfig, quiet: bool = False) -> Path:
         _load_trunk(model, Path(cfg.trunk) if cfg.trunk else shipped_model(TRUNK, "--trunk"))
     seqs = _sequences(cfg)
     recall = zoom_recall(cfg.zoom_recall, seqs)
+    (out / "checkpoints").mkdir(parents=True, exist_ok=True)  # once the trunk and the data are good: no empty run folder
     if recall is not None:
         (out / "zoom_recall.json").write_text(json.dumps(recall.table()) + "\n")
     val = [s for d in cfg.val for s in open_dataset(d)]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import queue
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from scopecli.core.files import AtomicFile, cannot_write, naming, publish
@@ -59,7 +60,10 @@ class BackgroundWriters:
             self.queue.put(None)
             self.thread.join()
 
-    def commit(self, extra: dict[Path, str] | None = None) -> None:
+    def commit(self, extra: dict[Path, str | Callable[[list[tuple[Path, Path]]], str]] | None = None) -> None:
+        """Finish every writer, then write each `extra` file (its text, or a function of the
+        finished (temporary, target) pairs: a summary that records its outputs' sizes and
+        hashes), then rename them all into place."""
         self._drain()
         files: list = list(self.writers)
         pairs: list[tuple[Path, Path]] = []
@@ -72,7 +76,7 @@ class BackgroundWriters:
             for target, text in (extra or {}).items():
                 with naming(target):
                     files.append(AtomicFile(target))
-                    files[-1].handle.write(text)
+                    files[-1].handle.write(text if isinstance(text, str) else text(pairs))
                     pairs += files[-1].finish()
         except BaseException:
             for file in files:  # abort also removes what finish completed
