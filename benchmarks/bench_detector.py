@@ -1,19 +1,32 @@
-"""The shipped vehicle detector against YOLOX-Nano on held-out real aerial frames.
+"""Vehicle detectors on held-out real aerial frames: per set, per class, and across rotation,
+scale, viewpoint and light; cost per call and per frame. Every detector in the same run.
 
-Held out from the detector's training (split by source and sequence): KIT AIS
-MunichStreet02 (20 consecutive frames, 1284x377), DJI-00760 (11 frames of a 1080p drone
-video) and HIT-UAV val (139 thermal frames, 640x512). Each frame is scored twice per
-detector: as `tiles` runs it (the auto grid's native tiles for that detector's input, boxes
-merged back into the frame), and whole (letterboxed into the network input). AP@0.5 is
-class-agnostic over all labelled vehicles; YOLOX-Nano keeps its car, truck and bus classes,
-merged; the per-class column scores each dataset category the detector names against that
-class's detections (on tiles), as VisDrone-style benchmarks do. Latency: median per call on one core at each model's default threshold (0.5 named
-in the shipped model, 0.25 for YOLOX), resize and NMS included, and of the network alone;
-both detectors in the same run.
+Held out from the detector's training (split by source and sequence, `weights_export/vehicles.sh`):
+KIT AIS MunichStreet02 (20 consecutive frames, 1284x377), DJI-00760 (11 frames of a 1080p drone
+video), the drone stills DJI_0019 and DJI_0020 (4000x2250; some parked cars unlabelled) and
+HIT-UAV val (139 thermal frames, 640x512). Frames are scored as `tiles` runs them (the auto
+grid's native tiles for the detector's input, boxes merged back) and whole (letterboxed into
+the input). AP@0.5 is class-agnostic over all labelled vehicles; "by true class" scores all
+detections against the boxes of one labelled class, the other vehicles ignored (a detector
+with one `vehicle` class is scored on how it finds each kind).
+
+Sweeps, on the RGB sets (MunichStreet02 and DJI-00760), tiles, AP@0.5:
+- rotation: each frame turned about its centre by 0, 30, 45, 60 and 90 degrees on a canvas
+  that holds it whole (boxes: the mean of the turned corners' and inscribed ellipse's boxes);
+- scale: each frame resized by 0.5x to 3x with its boxes;
+- oblique: each frame seen by a camera pitched 30, 45 and 60 degrees off straight down
+  (a perspective warp, the ground at the centre at its scale);
+- light: grey, dark (a night-like gamma and gain) and dark under street light (orange).
+"worst / upright" is the worst rotation or scale cell against the 0 degree, 1x figure.
+
+Cost: median ms of a whole call (resize, network, decoding, NMS) on one core, and per frame at
+the default schedule's detector budget (`--calls-per-frame`, 0.27: the default `scope detect`
+on 1080p in benchmarks/bench_detect.py). Detectors: `--model` (the shipped one by default),
+each `--baseline` ONNX file, and COCO YOLOX-Nano (car, truck, bus merged into `vehicle`).
 Data: KIT AIS Data Set (CC-BY 3.0); DJI images by Yauhen Kharuzhy and the Minsk OSM
 community (CC-BY-SA); HIT-UAV (CC BY 4.0, Suo et al., Scientific Data 10, 227, 2023).
 
-    python benchmarks/bench_detector.py [--model weights_export/vehicles.onnx] [--conf 0.01] [--json out.json]
+    python benchmarks/bench_detector.py [--model weights_export/vehicles.onnx] [--baseline old.onnx] [--json out.json]
 """
 
 from __future__ import annotations
@@ -26,104 +39,156 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from scopecli.core.detections import Detections
 from scopecli.core.truth import FrameTruth
 from scopecli.data.datasets import open_dataset
 from scopecli.detectors.onnx import OnnxDetector
-from scopecli.evaluate.metrics import coco_ap, per_class_ap50
-from scopecli.pipeline import GridSpec, detect_regions
+from scopecli.evaluate.metrics import coco_ap, tiled_detections
+from scopecli.training.augment import STREET_LIGHT_TINT, darken, view_matrix, warp_boxes
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
-HELD_OUT = [SHARED / "data" / "aerial-cars" / "kit-ais" / "MunichStreet02", SHARED / "data" / "aerial-cars" / "dji" / "DJI-00760",
-            SHARED / "data" / "hit-uav" / "val"]
+DATA = SHARED / "data"
+SETS = {"MunichStreet02": DATA / "aerial-cars" / "kit-ais" / "MunichStreet02",
+        "DJI-00760": DATA / "aerial-cars" / "dji" / "DJI-00760",
+        "stills DJI_0019, DJI_0020": DATA / "aerial-cars" / "dji" / "stills",
+        "HIT-UAV val (thermal)": DATA / "hit-uav" / "val"}
+SWEPT = ("MunichStreet02", "DJI-00760")
+STILLS = ("DJI_0019", "DJI_0020")  # the stills held out; DJI_0010 and DJI_0012 train
 YOLOX = SHARED / "models" / "yolox_nano" / "yolox_nano.onnx"
+ROTATIONS, SCALES, TILTS = (0, 30, 45, 60, 90), (0.5, 0.75, 1.0, 1.5, 2.0, 3.0), (30, 45, 60)
+LIGHTS = ("grey", "dark", "street light")
+CLASSES = ("car", "minibus", "van", "bus", "truck", "other_vehicle")
+
+Frames = list[tuple[np.ndarray, FrameTruth]]
 
 
-def frames() -> list[tuple[str, np.ndarray, FrameTruth]]:
+def load(name: str, folder: Path) -> Frames:
     out = []
-    for folder in HELD_OUT:
-        for seq in open_dataset(folder):
-            for file, truth in zip(seq.frames.files, seq.truth):
-                out.append((seq.name, cv2.imread(str(file), cv2.IMREAD_COLOR), truth))
+    for seq in open_dataset(folder):
+        for file, truth in zip(seq.frames.files, seq.truth):
+            if folder.name == "stills" and not file.stem.startswith(STILLS):
+                continue
+            out.append((cv2.imread(str(file), cv2.IMREAD_COLOR), truth))
     return out
 
 
-def views(image: np.ndarray, detector: OnnxDetector, tiles: bool) -> list[tuple[int, int, int, int]]:
+def warped(image: np.ndarray, truth: FrameTruth, m: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, FrameTruth]:
+    out = cv2.warpPerspective(image, m, size, flags=cv2.INTER_LINEAR, borderValue=(114, 114, 114))
+    return out, FrameTruth(warp_boxes(truth.xyxy, m), truth.ids, truth.category, warp_boxes(truth.ignore, m))
+
+
+def rotated(image: np.ndarray, truth: FrameTruth, angle: float) -> tuple[np.ndarray, FrameTruth]:
     h, w = image.shape[:2]
-    return GridSpec(tile=detector.size).build(w, h, "frame", check=False).tiles if tiles else [(0, 0, w, h)]
+    a = np.deg2rad(angle)
+    size = (int(np.ceil(w * abs(np.cos(a)) + h * abs(np.sin(a)))), int(np.ceil(w * abs(np.sin(a)) + h * abs(np.cos(a)))))
+    return warped(image, truth, view_matrix((w / 2, h / 2), 1.0, angle, False, size), size)
 
 
-def ap50(detector: OnnxDetector, data: list[tuple[str, np.ndarray, FrameTruth]],
-         tiles: bool) -> tuple[float, dict[str, float]]:
-    """AP@0.5 over all frames, detected on the auto grid's tiles (merged) or whole: class-agnostic,
-    and per dataset category the detector names."""
-    found = [detect_regions(image, views(image, detector, tiles), detector) for _, image, _ in data]
-    truth = [t for _, _, t in data]
-    return coco_ap(truth, found)["AP50"], per_class_ap50(truth, found, detector.names)
+def tilted(image: np.ndarray, truth: FrameTruth, tilt: float) -> tuple[np.ndarray, FrameTruth]:
+    h, w = image.shape[:2]
+    return warped(image, truth, view_matrix((w / 2, h / 2), 1.0, 0.0, False, (w, h), tilt), (w, h))
 
 
-def latency_ms(detector: OnnxDetector, data: list[tuple[str, np.ndarray, FrameTruth]], tiles: bool) -> float:
-    """Median ms of a whole detector call: resize, inference, decoding, NMS."""
+def scaled(image: np.ndarray, truth: FrameTruth, s: float) -> tuple[np.ndarray, FrameTruth]:
+    h, w = image.shape[:2]
+    resized = cv2.resize(image, (round(w * s), round(h * s)), interpolation=cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR)
+    return resized, FrameTruth(truth.xyxy * s, truth.ids, truth.category, truth.ignore * s)
+
+
+def lit(image: np.ndarray, kind: str) -> np.ndarray:
+    if kind == "grey":
+        return cv2.cvtColor(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY), cv2.COLOR_GRAY2BGR)
+    dark = darken(image, 2.2, 0.6)
+    return dark if kind == "dark" else np.clip(dark * STREET_LIGHT_TINT, 0, 255).astype(np.uint8)
+
+
+def of_class(truth: FrameTruth, name: str) -> FrameTruth:
+    """The boxes labelled `name`; every other box an ignore region."""
+    mine = np.array([str(c).lower() == name for c in truth.category], bool)
+    return FrameTruth(truth.xyxy[mine], truth.ids[mine], truth.category[mine], np.concatenate([truth.ignore, truth.xyxy[~mine]]))
+
+
+def ap50(truth: list[FrameTruth], found: list[Detections]) -> float:
+    return float(coco_ap(truth, found)["AP50"])
+
+
+def tiles_ap(detector: OnnxDetector, frames: Frames) -> float:
+    return ap50([t for _, t in frames], tiled_detections(detector, [i for i, _ in frames], detector.size))
+
+
+def ms_per_call(detector: OnnxDetector, frames: Frames) -> float:
+    """Median ms of a whole detector call on the auto grid's tiles: resize, network, decoding, NMS."""
+    from scopecli.pipeline import GridSpec
+
     seconds = []
-    for _, image, _ in data:
-        for x0, y0, x1, y1 in views(image, detector, tiles):
+    for image, _ in frames:
+        for x0, y0, x1, y1 in GridSpec(tile=detector.size).build(image.shape[1], image.shape[0], "f", check=False).tiles:
             start = time.perf_counter()
             detector([image[y0:y1, x0:x1]])
             seconds.append(time.perf_counter() - start)
     return 1000 * float(np.median(seconds))
 
 
-def inference_ms(detector: OnnxDetector, runs: int = 50) -> float:
-    """Median ms of the network alone, on one input."""
-    x = {detector.input_name: np.random.default_rng(0).random((1, 3, detector.size[1], detector.size[0]), np.float32)}
-    seconds = []
-    for _ in range(runs):
-        start = time.perf_counter()
-        detector.session.run(None, x)
-        seconds.append(time.perf_counter() - start)
-    return 1000 * float(np.median(seconds[5:]))
+def evaluate(name: str, detector: OnnxDetector, timing: OnnxDetector, sets: dict[str, Frames],
+             calls_per_frame: float) -> dict:
+    row: dict = {"detector": name, "input": f"{detector.size[0]}x{detector.size[1]}", "sets": {}}
+    for set_name, frames in sets.items():
+        truth = [t for _, t in frames]
+        found = tiled_detections(detector, [i for i, _ in frames], detector.size)
+        whole = [detector([i])[0] for i, _ in frames]
+        present = [c for c in CLASSES if any(str(x).lower() == c for t in truth for x in t.category)]
+        row["sets"][set_name] = {
+            "ap50_tiles": round(ap50(truth, found), 4), "ap50_full_frame": round(ap50(truth, whole), 4),
+            "by_true_class": {c: [round(ap50([of_class(t, c) for t in truth], found), 4),
+                                  sum(int(sum(str(x).lower() == c for x in t.category)) for t in truth)] for c in present}}
+    swept = [f for s in SWEPT for f in sets[s]]
+    row["rotation"] = {a: round(tiles_ap(detector, [rotated(i, t, a) for i, t in swept]), 4) for a in ROTATIONS}
+    row["scale"] = {s: round(tiles_ap(detector, [scaled(i, t, s) for i, t in swept]), 4) for s in SCALES}
+    row["oblique"] = {a: round(tiles_ap(detector, [tilted(i, t, a) for i, t in swept]), 4) for a in TILTS}
+    row["light"] = {k: round(tiles_ap(detector, [(lit(i, k), t) for i, t in swept]), 4) for k in LIGHTS}
+    base = row["rotation"][0]
+    cells = [*row["rotation"].values(), *[v for s, v in row["scale"].items() if s >= 0.5]]
+    row["worst_vs_upright"] = round(min(cells) / base, 3) if base else 0.0  # rotation and scale, the whole range
+    row["ms_per_call"] = round(ms_per_call(timing, sets["DJI-00760"]), 2)
+    row["ms_per_frame"] = round(row["ms_per_call"] * calls_per_frame, 2)
+    return row
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", type=Path, default=REPO / "weights_export" / "vehicles.onnx")
+    parser.add_argument("--baseline", type=Path, action="append", default=[], help="another detector ONNX (repeatable)")
     parser.add_argument("--conf", type=float, default=0.01, help="score threshold (low: the whole PR curve counts)")
-    parser.add_argument("--json", type=Path, help="also write the table's figures here")
+    parser.add_argument("--calls-per-frame", type=float, default=0.27, help="the default schedule's detector calls a frame")
+    parser.add_argument("--json", type=Path, help="also write the figures here")
     args = parser.parse_args()
-    data = frames()
-    by_seq = {}
-    for name, _, _ in data:
-        by_seq[name] = by_seq.get(name, 0) + 1
-    detectors = {
-        f"shipped ({args.model.name})": dict(path=args.model),
-        "YOLOX-Nano (car+truck+bus)": dict(path=YOLOX, classes=["car", "truck", "bus"]),
-    }
-    print(f"held-out frames: {', '.join(f'{k} ({v})' for k, v in by_seq.items())}; "
-          f"{sum(len(t.xyxy) for _, _, t in data)} vehicles\n")
-    print("| detector | input | AP@0.5 auto-grid tiles | per class (tiles) | AP@0.5 full frames | ms per tile (1 core) "
-          "| ms per full frame | ms network alone |")
-    print("|---|---|---|---|---|---|---|---|")
-    rows = []
-    for name, kwargs in detectors.items():
-        scoring, timing = OnnxDetector(conf=args.conf, threads=1, **kwargs), OnnxDetector(threads=1, **kwargs)
-        for seq in [None, *by_seq]:
-            subset = [d for d in data if seq is None or d[0] == seq]
-            tiles, per_class = ap50(scoring, subset, True)
-            row = {"detector": name, "frames": seq or "all", "input": f"{scoring.size[0]}x{scoring.size[1]}",
-                   "ap50_tiles": round(tiles, 4), "ap50_per_class_tiles": {k: round(v, 4) for k, v in per_class.items()},
-                   "ap50_full_frames": round(ap50(scoring, subset, False)[0], 4)}
-            if seq is None:
-                row.update(ms_per_tile=round(latency_ms(timing, subset, True), 2),
-                           ms_per_full_frame=round(latency_ms(timing, subset, False), 2),
-                           ms_network=round(inference_ms(timing), 2))
-            rows.append(row)
-            speed = (f"{row['ms_per_tile']:.1f} | {row['ms_per_full_frame']:.1f} | {row['ms_network']:.1f}" if seq is None
-                     else " | | ")
-            classes = ", ".join(f"{k} {v:.3f}" for k, v in per_class.items()) or "-"
-            print(f"| {name if seq is None else '  ' + seq} | {row['input']} | {row['ap50_tiles']:.3f} | {classes} | "
-                  f"{row['ap50_full_frames']:.3f} | {speed} |")
+    sets = {name: load(name, folder) for name, folder in SETS.items()}
+    detectors = {f"shipped ({args.model.name})": dict(path=args.model),
+                 **{f"baseline ({p.name})": dict(path=p) for p in args.baseline},
+                 "COCO YOLOX-Nano (car+truck+bus)": dict(path=YOLOX, classes=["car", "truck", "bus"],
+                                                          class_map={"car": "vehicle", "truck": "vehicle", "bus": "vehicle"})}
+    print("held-out frames: " + ", ".join(f"{k} ({len(v)}, {sum(len(t.xyxy) for _, t in v)} vehicles)" for k, v in sets.items()))
+    rows = [evaluate(name, OnnxDetector(conf=args.conf, threads=1, **kw), OnnxDetector(threads=1, **kw), sets,
+                     args.calls_per_frame) for name, kw in detectors.items()]
+
+    print("\n| detector | input | set | AP@0.5 tiles | AP@0.5 full frame | AP@0.5 by true class (boxes) |")
+    print("|---|---|---|---|---|---|")
+    for r in rows:
+        for set_name, s in r["sets"].items():
+            classes = ", ".join(f"{c} {ap:.3f} ({n})" for c, (ap, n) in s["by_true_class"].items())
+            print(f"| {r['detector']} | {r['input']} | {set_name} | {s['ap50_tiles']:.3f} | {s['ap50_full_frame']:.3f} | {classes} |")
+    head = ([f"{a} deg" for a in ROTATIONS] + [f"{s:g}x" for s in SCALES] + [f"tilt {a}" for a in TILTS] + list(LIGHTS))
+    print(f"\nSweeps ({' + '.join(SWEPT)}, tiles, AP@0.5); cost on one core\n")
+    print("| detector | " + " | ".join(head) + " | worst / upright | ms per call | ms per frame |")
+    print("|---|" + "---|" * (len(head) + 3))
+    for r in rows:
+        cells = [*r["rotation"].values(), *r["scale"].values(), *r["oblique"].values(), *r["light"].values()]
+        print(f"| {r['detector']} | " + " | ".join(f"{c:.3f}" for c in cells)
+              + f" | {r['worst_vs_upright']:.2f} | {r['ms_per_call']:.1f} | {r['ms_per_frame']:.1f} |")
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1) + "\n")
+
 
 if __name__ == "__main__":
     main()

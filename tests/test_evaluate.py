@@ -250,7 +250,9 @@ def test_scoring_the_files_scope_detect_wrote_gives_what_scope_eval_measures(tmp
     assert files["policy"] == "out" and "| out |" in scored.stdout and "Result files" in scored.stdout
     for key in ("AP50", "AP", "MOTA", "IDF1"):  # the files round boxes to 0.01 px and scores to 4 places
         assert files[key] == pytest.approx(run[key], abs=2e-3), key
-    assert files["AP50_per_class"].keys() == run["AP50_per_class"].keys() and run["AP50"] > 0.3
+    # the VisDrone file names VisDrone's categories (the shipped one-class detector writes car): it scores
+    # per class wherever the run does, and where the run's `vehicle` names no dataset category too
+    assert run["AP50_per_class"].keys() <= files["AP50_per_class"].keys() and run["AP50"] > 0.3
     (out / "clip.visdrone.txt").unlink()  # the MOT file: no classes, so no per-class figure
     (out / "clip.mot.txt").write_text("99,1,0,0,10,10,0.9,-1,-1,-1\n")
     late = CliRunner().invoke(main, ["eval", "--data", str(data), "--results", str(out), "-q"])

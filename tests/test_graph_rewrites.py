@@ -32,7 +32,7 @@ def raw_policy(tmp_path_factory):
     (so that its features, and the outputs, depend on every channel), a fresh head."""
     torch.manual_seed(0)
     model = ScopeNet(7, OBS, "D")
-    model.load_trunk(torch.load(WEIGHTS / "vehicles.pt", weights_only=True)["model"])
+    model.load_trunk(torch.load(WEIGHTS / "vehicle-net.pt", weights_only=True)["model"])
     model.eval()
     path = tmp_path_factory.mktemp("raw") / "raw.onnx"
     h0, c0 = model.initial_state(1)

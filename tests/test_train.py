@@ -315,5 +315,5 @@ def test_the_defaults_train_the_shipped_policy_from_the_shipped_detector(data, t
     ckpt = load_checkpoint(json.loads(result.stdout.strip().splitlines()[-1])["checkpoint"], "checkpoint")
     assert ckpt["variant"] == "D" and tuple(ckpt["obs_size"]) == (640, 360) and ckpt["actions"] == 7
     assert ckpt["config"]["zoom_recall"] == "shipped" and ckpt["config"]["freeze_perception"]
-    trunk = load_checkpoint(shipped_model("vehicles.pt"), "--trunk", ("detector",))["model"]
+    trunk = load_checkpoint(shipped_model("vehicle-net.pt"), "--trunk", ("detector",))["model"]
     assert all(torch.equal(ckpt["model"][f"trunk.{k}"], v) for k, v in trunk.items())

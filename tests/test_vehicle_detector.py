@@ -39,17 +39,28 @@ def test_installed_model_is_the_one_in_weights_export_and_matches_its_manifest()
     path = shipped_model()
     assert hashlib.sha256(path.read_bytes()).hexdigest() == manifest["sha256"]
     assert hashlib.sha256((WEIGHTS / manifest["file"]).read_bytes()).hexdigest() == manifest["sha256"]
-    assert path.stat().st_size <= 10e6 and manifest["classes"] == ["car", "van", "truck", "bus"]
+    assert path.stat().st_size <= 10e6 and manifest["classes"] == ["vehicle"]
     for part in ("KIT AIS", "CC-BY 3.0", "CC-BY-SA", "Yauhen Kharuzhy", "Minsk OSM", "HIT-UAV", "CC BY 4.0"):
         assert part in manifest["data"]["attribution"]
-    weights = shipped_model(manifest["weights"]["file"])  # model D's default trunk installs with it
-    assert hashlib.sha256(weights.read_bytes()).hexdigest() == manifest["weights"]["sha256"]
+    # fine-tuned from COCO YOLOX-Nano: the starting file named by its sha256, its licence installed beside it
+    start = manifest["starting_weights"]
+    assert manifest["architecture"] == "yolox-nano" and start["file"] == "yolox_nano.onnx" and start["licence"] == "Apache-2.0"
+    assert start["sha256"] == "695e750a5d5754bb5a8d5325643b59282191a7e7a564e435a415fd3c578eab14"
+    licence = shipped_model(start["licence_file"]).read_text()
+    assert "Megvii" in licence and "Apache License" in licence and "Version 2.0" in licence
+
+
+def test_model_d_trunk_ships_with_its_own_manifest():
+    manifest = json.loads((WEIGHTS / "vehicle-net.manifest.json").read_text())
+    trunk = shipped_model(manifest["file"], "--trunk")
+    assert trunk.name == "vehicle-net.pt" and hashlib.sha256(trunk.read_bytes()).hexdigest() == manifest["sha256"]
 
 
 def test_shipped_detector_decodes_through_the_normal_path():
     det = OnnxDetector(shipped_model())
-    assert det.format == "ultralytics" and det.names == ["car", "van", "truck", "bus"]
-    assert det.size == (640, 640) and det.batched and det.conf == 0.5  # its own calibrated threshold
+    manifest = json.loads(MANIFEST.read_text())
+    assert det.format == "ultralytics" and det.names == ["vehicle"] and det.batched
+    assert det.size == (640, 640) and det.conf == manifest["validation"]["conf"]  # its own calibrated threshold
 
 
 @pytest.mark.parametrize("seed", [101, 202])
@@ -62,9 +73,9 @@ def test_finds_the_vehicles_of_a_rendered_frame_on_tiles_and_whole(seed):
     for i, rect in enumerate(grid.tiles):  # the vehicles wholly inside each tile (merging cut ones is the pipeline's job)
         inside = truth.xyxy[boxes.containment(truth.xyxy, rect) >= 1.0] - np.array(rect[:2] * 2, np.float32)
         hits += [recall(det([grid.crop(image, i)])[0].xyxy, inside)] * len(inside)
-    assert np.mean(hits) >= 0.85  # measured 0.87 and 0.93
+    assert np.mean(hits) >= 0.85  # measured 0.90 and 0.95
     whole = det([image])[0]
-    assert recall(whole.xyxy, truth.xyxy) >= 0.6  # 0.61 and 0.67: vehicles of 8-19 px once letterboxed to 640
+    assert recall(whole.xyxy, truth.xyxy) >= 0.7  # 0.73 and 0.83: vehicles of 8-19 px once letterboxed to 640
 
 
 def test_beats_yolox_on_tiles_of_held_out_real_frames():
@@ -73,27 +84,65 @@ def test_beats_yolox_on_tiles_of_held_out_real_frames():
     yolox = need(SHARED / "models" / "yolox_nano" / "yolox_nano.onnx")
     seq = open_dataset(folder)[0]
     ours, theirs = OnnxDetector(shipped_model(), conf=0.3), OnnxDetector(yolox, conf=0.3, classes=["car", "truck", "bus"])
-    got = {"ours": [], "yolox": []}
+    got = {"ours": [], "yolox": [], "ours, turned 45 degrees": []}
     for file, truth in list(zip(seq.frames.files, seq.truth))[::4]:
         image = cv2.imread(str(file))
-        grid = TileGrid(image.shape[1], image.shape[0])
-        for rect in grid.tiles:
-            crop, t = image[rect[1]:rect[3], rect[0]:rect[2]], truth.crop(rect)
-            for name, det in (("ours", ours), ("yolox", theirs)):
-                got[name].append(recall(det([crop])[0].xyxy, t.xyxy))
-    assert np.mean(got["ours"]) >= 0.95 and np.mean(got["ours"]) > np.mean(got["yolox"]) + 0.5  # 0.98 against 0.02
+        h, w = image.shape[:2]
+        side = int(np.ceil((w + h) * np.sqrt(0.5)))  # the frame turned whole onto a canvas that holds it
+        m = view_matrix((w / 2, h / 2), 1.0, 45, False, side)
+        turned = (cv2.warpPerspective(image, m, (side, side), borderValue=(114, 114, 114)),
+                  FrameTruth(warp_boxes(truth.xyxy, m), truth.ids, truth.category))
+        for name, det, (img, t) in (("ours", ours, (image, truth)), ("yolox", theirs, (image, truth)),
+                                    ("ours, turned 45 degrees", ours, turned)):
+            grid = TileGrid(img.shape[1], img.shape[0])
+            for rect in grid.tiles:
+                got[name].append(recall(det([img[rect[1]:rect[3], rect[0]:rect[2]]])[0].xyxy, t.crop(rect).xyxy))
+    assert np.mean(got["ours"]) >= 0.95 and np.mean(got["ours"]) > np.mean(got["yolox"]) + 0.5  # 0.99 against 0.02
+    assert np.mean(got["ours, turned 45 degrees"]) >= 0.9  # 0.95: roads at any angle
 
 
-@pytest.mark.parametrize("turns,mirror", [(0, False), (1, False), (2, True), (3, True)])
-def test_view_boxes_follow_the_pixels(turns, mirror):
+def _blob_box(image: np.ndarray) -> np.ndarray:
+    ys, xs = np.nonzero(image[..., 0] > 127)
+    return np.array([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1], np.float32)
+
+
+def _warp(image: np.ndarray, m: np.ndarray, size: int = 200) -> np.ndarray:
+    return cv2.warpPerspective(image, m, (size, size), flags=cv2.INTER_NEAREST)
+
+
+@pytest.mark.parametrize("angle,mirror", [(0, False), (90, False), (180, True), (270, True)])
+def test_view_boxes_follow_the_pixels_exactly_through_quarter_turns(angle, mirror):
     image = np.zeros((300, 400, 3), np.uint8)
     box = np.array([[120, 80, 180, 110]], np.float32)
     image[80:110, 120:180] = 255
-    m = view_matrix((150, 100), 1.5, turns, mirror, 200)
-    warped = cv2.warpAffine(image, m, (200, 200), flags=cv2.INTER_NEAREST)
-    ys, xs = np.nonzero(warped[..., 0] > 127)
-    moved = warp_boxes(box, m)[0]
-    assert np.allclose(moved, [xs.min(), ys.min(), xs.max() + 1, ys.max() + 1], atol=1.5)
+    m = view_matrix((150, 100), 1.5, angle, mirror, 200)
+    assert np.allclose(warp_boxes(box, m)[0], _blob_box(_warp(image, m)), atol=1.5)
+
+
+@pytest.mark.parametrize("angle", [30, 45, 60, 135])
+def test_a_box_turned_by_any_angle_lies_between_the_vehicle_at_an_angle_and_axis_aligned(angle):
+    """A car drawn axis-aligned and turned: its true box is the turned corners' box. The given
+    box (the mean with the turned ellipse's) is a little smaller, never larger, and close."""
+    image = np.zeros((300, 400, 3), np.uint8)
+    box = np.array([[130, 85, 190, 115]], np.float32)
+    image[85:115, 130:190] = 255
+    m = view_matrix((160, 100), 1.0, angle, False, 200)
+    given, true = warp_boxes(box, m)[0], _blob_box(_warp(image, m))
+    assert boxes.iou(given[None], true[None])[0, 0] >= 0.75
+    assert (given[:2] >= true[:2] - 1.5).all() and (given[2:] <= true[2:] + 1.5).all()
+
+
+@pytest.mark.parametrize("tilt", [30, 45, 60])
+def test_an_oblique_view_keeps_the_ground_at_its_centre_and_boxes_follow_the_pixels(tilt):
+    image = np.zeros((400, 400, 3), np.uint8)
+    image[190:210, 170:230] = 255  # a car at the view's centre
+    image[60:80, 170:230] = 255  # one further up: further away once tilted, so smaller
+    m = view_matrix((200, 200), 1.0, 0, False, 400, tilt)
+    out = cv2.warpPerspective(image, m, (400, 400), flags=cv2.INTER_NEAREST)
+    given = warp_boxes(np.array([[170, 190, 230, 210], [170, 60, 230, 80]], np.float32), m)
+    centre, far = _blob_box(out[150:250]) + [0, 150, 0, 150], _blob_box(out[:150])
+    assert np.allclose(given[0], centre, atol=2.0) and abs((centre[2] - centre[0]) - 60) <= 2
+    assert boxes.iou(given[1:], far[None])[0, 0] >= 0.8 and far[2] - far[0] < 60
 
 
 def test_random_view_keeps_visible_boxes_and_ignores_cut_ones():
@@ -156,18 +205,30 @@ def test_policy_only_options_are_refused_for_the_detector(tmp_path):
 
 def test_a_box_labelled_only_not_a_car_trains_the_large_class_the_model_already_favours():
     torch = pytest.importorskip("torch")
-    from scopecli.training.detector_net import CLASSES
     from scopecli.training.train_detector import ANY_LARGE, class_of, loss_fn
 
-    assert class_of("other_vehicle") == ANY_LARGE and class_of("minibus") == CLASSES.index("van")
-    assert class_of("cyclist") == -1
+    classes = ("car", "van", "truck", "bus")
+    assert class_of("other_vehicle", classes) == ANY_LARGE and class_of("minibus", classes) == classes.index("van")
+    assert class_of("cyclist", classes) == -1
     view = Labelled(np.zeros((64, 64, 3), np.uint8), FrameTruth([[20, 20, 44, 36]], [1], ["other_vehicle"], class_id=[ANY_LARGE]))
+    ys, xs = torch.meshgrid(torch.arange(8.0), torch.arange(8.0), indexing="ij")
+    points = (torch.stack([xs.flatten(), ys.flatten()], 1) + 0.5) * 8
+    xyxy = torch.cat([points - 10, points + 10], 1)[None]
     for favoured in ("van", "truck", "bus"):
-        logits = torch.full((1, len(CLASSES), 8, 8), -3.0)
-        logits[0, CLASSES.index(favoured)] = -1.0  # the model leans to this class everywhere
+        logits = torch.full((1, 64, len(classes)), -3.0)
+        logits[0, :, classes.index(favoured)] = -1.0  # the model leans to this class everywhere
         logits.requires_grad_(True)
-        sides = torch.full((1, 4, 8, 8), 10.0)
-        loss, _ = loss_fn(logits, sides, [view])
+        loss, _ = loss_fn(logits, xyxy, points, torch.full((64,), 8.0), [view], classes)
         loss.backward()
-        pulled = (logits.grad[0] < 0).flatten(1).any(1)  # a negative gradient raises that class's score
-        assert [CLASSES[i] for i in np.flatnonzero(pulled.numpy())] == [favoured]
+        pulled = (logits.grad[0] < 0).any(0)  # a negative gradient raises that class's score
+        assert [classes[i] for i in np.flatnonzero(pulled.numpy())] == [favoured]
+
+
+def test_one_vehicle_class_stands_for_every_vehicle_category_and_nothing_else():
+    pytest.importorskip("torch")
+    from scopecli.training.train_detector import class_of
+
+    for name in ("car", "Van", "minibus", "truck", "bus", "other_vehicle", "vehicle"):
+        assert class_of(name, ("vehicle",)) == 0
+    for name in ("cyclist", "pedestrian", "people", "bicycle"):
+        assert class_of(name, ("vehicle",)) == -1

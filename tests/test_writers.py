@@ -64,6 +64,12 @@ def test_visdrone_rows_sorted_by_score_with_toolkit_categories(tmp_path):
     assert all(r[8:] == ["-1", "-1"] for r in rows)
 
 
+def test_a_one_class_vehicle_detector_writes_visdrone_cars_not_the_ignored_others(tmp_path):
+    path = tmp_path / "v.visdrone.txt"
+    write_all(VisDroneWriter(path, ["vehicle", "vehicle", "vehicle"]))
+    assert {line.split(",")[7] for line in path.read_text().splitlines()} == {"4"}
+
+
 # the COCO truth of results(), written out by hand: 1-based image ids, xywh boxes
 TRUTH = [(1, 1, [10, 20, 30, 15]), (1, 2, [100, 50, 30, 20]), (2, 1, [12, 21, 30, 15]), (2, 3, [150, 10, 10, 10]),
          (2, 2, [100, 50, 30, 20])]

@@ -5,6 +5,10 @@
 
 The checkpoint says which kind it is (detector or ScopeNet policy); `--bench` takes the JSON of
 benchmarks/bench_detector.py, `--eval NAME=FILE` the eval.json that `scope eval -o` writes.
+`--weights` names the weights-only file that ships with a detector (model D's trunk), and
+`--output` where the manifest goes (default: beside MODEL, as MODEL's stem + .manifest.json).
+A detector started from a third-party model's weights (`--pretrained`) records that file, its
+sha256, licence and attribution.
 """
 
 from __future__ import annotations
@@ -29,22 +33,44 @@ POLICY_VAL = ["scope synth procedural scene, seed 4, 150 frames",
               "scope synth fly-overs over the dji/DJI_0005 frames 0118 and 0176, 150 frames each"]
 HELD_OUT = ["kit-ais/MunichStreet02", "dji/DJI-00760", "dji/stills/DJI_0019.JPG", "dji/stills/DJI_0020.JPG",
             "hit-uav/val", "scope synth procedural scenes, seeds 7 and 8"]
+PRETRAINED = {  # starting weights a detector may be fine-tuned from: their origin and licence
+    "yolox_nano.onnx": {"what": "YOLOX-Nano, COCO-trained (mAP@.5:.95 25.8 at 416), Megvii YOLOX "
+                                "(github.com/Megvii-BaseDetection/YOLOX)", "licence": "Apache-2.0",
+                        "licence_file": "YOLOX-LICENSE"}}
 ATTRIBUTION = ("KIT AIS Data Set, CC-BY 3.0 (boxes by Yauhen Kharuzhy, jekhor/aerial-cars-dataset); "
                "DJI images and boxes by Yauhen Kharuzhy and the Minsk OSM community, CC-BY-SA; "
                "HIT-UAV, CC BY 4.0 (J. Suo, T. Wang, X. Zhang, H. Chen, W. Zhou, W. Shi, Scientific Data 10, 227, "
                "2023, doi:10.1038/s41597-023-02066-6; suojiashun/HIT-UAV-Infrared-Thermal-Dataset)")
 
 
+def commands(script: Path) -> list[str]:
+    """The `scope` commands of a script, those of the scripts it sources in their place."""
+    out = []
+    for line in script.read_text().splitlines():
+        line = line.strip()
+        if line.startswith("source "):
+            out += commands(script.parent / line.split("/")[-1].strip('"'))
+        elif line.startswith("scope "):
+            out.append(line)
+    return out
+
+
 def detector_fields(ckpt: dict, args: argparse.Namespace) -> dict:
     cfg = ckpt["config"]
-    return {"classes": ckpt["classes"],
+    start = Path(cfg.get("pretrained") or "")
+    weights = {"weights": {"file": args.weights.name, "what": "the weights alone (scope export-onnx --weights): "
+                           "model D's trunk", "sha256": hashlib.sha256(args.weights.read_bytes()).hexdigest()}} \
+        if args.weights else {}
+    return {"architecture": cfg.get("arch", "vehicle-net"),
+            "starting_weights": {"file": start.name, "sha256": hashlib.sha256(start.read_bytes()).hexdigest(),
+                                 **PRETRAINED.get(start.name, {})} if start.name else "none: trained from scratch",
+            "classes": ckpt["classes"],
             "input": f"images [batch, 3, {ckpt['input_size']}, {ckpt['input_size']}]: RGB / 255, letterboxed at the centre on grey 114",
             "output": "output0 [batch, 4 + classes, cells]: cx, cy, w, h in input pixels, then per-class scores (ultralytics layout)",
             "train_data": DETECTOR_TRAIN, "val_data": DETECTOR_VAL, "epochs": ckpt["epoch"],
+            "steps": ckpt["epoch"] * cfg["steps_per_epoch"],
             "views": ckpt["epoch"] * cfg["steps_per_epoch"] * cfg["batch"], "validation": ckpt.get("validation", {}),
-            "weights": {"file": args.model.with_suffix(".pt").name, "what": "the weights alone (scope export-onnx --weights): "
-                        "model D's trunk", "sha256": hashlib.sha256(args.model.with_suffix(".pt").read_bytes()).hexdigest()},
-            "metrics": json.loads(args.bench.read_text())}
+            **weights, "metrics": json.loads(args.bench.read_text())}
 
 
 def policy_fields(ckpt: dict, args: argparse.Namespace) -> dict:
@@ -67,6 +93,8 @@ def main() -> None:
     parser.add_argument("--script", type=Path, required=True, help="the script that made the model")
     parser.add_argument("--bench", type=Path, help="detector: JSON written by benchmarks/bench_detector.py --json")
     parser.add_argument("--eval", action="append", default=[], metavar="NAME=FILE", help="policy: eval.json of scope eval -o")
+    parser.add_argument("--weights", type=Path, help="detector: the weights-only file shipped beside it (model D's trunk)")
+    parser.add_argument("--output", type=Path, help="where the manifest goes (default: beside MODEL)")
     args = parser.parse_args()
     ckpt = torch.load(args.checkpoint, map_location="cpu", weights_only=False)
     cfg = ckpt["config"]
@@ -75,19 +103,19 @@ def main() -> None:
         "file": args.model.name,
         "sha256": hashlib.sha256(args.model.read_bytes()).hexdigest(),
         "bytes": args.model.stat().st_size,
-        "made_by": [line.strip() for line in args.script.read_text().splitlines() if line.strip().startswith("scope ")],
+        "made_by": commands(args.script),
         "script": args.script.name,
         **(detector_fields if detector else policy_fields)(ckpt, args),
         "wall_time_s": round(ckpt["wall"]),
         "hardware": "2 CPU cores, torch CPU build",
         "date": ckpt["date"],
-        "hyperparameters": {k: v for k, v in cfg.items() if k not in ("data", "val", "output", "resume", "trunk")},
+        "hyperparameters": {k: v for k, v in cfg.items() if k not in ("data", "val", "output", "resume", "trunk", "pretrained")},
     }
     manifest["data"] = {"train": manifest.pop("train_data"), "validation": manifest.pop("val_data"), "held_out": HELD_OUT,
                         "split": "by source and sequence: no frame of a held-out sequence or still was seen in training; "
                                  "the checkpoint was chosen on the validation split",
                         "attribution": ATTRIBUTION}
-    target = args.model.with_name(args.model.stem + ".manifest.json")
+    target = args.output or args.model.with_name(args.model.stem + ".manifest.json")
     target.write_text(json.dumps(manifest, indent=1) + "\n")
     print(target)
 

@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # Rebuilds weights_export/scopenet.onnx and scopenet.manifest.json (about 40 minutes on 2 CPU
-# cores). Run from the repository root with the train and eval extras, after vehicles.sh: the
-# policy's frozen trunk is the shipped detector's (vehicles.pt), and its zooms fail in
-# training with that detector's recall by size (vehicles.onnx).
+# cores). Run from the repository root with the train and eval extras, after vehicle-net.sh: the
+# policy's frozen trunk is the compact detector's (vehicle-net.pt), and its zooms fail in
+# training with that detector's recall by size (its export, runs/vehicle-net/vehicle-net.onnx).
 #   pip install '.[train,eval]' && bash weights_export/scopenet.sh [work-folder]
 set -euo pipefail
 S=../shared/data/aerial-cars
@@ -29,7 +29,7 @@ for still in DJI_0019 DJI_0020; do
   scope synth $W/hold --background $S/dji/stills/$still.JPG --labels $S/dji/stills/$still.txt --names $S/aerial.names --frames 150 --no-video
 done
 # the defaults are the shipped recipe (model D, 640x360, perception warm start, imitation, A2C)
-scope train --data $W/train --val $W/val --output $W/run --trunk weights_export/vehicles.pt --zoom-recall weights_export/vehicles.onnx
+scope train --data $W/train --val $W/val --output $W/run --trunk weights_export/vehicle-net.pt --zoom-recall runs/vehicle-net/vehicle-net.onnx
 scope export-onnx $W/run/checkpoints/best.pt -o weights_export/scopenet.onnx
 scope eval --data $W/hold --detector ideal --policy scopenet --policy round-robin:4 --containment 0.5,1.0 -o $W/eval-ideal
 scope eval --data $W/hold --detector $YOLOX --classes car,truck,bus --conf 0.05 --policy tiles --policy round-robin:4 --policy scopenet --no-ideal-recall -o $W/eval-yolox

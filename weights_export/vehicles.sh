@@ -1,33 +1,20 @@
 #!/usr/bin/env bash
-# Rebuilds weights_export/vehicles.onnx and vehicles.manifest.json from ../shared/data (about
-# 50 minutes on 2 CPU cores). Run from the repository root with the train and eval extras:
+# Rebuilds weights_export/vehicles.onnx and vehicles.manifest.json from ../shared/data: YOLOX-Nano
+# fine-tuned from its COCO weights (../shared/models/yolox_nano, Apache-2.0) into one `vehicle`
+# class (about 70 minutes on 2 CPU cores). Run from the repository root with the train and eval
+# extras:
 #   pip install '.[train,eval]' && bash weights_export/vehicles.sh [work-folder]
-# Held out by sequence, never read here (scored by the benchmarks): KIT MunichStreet02,
-# DJI-00760, the stills DJI_0019/DJI_0020 and HIT-UAV val/. The checkpoint is chosen on a
-# validation split: the last frames of KIT MOS and DJI_0005, and the HIT-UAV train frames
-# flown at 110 m; the rest of those trains.
+# A run stopped midway goes on with RESUME=<work-folder>/run/checkpoints/epoch-NNNN.pt.
+# The data and its split: detector-data.sh.
 set -euo pipefail
 S=../shared/data
 W=${1:-runs/vehicles}
-for seed in 1 2 3; do
-  scope synth $W/data --seed $seed --frames 150 --no-video
-done
-for still in DJI_0010 DJI_0012; do
-  scope synth $W/data --background $S/aerial-cars/dji/stills/$still.JPG --labels $S/aerial-cars/dji/stills/$still.txt \
-    --names $S/aerial-cars/aerial.names --frames 150 --no-video
-done
-# the splits, as links (no copies): split FOLDER NAMES-FILE FILTER-FOR-VAL TRAIN-LINKS VAL-LINKS
-split() {
-  mkdir -p $4 $5 && ln -sf "$(realpath $2)" $4/ && ln -sf "$(realpath $2)" $5/
-  for f in $(ls $1/*.jpg $1/*.png 2>/dev/null); do
-    if echo $(basename $f) | grep -qE "$3"; then to=$5; else to=$4; fi
-    ln -sf "$(realpath $f)" $to/ && ln -sf "$(realpath ${f%.*}.txt)" $to/
-  done
-}
-split $S/aerial-cars/kit-ais/MOS $S/aerial-cars/aerial.names 'MOS9[0-3]' $W/train/MOS $W/val/MOS
-split $S/aerial-cars/dji/DJI_0005 $S/aerial-cars/aerial.names '020[2-4]|0187' $W/train/DJI_0005 $W/val/DJI_0005
-split $S/hit-uav/train $S/hit-uav/hit-uav.names '_110_' $W/train/hit-uav $W/val/hit-uav-110m
-scope train --target detector --data $W/data --data $W/train --val $W/val --output $W/run --epochs 32 --steps-per-epoch 100
-scope export-onnx $W/run/checkpoints/best.pt -o weights_export/vehicles.onnx --weights weights_export/vehicles.pt
-python benchmarks/bench_detector.py --json $W/bench.json
+source "$(dirname "$0")/detector-data.sh"
+scope train --target detector --arch yolox-nano --pretrained ../shared/models/yolox_nano/yolox_nano.onnx --classes vehicle \
+  --data $W/data --data $W/train --val $W/val --output $W/run --epochs 24 --steps-per-epoch 150 --batch 16 --lr 1e-3 \
+  --rotate 0.5 --oblique 0.25 ${RESUME:+--resume $RESUME}
+scope export-onnx $W/run/checkpoints/best.pt -o weights_export/vehicles.onnx
+# beside it in the same run: the compact detector, where vehicle-net.sh has made it, and COCO YOLOX-Nano
+B=runs/vehicle-net/vehicle-net.onnx
+python benchmarks/bench_detector.py $([ -f $B ] && echo --baseline $B) --json $W/bench.json
 python weights_export/manifest.py $W/run/checkpoints/best.pt weights_export/vehicles.onnx --bench $W/bench.json --script weights_export/vehicles.sh

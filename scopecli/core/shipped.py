@@ -8,7 +8,7 @@ from scopecli.core.errors import ScopeError
 
 DETECTOR = "vehicles.onnx"  # the aerial-vehicle detector in weights_export/, installed as scopecli.weights
 POLICY = "scopenet.onnx"  # the trained policy beside it, when one ships
-TRUNK = "vehicles.pt"  # the shipped detector's weights alone: the default trunk of a policy in training
+TRUNK = "vehicle-net.pt"  # the compact detector's weights: the frozen trunk of model D (the shipped policy's)
 
 
 def shipped_model(name: str = DETECTOR, option: str = "--detector") -> Path:

@@ -15,8 +15,12 @@ Input: RGB / 255, channels first, letterboxed at the centre on grey 114 (ultraly
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import torch
 from torch import nn
+
+from scopecli.core.errors import ScopeError
 
 CLASSES = ("car", "van", "truck", "bus")
 STRIDE = 8
@@ -76,6 +80,17 @@ class VehicleNet(nn.Module):
         p8 = self.features(x)
         return self.cls(p8), torch.exp(self.box(p8).clamp(max=6.0)) * STRIDE
 
+    def head(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The training view of the output, the same for every architecture: class logits
+        (B, N, C), boxes xyxy (B, N, 4) in input pixels, each prediction's point (N, 2) and
+        stride (N,)."""
+        logits, sides = self(x)
+        _, _, h, w = logits.shape
+        cx, cy = centres(h, w, x.device)
+        l, t, r, b = sides.flatten(2).unbind(1)
+        xyxy = torch.stack([cx - l, cy - t, cx + r, cy + b], -1)
+        return logits.flatten(2).transpose(1, 2), xyxy, torch.stack([cx, cy], 1), torch.full_like(cx, float(STRIDE))
+
     def predict(self, x: torch.Tensor) -> torch.Tensor:
         """The exported graph: (B, 4 + C, cells), boxes as cx, cy, w, h in input pixels."""
         logits, sides = self(x)
@@ -91,3 +106,27 @@ def centres(h: int, w: int, device: torch.device | None = None) -> tuple[torch.T
     ys = (torch.arange(h, device=device, dtype=torch.float32) + 0.5) * STRIDE
     xs = (torch.arange(w, device=device, dtype=torch.float32) + 0.5) * STRIDE
     return xs.repeat(h), ys.repeat_interleave(w)
+
+
+def _yolox(classes: tuple[str, ...], width: int, pretrained: Path | None) -> nn.Module:
+    from scopecli.training.yolox_net import YoloxNano, from_onnx
+
+    return from_onnx(pretrained, classes) if pretrained else YoloxNano(classes)
+
+
+def _vehicle_net(classes: tuple[str, ...], width: int, pretrained: Path | None) -> nn.Module:
+    if pretrained:
+        raise ScopeError("--pretrained starts a yolox-nano from its ONNX file; vehicle-net trains from scratch")
+    return VehicleNet(classes, width)
+
+
+# `scope train --target detector --arch NAME`: name -> builder(classes, width, pretrained ONNX or None)
+ARCHITECTURES = {"vehicle-net": _vehicle_net, "yolox-nano": _yolox}
+
+
+def build_detector(arch: str, classes: tuple[str, ...], width: int, pretrained: Path | None = None) -> nn.Module:
+    """A detector of a registered architecture; every one has `head`, `predict`, `features`
+    and `classes`, which is all the trainer and the exporter use."""
+    if arch not in ARCHITECTURES:
+        raise ScopeError(f"unknown detector architecture {arch!r}; one of {', '.join(ARCHITECTURES)}")
+    return ARCHITECTURES[arch](tuple(classes), width, pretrained)

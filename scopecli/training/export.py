@@ -28,7 +28,7 @@ from scopecli.core.grid import parse_grid
 from scopecli.policies.scopenet import INTERFACE
 from scopecli.training import graph
 from scopecli.training.checkpoints import load_checkpoint
-from scopecli.training.detector_net import VehicleNet
+from scopecli.training.detector_net import build_detector
 from scopecli.training.hyperparameters import REWARDS
 from scopecli.training.policy_net import ScopeNet
 
@@ -51,11 +51,11 @@ class _Interface(torch.nn.Module):
         return out if cells is None else (*out, cells)
 
 
-def build_model(ckpt: dict, path: Path) -> ScopeNet | VehicleNet:
-    """The trained network a checkpoint holds, in eval mode."""
+def build_model(ckpt: dict, path: Path) -> torch.nn.Module:
+    """The trained network a checkpoint holds (a ScopeNet or a detector), in eval mode."""
     try:
-        if ckpt.get("kind") == "detector":
-            model = VehicleNet(tuple(ckpt["classes"]), ckpt["width"])
+        if ckpt.get("kind") == "detector":  # checkpoints before --arch are vehicle-net's
+            model = build_detector(ckpt.get("arch", "vehicle-net"), tuple(ckpt["classes"]), ckpt["width"])
         else:
             cfg = ckpt["config"]
             model = ScopeNet(ckpt["actions"], tuple(ckpt["obs_size"]), ckpt["variant"],
@@ -73,7 +73,7 @@ def export(checkpoint: Path, target: Path, fp16: bool = False, samples: int = 32
         return rewrite(checkpoint, target, fp16, samples)
     ckpt = load_checkpoint(checkpoint, "checkpoint", ("policy", "detector"))
     model = build_model(ckpt, checkpoint)
-    is_detector = isinstance(model, VehicleNet)
+    is_detector = ckpt.get("kind") == "detector"
     with replacing(target) as tmp:  # nothing is written unless parity holds
         (_export_detector if is_detector else _export_policy)(model, ckpt, tmp)
         proto = onnx.load(str(tmp))
@@ -170,7 +170,7 @@ def _policy_metadata(ckpt: dict) -> dict[str, str]:
 
 
 class _Predict(torch.nn.Module):
-    def __init__(self, model: VehicleNet) -> None:
+    def __init__(self, model: torch.nn.Module) -> None:
         super().__init__()
         self.model = model
 
@@ -178,7 +178,7 @@ class _Predict(torch.nn.Module):
         return self.model.predict(images)
 
 
-def _export_detector(model: VehicleNet, ckpt: dict, tmp: Path) -> None:
+def _export_detector(model: torch.nn.Module, ckpt: dict, tmp: Path) -> None:
     size = ckpt["input_size"]
     torch.onnx.export(_Predict(model).eval(), (torch.rand(1, 3, size, size),), str(tmp), dynamo=False, opset_version=17,
                       input_names=["images"], output_names=["output0"],
@@ -189,6 +189,7 @@ def _detector_metadata(ckpt: dict) -> dict[str, str]:
     """Ultralytics' keys (names, imgsz, stride, task), so other tools read it too, plus ours."""
     size, cfg = ckpt["input_size"], ckpt["config"]
     return {"names": repr(dict(enumerate(ckpt["classes"]))), "imgsz": repr([size, size]), "stride": "8", "task": "detect",
+            "scope.arch": ckpt.get("arch", "vehicle-net"),
             "description": "scope aerial-vehicle detector: RGB/255, letterboxed at the centre on grey 114",
             # the threshold of best F1 on the validation frames; without them 0.5: the scores
             # are trained towards the IoU of their box, so 0.5 keeps the boxes expected to hit
@@ -222,7 +223,7 @@ def check_parity(model: ScopeNet, onnx_path: Path, obs_size: tuple[int, int], sa
     return Parity(same, samples, worst)
 
 
-def check_detector_parity(model: VehicleNet, onnx_path: Path, size: int, samples: int = 8,
+def check_detector_parity(model: torch.nn.Module, onnx_path: Path, size: int, samples: int = 8,
                           conf: float = 0.25) -> Parity:
     """Both on the same smooth random images: the same cells above `conf`, boxes within 1 px."""
     session = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])

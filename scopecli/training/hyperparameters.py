@@ -34,7 +34,7 @@ class TrainConfig:
                     "detector's frozen trunk, a mark branch, per-cell scores: the shipped policy's)", "D",
                     choices=MODELS)
     trunk: str = _h("model D: the `scope train --target detector` checkpoint whose trunk, frozen, finds the vehicles "
-                    "(default: the shipped detector's, weights_export/vehicles.pt)", "", file=True)
+                    "(default: the shipped policy's, weights_export/vehicle-net.pt)", "", file=True)
     reward: str = _h("model-c (skip +-1, zoom: new objects or -cost) or thesis-1 (zoom 2k-cost, skip 0)", "model-c",
                      choices=tuple(REWARDS))
     zoom_cost: float = _h("cost of a zoom that catches nothing (default 2 for model-c, 1 for thesis-1; < 0: default)", -1.0)
@@ -83,6 +83,12 @@ class DetectorConfig:
 
     data: tuple[str, ...] = _h("annotated images or sequences: VisDrone, MOTChallenge or YOLO layout (repeatable)", ())
     output: str = _h("run folder: checkpoints, metrics.csv, training.png", "runs/detector")
+    arch: str = _h("architecture: vehicle-net (compact, from scratch) or yolox-nano (YOLOX-Nano, from --pretrained)",
+                   "vehicle-net", choices=("vehicle-net", "yolox-nano"))
+    pretrained: str = _h("yolox-nano: the COCO YOLOX-Nano ONNX file whose weights it starts from "
+                         "(../shared/models/yolox_nano/yolox_nano.onnx)", "", file=True)
+    classes: tuple[str, ...] = _h("class names the detector learns (repeatable): 'vehicle' alone merges every vehicle "
+                                  "category; else of car, van, truck, bus", ("car", "van", "truck", "bus"))
     view: int = _h("side of the square training views, px (the model is fully convolutional)", 320, least=32)
     input_size: int = _h("side of the exported model's input, px: the pipeline's tile on 1080p is 640", 640, least=32)
     width: int = _h("channels of the stride-8 features (the model's size knob)", 48, least=8)
@@ -98,6 +104,8 @@ class DetectorConfig:
     scale_max: float = _h("largest zoom of a view (1 = native resolution, as on a tile; 3 brings 50 px vehicles to "
                           "the 150 px that low flights and 4K show)", 3.0)
     focus: float = _h("share of views centred near a vehicle (the rest anywhere)", 0.7)
+    rotate: float = _h("share of views turned by any angle (the rest by quarter turns, whose boxes stay exact)", 0.0)
+    oblique: float = _h("share of views tilted by a perspective warp into a 30-60 degree oblique view", 0.0)
     megapixels_per_sequence: float = _h("image data held per sequence: frames evenly spaced up to this many megapixels "
                                         "(40 frames of 1080p, 250 of 640x512; video frames are redundant)", 83.0)
     seed: int = _h("random seed", 0)

@@ -1,11 +1,14 @@
 """`scope train --target detector`: the aerial-vehicle detector, read top to bottom.
 
 Frames of every sequence (a few dozen, evenly spaced) are held in memory; each step draws
-`batch` random views (`augment.random_view`: crop, scale, quarter turn, mirror, colour) and
-takes one AdamW step on a quality focal loss (class score trained towards the IoU of the
-predicted box) plus a GIoU box loss. Cells whose centre lies near the centre of a box and
-inside it are that box's positives (FCOS centre sampling); a box too small to hold a cell
-centre gets the nearest cell. Writes `metrics.csv`, `training.png` and a checkpoint per epoch.
+`batch` random views (`augment.random_view`: crop, scale, any rotation, oblique tilt, mirror,
+colour, light, compression) and takes one AdamW step on a quality focal loss (class score
+trained towards the IoU of the predicted box) plus a GIoU box loss. The architecture comes
+from `detector_net.ARCHITECTURES` (`--arch`); `--pretrained` starts YOLOX-Nano from a COCO
+ONNX file. Each box is learnt at the stride that suits its size (`level_of`); there, points
+whose centre lies near the centre of a box and inside it are its positives (FCOS centre
+sampling), and a box too small to hold one gets the nearest point. Writes `metrics.csv`,
+`training.png` and a checkpoint per epoch.
 """
 
 from __future__ import annotations
@@ -29,7 +32,7 @@ from scopecli.core.truth import FrameTruth, Labelled
 from scopecli.data.datasets import open_dataset
 from scopecli.training.augment import random_view
 from scopecli.training.checkpoints import keep_best, load_checkpoint, metrics_and_pyplot, save_checkpoint
-from scopecli.training.detector_net import CLASSES, STRIDE, VehicleNet, centres
+from scopecli.training.detector_net import build_detector
 from scopecli.training.hyperparameters import DetectorConfig
 
 ALIASES = {"minibus": "van", "vehicle": "car"}  # dataset names -> our classes; other categories are ignored
@@ -37,19 +40,22 @@ ALIASES = {"minibus": "van", "vehicle": "car"}  # dataset names -> our classes; 
 # trucks, buses, box vans, minibuses). Such a box trains whichever of van, truck and bus the
 # model already scores highest there: it teaches "vehicle, large" without forcing a class.
 NOT_A_CAR = {"other_vehicle", "other vehicle", "others"}
+VEHICLES = {"car", "van", "truck", "bus", *NOT_A_CAR}  # what a single `vehicle` class stands for
 IGNORE, ANY_LARGE = -1, -2
-LARGE = [CLASSES.index(c) for c in ("van", "truck", "bus")]
-CENTRE_RADIUS = 2.5  # cells: how far from a box's centre a cell may be and still be its positive
+CENTRE_RADIUS = 2.5  # strides: how far from a box's centre a point may be and still be its positive
+LEVEL_SIZE = 8  # a box is learnt at the largest stride its longest side spans this many times
 
 
-def class_of(category: str) -> int:
+def class_of(category: str, classes: tuple[str, ...]) -> int:
     name = ALIASES.get(category.lower(), category.lower())
+    if classes == ("vehicle",):
+        return 0 if name in VEHICLES else IGNORE
     if name in NOT_A_CAR:
         return ANY_LARGE
-    return CLASSES.index(name) if name in CLASSES else IGNORE
+    return classes.index(name) if name in classes else IGNORE
 
 
-def load(data: tuple[str, ...], megapixels: float) -> list[list[Labelled]]:
+def load(data: tuple[str, ...], megapixels: float, classes: tuple[str, ...]) -> list[list[Labelled]]:
     """Per sequence, frames evenly spaced up to `megapixels` of image data; categories that are
     not vehicles (cyclists, pedestrians) become ignore regions, not background."""
     sequences = []
@@ -63,7 +69,7 @@ def load(data: tuple[str, ...], megapixels: float) -> list[list[Labelled]]:
                 if image is None:
                     raise ScopeError(f"{seq.frames.files[i]}: not a readable image")
                 t = seq.truth[i]
-                ids = np.array([class_of(str(c)) for c in t.category], np.int64)
+                ids = np.array([class_of(str(c), classes) for c in t.category], np.int64)
                 vehicle = ids != IGNORE
                 kept = t[vehicle]
                 frames.append(Labelled(image, FrameTruth.with_regions(kept.xyxy, kept.ids, kept.data, ids[vehicle],
@@ -95,26 +101,42 @@ def draw(sequences: list[list[Labelled]], cfg: DetectorConfig, rng: np.random.Ge
     for _ in range(cfg.batch):
         seq = sequences[rng.integers(len(sequences))]
         f = seq[rng.integers(len(seq))]
-        out.append(random_view(f, cfg.view, rng, (cfg.scale_min, cfg.scale_max), cfg.focus))
+        out.append(random_view(f, cfg.view, rng, (cfg.scale_min, cfg.scale_max), cfg.focus, rotate=cfg.rotate,
+                               oblique=cfg.oblique))
     return out
 
 
-def assign(view: Labelled, cx: torch.Tensor, cy: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Per cell: the index of the box it must predict (-1: background) and whether it is ignored."""
+def level_of(xyxy: torch.Tensor, strides: torch.Tensor) -> torch.Tensor:
+    """Per box, the stride it is learnt at: the largest its longest side spans `LEVEL_SIZE`
+    times (stride 8 up to 128 px, 16 up to 256, 32 beyond), else the smallest there is; so
+    the points that predict it see context of about its size."""
+    levels = torch.unique(strides)
+    side = (xyxy[:, 2:] - xyxy[:, :2]).max(1).values
+    fits = side[:, None] >= LEVEL_SIZE * levels[None]
+    fits[:, 0] = True
+    return levels[fits.long().cumsum(1).argmax(1)]
+
+
+def assign(view: Labelled, points: torch.Tensor, strides: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per prediction point: the index of the box it must predict (-1: background) and
+    whether it is ignored."""
     truth = view.truth
+    cx, cy = points[:, 0], points[:, 1]
     n = len(cx)
     if not len(truth):
         match = torch.full((n,), -1, dtype=torch.long)
     else:
         b = torch.from_numpy(truth.xyxy)
+        at_level = strides[:, None] == level_of(b, strides)[None]
         inside = (cx[:, None] > b[:, 0]) & (cx[:, None] < b[:, 2]) & (cy[:, None] > b[:, 1]) & (cy[:, None] < b[:, 3])
         bcx, bcy = (b[:, 0] + b[:, 2]) / 2, (b[:, 1] + b[:, 3]) / 2
-        near = ((cx[:, None] - bcx).abs() < CENTRE_RADIUS * STRIDE) & ((cy[:, None] - bcy).abs() < CENTRE_RADIUS * STRIDE)
-        candidate = inside & near
-        nearest = ((cx[:, None] - bcx) ** 2 + (cy[:, None] - bcy) ** 2).argmin(0)
-        candidate[nearest, torch.arange(len(b))] = True
+        reach = CENTRE_RADIUS * strides[:, None]
+        near = ((cx[:, None] - bcx).abs() < reach) & ((cy[:, None] - bcy).abs() < reach)
+        candidate = inside & near & at_level
+        distance = ((cx[:, None] - bcx) ** 2 + (cy[:, None] - bcy) ** 2).masked_fill(~at_level, float("inf"))
+        candidate[distance.argmin(0), torch.arange(len(b))] = True  # the nearest point of its stride, at least
         area = ((b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1]))[None].expand(n, -1)
-        cost = torch.where(candidate, area, torch.full_like(area, float("inf")))  # ambiguous cell: smallest box
+        cost = torch.where(candidate, area, torch.full_like(area, float("inf")))  # ambiguous point: smallest box
         best = cost.argmin(1)
         match = torch.where(torch.isfinite(cost.min(1).values), best, torch.full_like(best, -1))
     ignored = torch.zeros(n, dtype=torch.bool)
@@ -134,27 +156,24 @@ def giou(a: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return iou, iou - (hull - union) / hull.clamp(min=1e-6)
 
 
-def loss_fn(logits: torch.Tensor, sides: torch.Tensor, views: list[Labelled]) -> tuple[torch.Tensor, dict[str, float]]:
-    b, c, h, w = logits.shape
-    cx, cy = centres(h, w)
-    logits, sides = logits.flatten(2).transpose(1, 2), sides.flatten(2).transpose(1, 2)  # (B, cells, C|4)
+def loss_fn(logits: torch.Tensor, xyxy: torch.Tensor, points: torch.Tensor, strides: torch.Tensor, views: list[Labelled],
+            classes: tuple[str, ...]) -> tuple[torch.Tensor, dict[str, float]]:
+    """`head`'s outputs (logits (B, N, C), boxes (B, N, 4), points, strides) against the views' boxes."""
+    large = torch.tensor([classes.index(c) for c in ("van", "truck", "bus") if c in classes] or [0])
     cls_total, box_total, positives = logits.new_zeros(()), logits.new_zeros(()), 0
     for i, view in enumerate(views):
-        match, ignored, labels = assign(view, cx, cy)
+        match, ignored, labels = assign(view, points, strides)
         target = torch.zeros_like(logits[i])
         pos = match >= 0
         if pos.any():
             gt = torch.from_numpy(view.truth.xyxy)[match[pos]]
-            s = sides[i, pos]
-            pred = torch.stack([cx[pos] - s[:, 0], cy[pos] - s[:, 1], cx[pos] + s[:, 2], cy[pos] + s[:, 3]], 1)
-            iou, g = giou(pred, gt)
+            iou, g = giou(xyxy[i, pos], gt)
             box_total = box_total + (1 - g).sum()
             cells, owner = pos.nonzero()[:, 0], match[pos]
             cls = labels[owner].clone()
             vague = cls == ANY_LARGE
-            if vague.any():  # per box: the large class its cells score highest together
-                large = torch.tensor(LARGE)
-                votes = logits.new_zeros(len(view.truth), len(LARGE)).index_add_(0, owner, logits[i, cells][:, large].detach())
+            if vague.any():  # per box: the large class its points score highest together
+                votes = logits.new_zeros(len(view.truth), len(large)).index_add_(0, owner, logits[i, cells][:, large].detach())
                 cls[vague] = large[votes.argmax(1)][owner[vague]]
             target[cells, cls] = iou.detach().clamp(min=0.01)
             positives += int(pos.sum())
@@ -175,16 +194,17 @@ def _tensor(views: list[Labelled]) -> torch.Tensor:
 def train(cfg: DetectorConfig, quiet: bool = False) -> Path:
     """Train; returns the final checkpoint's path."""
     out = Path(cfg.output)
-    (out / "checkpoints").mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    sequences = load(cfg.data, cfg.megapixels_per_sequence)
+    classes = tuple(cfg.classes)
+    model = build_detector(cfg.arch, classes, cfg.width, Path(cfg.pretrained) if cfg.pretrained else None)
+    sequences = load(cfg.data, cfg.megapixels_per_sequence, classes)
     if not sequences:
         raise ScopeError("no annotated sequences in --data")
-    val = [f for seq in load(cfg.val, cfg.megapixels_per_sequence) for f in seq]
+    val = [f for seq in load(cfg.val, cfg.megapixels_per_sequence, classes) for f in seq]
+    (out / "checkpoints").mkdir(parents=True, exist_ok=True)  # once the model and the data are good: no empty run folder
     best = -1.0
-    model = VehicleNet(CLASSES, cfg.width)
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     total = cfg.epochs * cfg.steps_per_epoch
     warmup = min(200, total // 10)
@@ -210,8 +230,7 @@ def train(cfg: DetectorConfig, quiet: bool = False) -> Path:
             t0, sums = time.perf_counter(), {"loss": 0.0, "cls_loss": 0.0, "box_loss": 0.0, "positives": 0.0}
             for _ in range(cfg.steps_per_epoch):
                 views, pending = pending.result(), pool.submit(draw, sequences, cfg, rng)
-                logits, sides = model(_tensor(views))
-                loss, parts = loss_fn(logits, sides, views)
+                loss, parts = loss_fn(*model.head(_tensor(views)), views, classes)
                 if not torch.isfinite(loss):
                     raise ScopeError(f"training diverged in epoch {epoch + 1} (loss {loss.item()}); nothing saved for it; "
                                      f"resume from the last checkpoint in {out / 'checkpoints'} with a lower --lr")
@@ -245,12 +264,12 @@ def train(cfg: DetectorConfig, quiet: bool = False) -> Path:
     return path
 
 
-def _save(out: Path, model: VehicleNet, optimizer, schedule, cfg: DetectorConfig, epoch: int, wall: float,
+def _save(out: Path, model: torch.nn.Module, optimizer, schedule, cfg: DetectorConfig, epoch: int, wall: float,
           best: float, validation: dict | None = None) -> Path:
     ckpt = {"kind": "detector", "model": model.state_dict(), "optimizer": optimizer.state_dict(),
             "schedule": schedule.state_dict(), "epoch": epoch, "wall": wall, "config": dataclasses.asdict(cfg),
             "best_val_ap50": best, "validation": validation or {},
-            "classes": list(model.classes), "width": cfg.width, "input_size": cfg.input_size,
+            "arch": cfg.arch, "classes": list(model.classes), "width": cfg.width, "input_size": cfg.input_size,
             "date": time.strftime("%Y-%m-%d")}
     return save_checkpoint(out, f"epoch-{epoch:04d}", ckpt, {"epoch": epoch})
 

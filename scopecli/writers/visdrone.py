@@ -9,9 +9,11 @@ import numpy as np
 from scopecli.core.result import FrameResult
 from scopecli.writers.base import Clip, LineWriter, xywh
 
-# VisDrone-VID object categories, for writing results under the toolkit's ids.
+# VisDrone-VID object categories, for writing results under the toolkit's ids. VisDrone has no
+# "vehicle": a detector of one vehicle class (the shipped one) writes car, which nearly all
+# of them are; "others" (11) is a category VisDrone's evaluation ignores.
 VISDRONE_CATEGORIES = {
-    "pedestrian": 1, "person": 1, "people": 2, "bicycle": 3, "car": 4, "van": 5, "minibus": 5,
+    "pedestrian": 1, "person": 1, "people": 2, "bicycle": 3, "car": 4, "vehicle": 4, "van": 5, "minibus": 5,
     "truck": 6, "tricycle": 7, "awning-tricycle": 8, "bus": 9, "motor": 10, "motorbike": 10,
     "motorcycle": 10,
 }

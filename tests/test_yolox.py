@@ -1,0 +1,97 @@
+"""YOLOX-Nano in torch from the real COCO ONNX file, the stride each box is learnt at, and a
+fine-tune through the real CLI that exports a model `scope detect` reads."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from conftest import FASTESTDET, SHARED, YOLOX, need
+
+torch = pytest.importorskip("torch")
+
+from scopecli.cli import main  # noqa: E402
+from scopecli.core.errors import ScopeError  # noqa: E402
+from scopecli.data.synth import ProceduralScene, write_visdrone  # noqa: E402
+from scopecli.detectors.decoders import decode_yolox  # noqa: E402
+from scopecli.detectors.onnx import OnnxDetector  # noqa: E402
+
+
+def test_the_torch_module_computes_what_the_coco_onnx_file_does_on_a_real_frame():
+    """Every initializer lands on the right layer: the same scores and boxes as onnxruntime on
+    the file itself, the class rows those of COCO car, truck and bus, BGR 0..255 folded in."""
+    import onnxruntime as ort
+
+    from scopecli.training.yolox_net import from_onnx
+
+    frame = cv2.imread(str(need(SHARED / "data" / "aerial-cars" / "dji" / "DJI_0005" / "DJI_0005-0018.jpg")))
+    tile = cv2.resize(frame[300:508, 600:808], (416, 416))  # zoomed in: COCO's sizes of cars
+    raw = ort.InferenceSession(str(need(YOLOX)), providers=["CPUExecutionProvider"]).run(
+        None, {"images": tile.transpose(2, 0, 1)[None].astype(np.float32)})[0][0]
+    xyxy, scores = decode_yolox([raw], (416, 416))
+    model = from_onnx(YOLOX, ("car", "truck", "bus")).eval()
+    rgb = torch.from_numpy(np.ascontiguousarray(tile[:, :, ::-1])).permute(2, 0, 1)[None].float() / 255
+    with torch.no_grad():
+        ours = model.predict(rgb).numpy()[0].T  # (N, 4 + 3): cx, cy, w, h, scores
+    np.testing.assert_allclose(ours[:, 4:], scores[:, [2, 7, 5]], atol=1e-5)
+    found = scores[:, 2] > 0.05
+    assert found.sum() >= 3  # it does see cars here
+    np.testing.assert_allclose(ours[found, :2], (xyxy[found, :2] + xyxy[found, 2:]) / 2, atol=0.01)
+    np.testing.assert_allclose(ours[found, 2:4], xyxy[found, 2:] - xyxy[found, :2], atol=0.01)
+
+
+def test_a_file_that_is_not_yolox_nano_is_refused_in_one_line(tmp_path):
+    from scopecli.training.yolox_net import from_onnx
+
+    with pytest.raises(ScopeError, match="FastestDet.onnx: not a YOLOX-Nano graph"):
+        from_onnx(need(FASTESTDET), ("vehicle",))
+    junk = tmp_path / "junk.onnx"
+    junk.write_bytes(b"not a model")
+    with pytest.raises(ScopeError, match="junk.onnx: not an ONNX model"):
+        from_onnx(junk, ("vehicle",))
+
+
+def test_each_box_is_learnt_at_the_stride_that_suits_its_size():
+    from scopecli.training.train_detector import assign, level_of
+    from scopecli.training.yolox_net import YoloxNano
+
+    strides = torch.tensor([8.0, 8.0, 16.0, 32.0])
+    sides = torch.tensor([[0, 0, 12, 8], [0, 0, 100, 60], [0, 0, 140, 60], [0, 0, 300, 200]], dtype=torch.float32)
+    assert level_of(sides, strides).tolist() == [8, 8, 16, 32]
+    assert level_of(sides, torch.full((3,), 8.0)).tolist() == [8, 8, 8, 8]  # one stride: everything there
+    # on the real head: a small car's positives are stride-8 points, a bus's stride-16 ones
+    from scopecli.core.truth import FrameTruth, Labelled
+
+    _, _, points, strides = YoloxNano(("vehicle",)).head(torch.zeros(1, 3, 256, 256))
+    view = Labelled(np.zeros((256, 256, 3), np.uint8), FrameTruth([[40, 40, 60, 52], [100, 100, 240, 150]], [1, 2],
+                                                                  ["car", "bus"], class_id=[0, 0]))
+    match, _, _ = assign(view, points, strides)
+    assert set(strides[match == 0].tolist()) == {8.0} and set(strides[match == 1].tolist()) == {16.0}
+
+
+def test_fine_tuning_from_coco_through_the_cli_exports_a_one_class_detector(tmp_path):
+    pretrained = need(YOLOX)
+    data = tmp_path / "data"
+    write_visdrone(data, "a", ProceduralScene(320, 256, 10, seed=4, size_range=(16, 30), roads=True, frames_hint=3), 3,
+                   video=False)
+    out = tmp_path / "run"
+    result = CliRunner().invoke(main, ["train", "--target", "detector", "--arch", "yolox-nano", "--pretrained",
+                                       str(pretrained), "--classes", "vehicle", "--data", str(data), "--output", str(out),
+                                       "--epochs", "1", "--steps-per-epoch", "2", "--batch", "2", "--view", "96",
+                                       "--input-size", "160", "--rotate", "1", "--oblique", "0.5", "-q"])
+    assert result.exit_code == 0, result.output
+    checkpoint = json.loads(result.stdout.strip().splitlines()[-1])["checkpoint"]
+    model = tmp_path / "det.onnx"
+    exported = CliRunner().invoke(main, ["export-onnx", checkpoint, "-o", str(model)])
+    assert exported.exit_code == 0, exported.output
+    det = OnnxDetector(model, conf=0.0)
+    assert det.format == "ultralytics" and det.names == ["vehicle"] and det.size == (160, 160)
+    assert len(det([np.zeros((160, 160, 3), np.uint8)])[0]) > 0  # boxes decoded, one class
+
+
+def test_pretrained_weights_are_for_yolox_nano_only(tmp_path):
+    result = CliRunner().invoke(main, ["train", "--target", "detector", "--arch", "vehicle-net", "--pretrained",
+                                       str(need(YOLOX)), "--data", str(tmp_path), "--output", str(tmp_path / "run"), "-q"])
+    assert result.exit_code == 2 and "--pretrained starts a yolox-nano" in result.output
