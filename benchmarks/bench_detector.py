@@ -63,7 +63,7 @@ CLASSES = ("car", "minibus", "van", "bus", "truck", "other_vehicle")
 Frames = list[tuple[np.ndarray, FrameTruth]]
 
 
-def load(name: str, folder: Path) -> Frames:
+def load(folder: Path) -> Frames:
     out = []
     for seq in open_dataset(folder):
         for file, truth in zip(seq.frames.files, seq.truth):
@@ -163,7 +163,7 @@ def main() -> None:
     parser.add_argument("--calls-per-frame", type=float, default=0.27, help="the default schedule's detector calls a frame")
     parser.add_argument("--json", type=Path, help="also write the figures here")
     args = parser.parse_args()
-    sets = {name: load(name, folder) for name, folder in SETS.items()}
+    sets = {name: load(folder) for name, folder in SETS.items()}
     detectors = {f"shipped ({args.model.name})": dict(path=args.model),
                  **{f"baseline ({p.name})": dict(path=p) for p in args.baseline},
                  "COCO YOLOX-Nano (car+truck+bus)": dict(path=YOLOX, classes=["car", "truck", "bus"],

@@ -300,7 +300,7 @@ class ArraySource(FrameSource):
         for index, frame in enumerate(frames):
             if self.stop is not None and index >= self.stop:
                 return
-            frame = self._check(frame, index)
+            frame = self._check(frame, index) if index else frame  # the first was checked on opening
             if index >= self.first:
                 yield frame
 
