@@ -170,7 +170,7 @@ def stages_alone(clip: Path, tmp: Path, frames: int = 30) -> dict[str, float | i
     its true boxes as the tracks: CPU ms per frame of each (the stage's own threads too)."""
     def cpu(work, items) -> float:
         start, n = time.process_time(), 0
-        for n, item in enumerate(items, 1):
+        for n, item in enumerate(items, 1):  # noqa: B007 (n: the count after the loop)
             work(item)
         return (time.process_time() - start) / n * 1000
 

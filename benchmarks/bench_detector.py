@@ -177,7 +177,8 @@ def main() -> None:
     for r in rows:
         for set_name, s in r["sets"].items():
             classes = ", ".join(f"{c} {ap:.3f} ({n})" for c, (ap, n) in s["by_true_class"].items())
-            print(f"| {r['detector']} | {r['input']} | {set_name} | {s['ap50_tiles']:.3f} | {s['ap50_full_frame']:.3f} | {classes} |")
+            print(f"| {r['detector']} | {r['input']} | {set_name} | {s['ap50_tiles']:.3f} | {s['ap50_full_frame']:.3f} "
+                  f"| {classes} |")
     head = ([f"{a} deg" for a in ROTATIONS] + [f"{s:g}x" for s in SCALES] + [f"tilt {a}" for a in TILTS] + list(LIGHTS))
     print(f"\nSweeps ({' + '.join(SWEPT)}, tiles, AP@0.5); cost on one core\n")
     print("| detector | " + " | ".join(head) + " | worst / upright | ms per call | ms per frame |")

@@ -95,10 +95,10 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for w, h in ((1920, 1080), (3840, 2160)):
             frames = frames_of(w, h, args.frames)
-            runs = [("OpenCV mp4v (before)", lambda p: encode_opencv(p, frames, 30.0)),
+            runs = [("OpenCV mp4v (before)", lambda p, frames=frames: encode_opencv(p, frames, 30.0)),
                     ("h264 ultrafast, FFmpeg's conversion (before)",
-                     lambda p: encode_scope(p, frames, 30.0, Encoding(), SwscaleEncoder))]
-            runs += [(name, lambda p, e=e: encode_scope(p, frames, 30.0, e)) for name, e in ENCODINGS.items()]
+                     lambda p, frames=frames: encode_scope(p, frames, 30.0, Encoding(), SwscaleEncoder))]
+            runs += [(name, lambda p, e=e, frames=frames: encode_scope(p, frames, 30.0, e)) for name, e in ENCODINGS.items()]
             for k, (name, encode) in enumerate(runs):
                 path = Path(tmp) / f"{w}-{k}.mp4"
                 seconds = encode(path)

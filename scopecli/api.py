@@ -23,17 +23,22 @@ from scopecli.core.result import FrameResult
 from scopecli.core.shipped import shipped_model
 from scopecli.detectors.onnx import OnnxDetector
 from scopecli.detectors.session import device_providers
+from scopecli.options import (
+    DEFAULT_POLICY,
+    NMS_IOU,
+    DetectOptions,
+    DetectorOptions,
+    TrackerOptions,
+    ViewOptions,
+    parse_class_map,
+    split_list,
+)
 from scopecli.policies.base import Policy
 from scopecli.policies.registry import make_policy
-from scopecli.policies.scopenet import shipped_policy
+from scopecli.policies.scopenet import policy_threads
 from scopecli.sources.frames import ArraySource, frame_span, open_source
 from scopecli.tracking.motion import make_motion
 from scopecli.tracking.tracker import Tracker
-
-# The shipped learned policy where this installation has it (it ships with the package); the
-# fixed schedule it beats at the same compute otherwise.
-DEFAULT_POLICY = "scopenet" if shipped_policy() else "round-robin:4"
-NMS_IOU = 0.45  # class-aware NMS of the detector's boxes
 
 
 def providers(device: str | None = None, names: list[str] | None = None) -> list | None:
@@ -60,6 +65,25 @@ def build_tracker(name: str = "flow", match_iou: float = Tracker.MATCH_IOU, max_
     return Tracker(make_motion(name), match_iou, max_misses, max_lost)
 
 
+def detector_of(o: DetectorOptions) -> OnnxDetector:
+    """The detector these options name: the shipped one where they name none."""
+    return build_detector(o.detector, fmt=o.detector_format, conf=o.conf, nms_iou=o.nms_iou, classes=split_list(o.classes),
+                          class_map=parse_class_map(o.class_map), labels=o.labels, device=o.device,
+                          provider_names=split_list(o.providers), threads=o.threads)
+
+
+def policy_options(d: DetectorOptions, v: ViewOptions, detector_input: tuple[int, int], video: bool) -> dict[str, object]:
+    """The keyword arguments of `make_policy` that come from options and the detector; the
+    policy's threads follow whether a video is encoded beside it."""
+    return {"model": v.policy_model, "providers": providers(d.device, split_list(d.providers)), "max_look_gap": v.max_look_gap,
+            "detector_input": detector_input, "threads": d.threads or policy_threads(video)}
+
+
+def tracker_of(o: TrackerOptions) -> Tracker:
+    """A fresh tracker of these options (it holds one video's tracks)."""
+    return build_tracker(o.tracker, o.match_iou, o.max_misses, o.max_lost)
+
+
 def view(policy: Policy, grid: tuple[int, int] = AUTO, overlap: float = 0.0, tile: tuple[int, int] = DETECTOR_INPUT,
          obs_size: tuple[int, int] = OBS_SIZE, given: frozenset[str] = frozenset(),
          strict_grid: bool = True) -> tuple[pipeline.GridSpec, tuple[int, int]]:
@@ -84,27 +108,38 @@ def view(policy: Policy, grid: tuple[int, int] = AUTO, overlap: float = 0.0, til
     return spec, tuple(obs)
 
 
-def track(source: str | Path | Iterable[np.ndarray], *, detector: str | Path | OnnxDetector | None = None, policy: str | Policy | None = None,
-          tracker: str | Tracker = "flow", conf: float | None = None, classes: list[str] | None = None,
-          device: str | None = None, grid: tuple[int, int] | None = None, overlap: float = 0.0,
-          max_look_gap: int | None = None, policy_model: str | Path | None = None, fps: float | None = None,
-          start: float = 0.0, end: float | None = None, max_frames: int | None = None,
-          reconnect: int = 3) -> Iterator[FrameResult]:
+def track(source: str | Path | Iterable[np.ndarray], *, detector: str | Path | OnnxDetector | None = None,
+          policy: str | Policy | None = None, tracker: str | Tracker = "flow", conf: float | None = None,
+          classes: list[str] | None = None, device: str | None = None, grid: tuple[int, int] | None = None,
+          overlap: float = 0.0, max_look_gap: int | None = None, policy_model: str | Path | None = None,
+          fps: float | None = None, start: float = 0.0, end: float | None = None, max_frames: int | None = None,
+          reconnect: int = 3, options: DetectOptions | None = None) -> Iterator[FrameResult]:
     """Track the objects of a video, image folder, stream URL or camera (`camera:0`), or of
     frames the caller has (an iterable of uint8 BGR arrays, H x W x 3, at `fps`), one
     `FrameResult` per frame as it is done:
     `index` (the source's frame), `image` (BGR), `tracks` (`Detections` with `tracker_id` and
     `class_id`; class names in `detector.names`) and `regions` (the rectangles the detector looked
     at; none on a skipped frame). Defaults are `scope detect`'s: the shipped detector and
-    policy, the optical-flow tracker, the auto grid. Stop iterating to stop the run."""
-    det = detector if isinstance(detector, OnnxDetector) else build_detector(detector, conf=conf, classes=classes,
-                                                                             device=device)
-    if isinstance(policy, Policy):
-        chosen = policy
-    else:
-        chosen = make_policy(policy or DEFAULT_POLICY, policy_model, providers(device), max_look_gap, det.size)
-    spec, obs_size = view(chosen, grid or AUTO, overlap, det.size, given=frozenset({"grid"} if grid else ()))
-    frames = open_source(source, fps, reconnect) if isinstance(source, (str, Path)) else ArraySource(source, fps)
-    frames.part(*frame_span(frames.fps, start, end, max_frames))
-    tracking = tracker if isinstance(tracker, Tracker) else build_tracker(tracker)
+    policy, the optical-flow tracker, the auto grid. Stop iterating to stop the run.
+
+    `options` (a `DetectOptions`, as `scope detect` builds from its command line) sets every
+    option at once, in place of the keywords; a detector, policy or tracker object passed
+    as a keyword is used as it is."""
+    if options is None:
+        options = DetectOptions.from_flat({
+            "detector": Path(detector) if isinstance(detector, (str, Path)) else None, "conf": conf,
+            "classes": ",".join(classes) if classes else None, "device": device,
+            "policy": policy if isinstance(policy, str) else DEFAULT_POLICY,
+            "policy_model": Path(policy_model) if policy_model else None, "max_look_gap": max_look_gap,
+            "grid": tuple(grid) if grid else AUTO, "overlap": overlap,
+            "tracker": tracker if isinstance(tracker, str) else "flow",
+            "fps": fps, "start": start, "end": end, "max_frames": max_frames, "reconnect": reconnect, "outputs": ()})
+    d, v, src = options.detection, options.view, options.source
+    det = detector if isinstance(detector, OnnxDetector) else detector_of(d)
+    chosen = policy if isinstance(policy, Policy) else make_policy(v.policy, **policy_options(d, v, det.size, False))
+    given = frozenset({"grid"} if v.grid != AUTO else ())
+    spec, obs_size = view(chosen, v.grid, v.overlap, det.size, v.obs_size, given)
+    frames = open_source(source, src.fps, src.reconnect) if isinstance(source, (str, Path)) else ArraySource(source, src.fps)
+    frames.part(*frame_span(frames.fps, src.start, src.end, src.max_frames))
+    tracking = tracker if isinstance(tracker, Tracker) else tracker_of(options.tracking)
     yield from pipeline.results(frames, frames.name, chosen, det, tracking, spec, obs_size, first=frames.first)

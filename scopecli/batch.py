@@ -45,6 +45,7 @@ from scopecli import pipeline
 from scopecli.core.errors import DecodeError, ScopeError
 from scopecli.core.files import PARTIAL, fit_name
 from scopecli.core.redact import redact, redact_all
+from scopecli.options import SUMMARY
 from scopecli.policies.base import Policy
 from scopecli.sources.frames import FrameSource, frame_span, is_stream, open_source, source_name
 from scopecli.tracking.tracker import Tracker
@@ -53,7 +54,6 @@ from scopecli.writers.encoder import Encoding
 
 log = logging.getLogger("scope")
 
-SUMMARY = "summary"
 # every output's file name: the input's name plus this
 OUTPUT_SUFFIXES = {**{k: w.suffix for k, w in WRITERS.items()}, SUMMARY: ".summary.json"}
 

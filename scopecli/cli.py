@@ -20,18 +20,17 @@ from scopecli.core.errors import ScopeError
 from scopecli.core.grid import parse_grid, parse_size
 from scopecli.core.redact import redact, redact_all
 from scopecli.detectors.decoders import FAMILIES
-from scopecli.detectors.onnx import OnnxDetector
 from scopecli.detectors.session import DEVICES
+from scopecli.options import DEFAULT_POLICY, NMS_IOU, DetectOptions, ViewOptions, split_list
 from scopecli.policies.base import Policy
 from scopecli.policies.registry import POLICY_NAMES, Spec, make_policy
-from scopecli.policies.scopenet import policy_threads, shipped_policy
+from scopecli.policies.scopenet import shipped_policy
 from scopecli.sources.frames import expand_inputs
 from scopecli.tracking.motion import TRACKERS, check_opencv
 from scopecli.tracking.tracker import Tracker
 from scopecli.training import hyperparameters
 from scopecli.writers import WRITERS
 from scopecli.writers.encoder import CODECS, Encoding
-
 
 log = logging.getLogger("scope")
 
@@ -128,26 +127,12 @@ def _load_config(ctx: click.Context, param: click.Parameter, value: str | None) 
     return value
 
 
-def _csv(value: str | None) -> list[str] | None:
-    items = [v.strip() for v in (value or "").split(",") if v.strip()]
-    return items or None
-
-
 def _thresholds(value: str) -> list[float]:
     try:
-        return [float(c) for c in _csv(value) or []]
+        return [float(c) for c in split_list(value) or []]
     except ValueError:
         raise ScopeError(f"--containment {value!r} is not a comma-separated list of numbers") from None
 
-
-def _class_map(value: str | None) -> dict[str, str]:
-    pairs = {}
-    for item in _csv(value) or []:
-        src, sep, dst = item.partition("=")
-        if not sep or not src or not dst:
-            raise ScopeError(f"--class-map entry {item!r} is not SOURCE=TARGET, e.g. truck=vehicle")
-        pairs[src.strip()] = dst.strip()
-    return pairs
 
 
 def _prepare_output(out: Path) -> None:
@@ -194,10 +179,12 @@ CONFIG = click.option("--config", type=click.Path(dir_okay=False), callback=_loa
 DETECTOR_OPTIONS = [
     click.option("--detector-format", type=click.Choice(["auto", *FAMILIES]), default="auto", show_default=True,
                  help="Output layout of the detector; auto reads it off the model."),
-    click.option("--labels", type=click.Path(exists=True, dir_okay=False), help="Class names, one per line (else from the model)."),
+    click.option("--labels", type=click.Path(exists=True, dir_okay=False),
+                 help="Class names, one per line (else from the model)."),
     click.option("--conf", type=click.FloatRange(0, 1),
                  help="Confidence threshold [default: the model's own (scope.conf metadata), else 0.25]."),
-    click.option("--nms-iou", type=click.FloatRange(0, 1), default=api.NMS_IOU, show_default=True, help="IoU of class-aware NMS."),
+    click.option("--nms-iou", type=click.FloatRange(0, 1), default=NMS_IOU, show_default=True,
+                 help="IoU of class-aware NMS."),
     click.option("--classes", help="Keep only these classes, by name: car,truck,bus."),
     click.option("--class-map", help="Rename classes, merging them: truck=vehicle,car=vehicle."),
     click.option("--device", help=f"Where the detector and the policy run: {', '.join(DEVICES)}, with a device number "
@@ -218,7 +205,8 @@ VIEW_OPTIONS = [
                  help="Zoom grid, ROWSxCOLS; auto: tiles of about the detector's input at full resolution (2x3 on 1080p). "
                       "scopenet uses the grid it was trained for."),
     click.option("--overlap", type=click.FloatRange(0, 0.9), default=0.0, show_default=True, help="Tile overlap fraction."),
-    click.option("--obs-size", type=SIZE, default=OBS_SIZE_TEXT, show_default=True, help="Policy observation size, WIDTHxHEIGHT."),
+    click.option("--obs-size", type=SIZE, default=OBS_SIZE_TEXT, show_default=True,
+                 help="Policy observation size, WIDTHxHEIGHT."),
 ]
 ENCODING_OPTIONS = [
     click.option("--codec", type=click.Choice(list(CODECS)), default="h264", show_default=True,
@@ -243,40 +231,14 @@ TRACKER_OPTIONS = [
 ]
 
 
-def build_detector(o: dict, path: Path | None) -> OnnxDetector:
-    """The --detector model, or the shipped one when none is named."""
-    return api.build_detector(path, fmt=o["detector_format"], conf=o["conf"], nms_iou=o["nms_iou"],
-                              classes=_csv(o["classes"]), class_map=_class_map(o["class_map"]), labels=o["labels"],
-                              device=o["device"], provider_names=_csv(o["providers"]), threads=o["threads"])
-
-
-def _policy_options(o: dict, detector_input: tuple[int, int], video: bool) -> dict[str, object]:
-    """The keyword arguments of `make_policy` that come from options and the detector; the
-    policy's threads follow whether a video is encoded beside it."""
-    return {"model": o["policy_model"], "providers": api.providers(o["device"], _csv(o["providers"])),
-            "max_look_gap": o["max_look_gap"],
-            "detector_input": detector_input, "threads": o["threads"] or policy_threads(video)}
-
-
-def build_tracker(o: dict) -> Tracker:
-    """A fresh tracker (it holds one video's tracks); call `check_opencv` once before."""
-    return api.build_tracker(o["tracker"], o["match_iou"], o["max_misses"], o["max_lost"])
-
-
 def _given(ctx: click.Context) -> frozenset[str]:
     """The view options the user set on the command line or in a config, not left at default."""
     return frozenset(k for k in ("grid", "obs_size") if ctx.get_parameter_source(k).name != "DEFAULT")
 
 
-def view_settings(ctx: click.Context, o: dict, policy: object, tile: tuple[int, int],
-                  strict_grid: bool = True) -> tuple[pipeline.GridSpec, tuple[int, int]]:
-    """`api.view` with what the user set on the command line or in a config."""
-    return api.view(policy, o["grid"], o["overlap"], tile, o["obs_size"], _given(ctx), strict_grid)
-
-
-def _unused_policy_model(o: dict, learned: bool) -> None:
-    if o["policy_model"] is not None and not learned:
-        log.warning(f"--policy-model {o['policy_model']}: not used by this policy (only by scopenet)")
+def _unused_policy_model(v: ViewOptions, learned: bool) -> None:
+    if v.policy_model is not None and not learned:
+        log.warning(f"--policy-model {v.policy_model}: not used by this policy (only by scopenet)")
 
 
 @main.command(epilog=EXAMPLES)
@@ -286,7 +248,7 @@ def _unused_policy_model(o: dict, learned: bool) -> None:
 @click.option("--detector", type=click.Path(path_type=Path),
               help="ONNX detector model (YOLO family) [default: the shipped aerial-vehicle detector].")
 @_with(DETECTOR_OPTIONS)
-@click.option("--policy", default=api.DEFAULT_POLICY, show_default=True,
+@click.option("--policy", default=DEFAULT_POLICY, show_default=True,
               help=f"Where to look: {', '.join(POLICY_NAMES)} "
                    "(default: scopenet where a trained policy ships, else round-robin:4).")
 @_with(VIEW_OPTIONS)
@@ -333,19 +295,19 @@ def detect(ctx: click.Context, inputs: tuple[str, ...], output: Path, quiet: boo
     130: interrupted (Ctrl-C or SIGTERM; unfinished files are removed).
     """
     _setup_logging(quiet)
-    where = cluster.Cluster(o.pop("workers"), o.pop("ray_address"), o.pop("task_cpus"), o.pop("task_gpus"),
-                            o.pop("return_outputs"), o.pop("segment_seconds"))
+    where, options = split_options(o)
     if where.workers or where.address:
         cluster.need_ray()
         if where.address:
             where = replace(where, address=cluster.reachable(where.address))
     elif where.return_outputs or where.segment_seconds:
         raise ScopeError(f"{'--return-outputs' if where.return_outputs else '--segment-seconds'} goes with --workers or --ray")
-    if where.segment_seconds and (o["frames"] or where.return_outputs):
-        raise ScopeError(f"--segment-seconds does not go with {'--save-frames' if o['frames'] else '--return-outputs'}")
+    frames = "frames" in options.output.outputs
+    if where.segment_seconds and (frames or where.return_outputs):
+        raise ScopeError(f"--segment-seconds does not go with {'--save-frames' if frames else '--return-outputs'}")
     with batch.Interrupt().installed() as interrupt:
         try:
-            job, runner, items = _detect_batch(ctx, list(inputs), output, quiet, o, interrupt)
+            job, runner, items = _detect_batch(ctx, list(inputs), output, quiet, options, interrupt)
         except KeyboardInterrupt:
             click.echo("scope: interrupted", err=True)
             ctx.exit(EXIT_INTERRUPTED)
@@ -364,10 +326,19 @@ def detect(ctx: click.Context, inputs: tuple[str, ...], output: Path, quiet: boo
     ctx.exit(EXIT_INPUT_FAILED if failed else EXIT_OK)
 
 
-# Options that do not change what `detect` writes, left out of the settings a summary records.
+def split_options(o: dict[str, object]) -> tuple[cluster.Cluster, DetectOptions]:
+    """`detect`'s keyword arguments (all but the inputs, -o and -q): where the inputs run, and
+    what each run is built from."""
+    rest = dict(o)
+    where = cluster.Cluster(rest.pop("workers"), rest.pop("ray_address"), rest.pop("task_cpus"), rest.pop("task_gpus"),
+                            rest.pop("return_outputs"), rest.pop("segment_seconds"))
+    return where, DetectOptions.from_flat(rest)
+
+
+# Options that do not change what `detect` writes, left out of the settings a summary records
+# (the models are recorded by path and sha256).
 _NOT_SETTINGS = {"detector", "policy_model", "labels", "device", "providers", "threads", "skip_existing", "camera",
-                 "reconnect", "workers", "ray_address", "task_cpus", "task_gpus", "return_outputs",
-                 *batch.OUTPUT_SUFFIXES}
+                 "reconnect", "outputs"}
 
 
 @dataclass(frozen=True)
@@ -376,7 +347,7 @@ class DetectJob:
     their defaults), the output folder. Plain data, so a Ray worker builds the same stages and
     batch runner from it as this process does."""
 
-    o: dict
+    options: DetectOptions
     given: frozenset[str]
     output: Path
     quiet: bool = False
@@ -385,45 +356,48 @@ class DetectJob:
     def stages(self) -> tuple[batch.Stages, dict[str, object]]:
         """The stages every input runs through, and the settings its summary records; models
         and options are checked here, each failure one line."""
-        o = self.o
-        detector = build_detector(o, o["detector"])
-        policy_options = _policy_options(o, detector.size, o["video"])
-        policy = make_policy(o["policy"], **policy_options)
-        grid, obs_size = api.view(policy, o["grid"], o["overlap"], detector.size, o["obs_size"], self.given)
-        _unused_policy_model(o, hasattr(policy, "obs_size"))
+        d, v, src, out = self.options.detection, self.options.view, self.options.source, self.options.output
+        detector = api.detector_of(d)
+        policy_options = api.policy_options(d, v, detector.size, out.video)
+        policy = make_policy(v.policy, **policy_options)
+        grid, obs_size = api.view(policy, v.grid, v.overlap, detector.size, v.obs_size, self.given)
+        _unused_policy_model(v, hasattr(policy, "obs_size"))
         models = {"detector": detector.path, "policy_model": getattr(policy, "path", None),
-                  "labels": Path(o["labels"]) if o["labels"] else None}
-        settings = {k: ({"path": str(v), "sha256": batch.sha256(v)} if v is not None else None) for k, v in models.items()}
-        settings.update({k: v for k, v in sorted(o.items()) if k not in _NOT_SETTINGS},
+                  "labels": Path(d.labels) if d.labels else None}
+        settings = {k: ({"path": str(p), "sha256": batch.sha256(p)} if p is not None else None) for k, p in models.items()}
+        settings.update({k: value for k, value in sorted(self.options.flat().items()) if k not in _NOT_SETTINGS},
                         grid=grid.label, overlap=grid.overlap, obs_size=f"{obs_size[0]}x{obs_size[1]}",
                         conf=detector.conf)
         built = [policy]  # the first input runs the policy built here; the others get fresh ones
 
         def fresh_policy() -> Policy:
-            return built.pop() if built else make_policy(o["policy"], **policy_options)
+            return built.pop() if built else make_policy(v.policy, **policy_options)
 
-        encoding = Encoding(o["codec"], o["crf"], o["preset"])
-        return batch.Stages(detector, detector.names, fresh_policy, lambda: build_tracker(o), grid, obs_size, o["fps"],
-                            o["video_width"], (o["start"], o["end"], o["max_frames"]), encoding, o["reconnect"]), settings
+        encoding = Encoding(out.codec, out.crf, out.preset)
+        return batch.Stages(detector, detector.names, fresh_policy, lambda: api.tracker_of(self.options.tracking), grid,
+                            obs_size, src.fps, out.video_width, (src.start, src.end, src.max_frames), encoding,
+                            src.reconnect), settings
 
     def runner(self, stages: batch.Stages, settings: dict[str, object], interrupt: batch.Interrupt | None = None,
                sweep: bool = True) -> batch.Batch:
-        outputs = [k for k in batch.OUTPUT_SUFFIXES if self.o[k]]
-        return batch.Batch(self.output, stages, outputs, settings, self.o["skip_existing"], self.quiet, interrupt, sweep)
+        out = self.options.output
+        outputs = [k for k in batch.OUTPUT_SUFFIXES if k in out.outputs]
+        return batch.Batch(self.output, stages, outputs, settings, out.skip_existing, self.quiet, interrupt, sweep)
 
 
-def _detect_batch(ctx: click.Context, inputs: list[str], output: Path, quiet: bool, o: dict,
+def _detect_batch(ctx: click.Context, inputs: list[str], output: Path, quiet: bool, options: DetectOptions,
                   interrupt: batch.Interrupt) -> tuple[DetectJob, batch.Batch, list[batch.Item]]:
     """Everything checked before the first frame: inputs, output folder, models, options,
     output names."""
-    paths = expand_inputs(inputs) + [f"camera:{index}" for index in o["camera"]]
+    src = options.source
+    paths = expand_inputs(inputs) + [f"camera:{index}" for index in src.camera]
     if not paths:
         raise ScopeError("no inputs given (pass files, folders, globs, stream URLs, camera:N, or - for stdin)")
-    if o["end"] is not None and o["end"] <= o["start"]:
-        raise ScopeError(f"--end {o['end']:g} must come after --start {o['start']:g}")
-    job = DetectJob(o, _given(ctx), output, quiet)
+    if src.end is not None and src.end <= src.start:
+        raise ScopeError(f"--end {src.end:g} must come after --start {src.start:g}")
+    job = DetectJob(options, _given(ctx), output, quiet)
     stages, settings = job.stages()
-    if (warning := check_opencv(o["tracker"])) is not None:
+    if (warning := check_opencv(options.tracking.tracker)) is not None:
         log.warning(warning)
     _prepare_output(output)
     interrupt.check()
@@ -437,6 +411,7 @@ Examples:
   scope synth data/ --seed 3 --frames 300                         # procedural roads, 1080p
   scope synth data/ --size 3840x2160 --objects 200 --name city4k
   scope synth data/ --background still.jpg --labels still.txt     # fly over a labelled photo
+  scope synth clip/ --background site.jpg --frames 240 --fps 24   # unlabelled: a clip to watch
 """
 
 
@@ -453,7 +428,8 @@ Examples:
               help="Zoom swing as the camera climbs and descends.")
 @click.option("--roll", type=click.FloatRange(0, 20), default=2.0, show_default=True, help="Camera roll, degrees.")
 @click.option("--background", type=click.Path(exists=True, dir_okay=False, path_type=Path), help="Aerial photo to fly over.")
-@click.option("--labels", type=click.Path(exists=True, dir_okay=False, path_type=Path), help="YOLO labels of the photo.")
+@click.option("--labels", type=click.Path(exists=True, dir_okay=False, path_type=Path),
+              help="YOLO labels of the photo (without: a clip with no true boxes, to watch, not to score).")
 @click.option("--names", type=click.Path(exists=True, dir_okay=False, path_type=Path), help="Class names of the labels.")
 @click.option("--video/--no-video", default=True, help="Also write <name>.mp4.")
 @_with(ENCODING_OPTIONS)
@@ -474,6 +450,8 @@ def synth(output: Path, name: str | None, seed: int, frames: int, size: tuple[in
     if background is not None:
         scene = synthetic.fly_over_photo(background, labels, names, width, height, seed, frames, altitude_change, roll)
         name = name or f"flyover-{background.stem}-{seed}"
+        if labels is None:
+            log.warning("%s: no --labels, so annotations/%s.txt is empty: score nothing on it", background, name)
     elif labels is not None:
         raise ScopeError("--labels needs --background (the photo they label)")
     else:
@@ -535,30 +513,32 @@ def evaluate(ctx: click.Context, data: tuple[Path, ...], detector: str, policies
 
     _setup_logging(quiet)
     _need("pycocotools", "motmetrics", "matplotlib", extra="eval")
-    seqs = [s.select(_csv(categories)) for d in data for s in open_dataset(d)]
+    seqs = [s.select(split_list(categories)) for d in data for s in open_dataset(d)]
     if results is not None:
         if policies or detector:
             raise ScopeError("--results scores files already written; --policy and --detector run the pipeline: give one")
         _score_results(results, seqs, output)
         return
     specs = list(policies or DEFAULT_EVAL_POLICIES)
-    det = None if detector == "ideal" else build_detector(o, Path(detector) if detector else None)
+    options = DetectOptions.from_flat({**o, "detector": Path(detector) if detector and detector != "ideal" else None})
+    d, v = options.detection, options.view
+    det = None if detector == "ideal" else api.detector_of(d)
     tile = det.size if det is not None else IDEAL_TILE
-    policy_options = _policy_options(o, tile, video=False)
+    policy_options = api.policy_options(d, v, tile, video=False)
     probe = next((s for s in specs if Spec.parse(s).learned), None)
     view_policy = make_policy(probe, **policy_options) if probe else None
     for spec in specs:  # fail early on a bad name
         if spec != probe:
             make_policy(spec, **policy_options, view=None)
-    learned_grid, obs_size = view_settings(ctx, o, view_policy, tile, strict_grid=False)
-    _unused_policy_model(o, view_policy is not None)
-    fixed_grid = pipeline.GridSpec(*o["grid"], o["overlap"], tile)
+    learned_grid, obs_size = api.view(view_policy, v.grid, v.overlap, tile, v.obs_size, _given(ctx), strict_grid=False)
+    _unused_policy_model(v, view_policy is not None)
+    fixed_grid = pipeline.GridSpec(*v.grid, v.overlap, tile)
 
     def grid_of(spec: str) -> pipeline.GridSpec:
         """Each policy on its own grid, as `scope detect` would run it."""
         return learned_grid if Spec.parse(spec).learned else fixed_grid
 
-    if (warning := check_opencv(o["tracker"])) is not None:
+    if (warning := check_opencv(options.tracking.tracker)) is not None:
         log.warning(warning)
     thresholds = _thresholds(containment)
     if output is not None:
@@ -570,14 +550,14 @@ def evaluate(ctx: click.Context, data: tuple[Path, ...], detector: str, policies
     with exiting_with(EXIT_INPUT_FAILED):
         rows = []
         for spec in specs:
-            run = ev.run_policy(seqs, spec, det, lambda: build_tracker(o), grid_of(spec), obs_size,
+            run = ev.run_policy(seqs, spec, det, lambda: api.tracker_of(options.tracking), grid_of(spec), obs_size,
                                 policy_options=policy_options)
             rows.append(ev.score(run, seqs, det.names if det is not None else None))
             log.info(f"{run.name}: AP@0.5 {rows[-1]['AP50']:.3f}, {run.stats.summary()['fps']} fps")
         recall = ev.recall_rows(seqs, specs, grid_of, obs_size, thresholds, policy_options) if ideal_recall else []
     detector_name = "ideal detector" if det is None else det.path.name
     click.echo(report.text(rows, recall, thresholds, notes,
-                           f"{detector_name}, {o['tracker']} tracker, {frames} frames in {len(seqs)} sequences"))
+                           f"{detector_name}, {options.tracking.tracker} tracker, {frames} frames in {len(seqs)} sequences"))
     if output is not None:
         report.save(output, rows, recall, thresholds, notes)
 

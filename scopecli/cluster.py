@@ -95,7 +95,7 @@ def _files(path: Path) -> dict[str, bytes]:
 def _runner(job: object) -> batch.Batch:
     if job.cwd and os.path.isdir(job.cwd):
         os.chdir(job.cwd)  # the inputs and -o as given, relative to where scope was run
-    key = json.dumps([job.cwd, str(job.output), job.o], sort_keys=True, default=str)
+    key = json.dumps([job.cwd, str(job.output), job.options.flat()], sort_keys=True, default=str)
     if key not in _RUNNERS:
         _RUNNERS[key] = job.runner(*job.stages(), sweep=False)  # the driver sweeps: pids are per machine
     return _RUNNERS[key]
@@ -318,8 +318,10 @@ def run(job: object, runner: batch.Batch, items: list[batch.Item], cluster: Clus
     else:
         ray.init(num_cpus=cluster.workers, num_gpus=None if cluster.task_gpus else 0, include_dashboard=False,
                  log_to_driver=False, configure_logging=False)
-    threads = job.o["threads"] or max(1, int(cluster.task_cpus))  # the detector's threads follow the task's CPUs
-    worker_job = replace(job, o={**job.o, "threads": threads}, quiet=True, cwd=os.getcwd())
+    detection = job.options.detection  # the detector's threads follow the task's CPUs
+    threads = detection.threads or max(1, int(cluster.task_cpus))
+    options = replace(job.options, detection=replace(detection, threads=threads))
+    worker_job = replace(job, options=options, quiet=True, cwd=os.getcwd())
     task = ray.remote(_task).options(num_cpus=cluster.task_cpus, num_gpus=cluster.task_gpus, max_retries=RETRIES)
     bar = tqdm(total=len(items), desc="inputs", unit="input", file=sys.stderr, disable=runner.quiet)
     pending: dict = {}  # task -> what it is: ("input", item, None), ("part" or "video", split, k)

@@ -18,7 +18,6 @@ import yaml
 
 from scopecli.core.errors import ScopeError
 
-
 SCALARS = (str, int, float, bool)
 
 

@@ -7,6 +7,7 @@ import re
 from pathlib import Path
 
 import numpy as np
+import pytest
 from click.testing import CliRunner
 
 import scopecli
@@ -20,6 +21,7 @@ def readme_example() -> str:
     return re.search(r"```python\n(.*?)```", section, re.S).group(1)
 
 
+@pytest.mark.slow
 def test_the_readme_example_runs_as_written():
     out = io.StringIO()
     here = os.getcwd()
@@ -31,15 +33,16 @@ def test_the_readme_example_runs_as_written():
         os.chdir(here)
     lines = out.getvalue().splitlines()
     vehicles = int(re.fullmatch(r"(\d+) vehicles tracked", lines[-1]).group(1))
-    assert vehicles >= 30 and len(lines) >= 10  # the clip has 70 vehicles; key-frames about 1 in 4
+    assert vehicles >= 30 and len(lines) >= 10  # its first 60 frames show about 40 cars; key-frames about 1 in 4
 
 
+@pytest.mark.slow
 def test_track_yields_what_scope_detect_writes(tmp_path):
-    clip = REPO / "examples" / "flyover.mp4"
+    clip = REPO / "examples" / "procedural.mp4"
     result = CliRunner().invoke(main, ["detect", str(clip), "-o", str(tmp_path), "--max-frames", "40", "--start", "2",
                                        "--no-video", "--no-coco", "--no-visdrone", "-q"])
     assert result.exit_code == 0, result.output
-    written = (tmp_path / "flyover.mot.txt").read_text().splitlines()
+    written = (tmp_path / "procedural.mot.txt").read_text().splitlines()
     rows = []
     frames = list(scopecli.track(clip, max_frames=40, start=2))
     for r in frames:
@@ -52,7 +55,7 @@ def test_track_yields_what_scope_detect_writes(tmp_path):
 
 
 def test_stopping_early_stops_the_run():
-    frames = scopecli.track(REPO / "examples" / "flyover.mp4", policy="round-robin:4")
+    frames = scopecli.track(REPO / "examples" / "procedural.mp4", policy="round-robin:4")
     first = [next(frames) for _ in range(3)]
     frames.close()  # the decode thread ends with it
     assert [r.index for r in first] == [0, 1, 2] and first[0].regions and not first[1].regions

@@ -15,13 +15,12 @@ import cv2
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from conftest import constant_model, records, write_video
 
 from scopecli.batch import sweep_partials
 from scopecli.cli import main
 from scopecli.core import files
 from scopecli.pipeline import prefetch
-
-from conftest import constant_model, records, write_video
 
 SUFFIXES = (".mot.txt", ".visdrone.txt", ".coco.json", ".mp4", ".summary.json")
 
@@ -36,7 +35,8 @@ def detect(args, detector, **kwargs):
 
 def scope_process(args, detector, **kwargs):
     """The real executable in its own process (signals, exit codes, stderr as a terminal sees it)."""
-    return [sys.executable, "-m", "scopecli.cli", "detect", *map(str, args), "--detector", str(detector), *kwargs.get("extra", [])]
+    return [sys.executable, "-m", "scopecli.cli", "detect", *map(str, args), "--detector", str(detector),
+            *kwargs.get("extra", [])]
 
 
 def test_an_output_that_would_replace_an_input_stops_the_batch_before_any_frame(tmp_path, detector, monkeypatch):
@@ -88,6 +88,7 @@ def test_output_names_are_unique_in_a_batch_and_against_the_folder(tmp_path, det
     assert [r["status"] for r in records(again)] == ["skipped"] * 4  # the same names again
 
 
+@pytest.mark.slow
 def test_skip_existing_skips_only_what_is_done_with_the_same_settings(tmp_path, detector):
     clip = write_video(tmp_path / "a.mp4", frames=4)
     out = tmp_path / "out"
@@ -197,7 +198,7 @@ def test_a_full_disk_fails_one_input_cleanly_and_the_batch_goes_on(tmp_path, det
     assert result.exit_code == 1
     failed, done = records(result)
     assert failed["status"] == "failed" and "No space left on device" in failed["error"] and failed["outputs"] == {}
-    assert [l for l in result.stderr.splitlines() if "big" in l] == [f"scope: {failed['error']}"]
+    assert [line for line in result.stderr.splitlines() if "big" in line] == [f"scope: {failed['error']}"]
     names = sorted(p.name for p in out.iterdir())
     assert not [n for n in names if n.startswith("big") or n.startswith(".")]  # nothing of it, no partial files
     assert done["status"] == "ok" and all(Path(p).exists() for p in done["outputs"].values())
@@ -226,6 +227,7 @@ def _wait_for(pattern_dir: Path, proc: subprocess.Popen, timeout: float = 60) ->
     raise AssertionError("the run never started writing")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_a_signal_mid_run_exits_130_and_leaves_no_partial_files(tmp_path, detector, sig):
     clip = write_video(tmp_path / "long.mp4", frames=400, size=(640, 480))
@@ -242,6 +244,7 @@ def test_a_signal_mid_run_exits_130_and_leaves_no_partial_files(tmp_path, detect
         assert list(out.iterdir()) == []
 
 
+@pytest.mark.slow
 def test_the_last_input_failing_on_its_first_frame_exits_1_not_abort(tmp_path, detector):
     """The decode thread was left running when the last input failed at once; at exit the
     process then aborted (exit 134, SIGABRT) in about half the runs."""
@@ -270,6 +273,7 @@ def test_prefetch_closes_the_source_and_ends_its_thread_however_the_consumer_sto
     assert not [t for t in threading.enumerate() if t.name == "scope-decode"]  # ... which has ended
 
 
+@pytest.mark.slow
 def test_error_lines_never_share_a_line_with_the_progress_bar(tmp_path, detector):
     whole = write_video(tmp_path / "whole.avi", frames=60, fourcc="MJPG")
     cut = tmp_path / "cut.avi"

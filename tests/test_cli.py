@@ -9,11 +9,11 @@ import cv2
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from conftest import constant_model, records, write_video
 
 from scopecli.cli import main
 from scopecli.core.shipped import shipped_model
 
-from conftest import constant_model, records, write_video
 
 def run(args, detector, input=None):
     """`scope detect` with a fixed schedule unless args name a policy or a config: these tests
@@ -49,7 +49,7 @@ def test_real_executable_reads_stdin_and_keeps_logs_off_stdout(tmp_path, detecto
     proc = subprocess.run([sys.executable, "-m", "scopecli.cli", "detect", "-", "-o", str(tmp_path / "o"),
                            "--detector", str(detector), "--no-video"], input=f"{clip}\n", capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
-    assert [json.loads(l)["status"] for l in proc.stdout.splitlines()] == ["ok"]
+    assert [json.loads(line)["status"] for line in proc.stdout.splitlines()] == ["ok"]
     assert "frames" in proc.stderr  # the log line went to stderr
 
 
@@ -87,7 +87,7 @@ def test_truncated_video_keeps_the_frames_done_and_is_marked_partial(tmp_path, d
     assert 5 < record["frames"] < 30
     summary = json.loads((tmp_path / "out" / "cut.summary.json").read_text())
     assert summary["status"] == "partial" and summary["frames"] == record["frames"]
-    mot_frames = {int(l.split(",")[0]) for l in (tmp_path / "out" / "cut.mot.txt").read_text().splitlines()}
+    mot_frames = {int(line.split(",")[0]) for line in (tmp_path / "out" / "cut.mot.txt").read_text().splitlines()}
     assert max(mot_frames) == record["frames"]
 
 
@@ -141,7 +141,8 @@ def test_model_and_option_errors_exit_2_with_one_line(tmp_path, detector):
         (["--grid", "2by3"], "--grid"),
     ]
     for extra, message in cases:
-        result = CliRunner().invoke(main, ["detect", str(clip), "-o", str(tmp_path / "o"), "--detector", str(detector), *map(str, extra)])
+        result = CliRunner().invoke(main, ["detect", str(clip), "-o", str(tmp_path / "o"), "--detector", str(detector),
+                                           *map(str, extra)])
         assert result.exit_code == 2, (extra, result.output)
         assert len(error_lines(result)) == 1 and message in result.stderr
         assert "Traceback" not in result.output
@@ -289,16 +290,19 @@ def _fake_distribution(site, name):
     (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {name}\nVersion: 4.10.0\n")
 
 
+@pytest.mark.slow
 def test_a_second_opencv_package_is_named_with_the_fix(tmp_path, detector):
     site = tmp_path / "site"
     _fake_distribution(site, "opencv-python")
     clip = write_video(tmp_path / "a.mp4", frames=2)
     env = {**__import__("os").environ, "PYTHONPATH": f"{site}:{Path(__file__).resolve().parents[1]}"}
     proc = subprocess.run([sys.executable, "-m", "scopecli.cli", "detect", str(clip), "-o", str(tmp_path / "o"),
-                           "--detector", str(detector), "--policy", "round-robin:4", "-q"], env=env, capture_output=True, text=True)
+                           "--detector", str(detector), "--policy", "round-robin:4", "-q"],
+                          env=env, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
     assert "several OpenCV packages are installed (opencv-python, opencv-contrib-python-headless)" in proc.stderr
-    assert "pip uninstall -y opencv-python opencv-contrib-python-headless && pip install opencv-contrib-python-headless" in proc.stderr
+    fix = "pip uninstall -y opencv-python opencv-contrib-python-headless && pip install opencv-contrib-python-headless"
+    assert fix in proc.stderr
 
 
 def test_contrib_trackers_missing_from_cv2_is_a_usage_error_with_the_fix(tmp_path, detector):
@@ -313,7 +317,8 @@ main()
 """
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert proc.returncode == 2 and proc.stderr.count("\n") == 1, proc.stderr
-    assert "--tracker csrt needs OpenCV's contrib trackers" in proc.stderr and "pip install opencv-contrib-python-headless" in proc.stderr
+    assert "--tracker csrt needs OpenCV's contrib trackers" in proc.stderr
+    assert "pip install opencv-contrib-python-headless" in proc.stderr
     assert not (tmp_path / "o").exists()
 
 
@@ -351,6 +356,7 @@ def _mot(path):
     return {f: sorted(tuple(float(v) for v in r[2:6]) for r in rows if int(r[0]) == f) for f in {int(r[0]) for r in rows}}
 
 
+@pytest.mark.slow
 def test_a_part_of_a_video_keeps_the_videos_frame_numbers_and_its_frames(tmp_path):
     from scopecli.data.synth import ProceduralScene
     from scopecli.data.synth import write_video as render

@@ -10,12 +10,14 @@ import cv2
 import numpy as np
 import pytest
 from click.testing import CliRunner
-
 from conftest import free_port, records
+
 from scopecli.cli import main
 from scopecli.cluster import KILL_ONCE
 from scopecli.core.detections import Detections
 from scopecli.data.synth import ProceduralScene, write_video
+
+pytestmark = pytest.mark.slow  # Ray, live streams and training runs: the full suite only
 
 pytest.importorskip("ray", reason="Ray (the 'ray' extra, in the test extra) is not installed")
 

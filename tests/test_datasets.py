@@ -5,12 +5,11 @@ import logging
 import cv2
 import numpy as np
 import pytest
+from conftest import KIT_MOS, need
 
 from scopecli.core.errors import ScopeError
 from scopecli.data.datasets import open_dataset, read_mot, read_yolo
 from scopecli.data.synth import FlyOver, ProceduralScene, write_visdrone
-
-from conftest import KIT_MOS, need
 
 
 @pytest.fixture

@@ -5,13 +5,12 @@ import re
 import cv2
 import numpy as np
 import pytest
+from conftest import FASTESTDET, SHARED, YOLOX, constant_model, need
 
 from scopecli.core.boxes import iou
 from scopecli.core.errors import ScopeError
 from scopecli.detectors.decoders import grid_points
 from scopecli.detectors.onnx import OnnxDetector
-
-from conftest import FASTESTDET, SHARED, YOLOX, constant_model, need
 
 NAMES = "{0: 'car', 1: 'truck', 2: 'bus'}"
 
@@ -201,8 +200,8 @@ def test_unknown_class_name_suggests_the_nearest(tmp_path):
 def test_the_real_models_find_the_labelled_cars_of_real_drone_stills():
     """Both third-party models on the 640 px tiles of two 4000x2250 DJI stills (11 labelled
     cars, 24-60 px long): a decoder that mixes up x and y, the grid or the scale finds none."""
-    from scopecli.data.datasets import read_labels_file
     from scopecli.core.grid import TileGrid
+    from scopecli.data.datasets import read_labels_file
 
     stills = need(SHARED / "data" / "aerial-cars" / "dji" / "stills")
     names = (SHARED / "data" / "aerial-cars" / "aerial.names").read_text().split()

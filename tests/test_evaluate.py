@@ -14,7 +14,7 @@ from scopecli.data.synth import ProceduralScene, write_visdrone
 from scopecli.evaluate.metrics import coco_ap, hota, mot_metrics
 from scopecli.evaluate.runs import ideal_recall, make_eval_policy
 from scopecli.pipeline import GridSpec
-from scopecli.policies.base import Policy, SKIP
+from scopecli.policies.base import SKIP, Policy
 
 TWO = np.array([[0, 0, 10, 10], [20, 20, 30, 30]], np.float32)
 
@@ -117,6 +117,26 @@ def test_scope_synth_writes_a_visdrone_sequence(tmp_path):
     assert bad.exit_code == 2 and "--labels needs --background" in bad.stderr
 
 
+
+def test_scope_synth_flies_over_an_unlabelled_photo(tmp_path):
+    """Without --labels a photo still gives a clip (to watch), its annotations empty, and says so."""
+    import cv2
+
+    rng = np.random.default_rng(0)
+    photo = tmp_path / "site.jpg"
+    cv2.imwrite(str(photo), cv2.GaussianBlur(rng.integers(0, 255, (360, 640, 3), np.uint8), (0, 0), 3))
+    result = CliRunner().invoke(main, ["synth", str(tmp_path / "out"), "--background", str(photo), "--frames", "6",
+                                       "--size", "320x180"])
+    assert result.exit_code == 0, result.output
+    assert "no --labels" in result.stderr and "site.jpg" in result.stderr
+    out = tmp_path / "out"
+    assert (out / "annotations" / "flyover-site-0.txt").read_text() == ""
+    frames = sorted((out / "sequences" / "flyover-site-0").glob("*.jpg"))
+    assert len(frames) == 6 and cv2.imread(str(frames[0])).std() > 5  # the photo, not a blank frame
+    assert (out / "flyover-site-0.mp4").stat().st_size > 0
+
+
+@pytest.mark.slow
 def test_scope_eval_end_to_end_with_the_ideal_detector(tiny, tmp_path):
     out = tmp_path / "results"
     result = CliRunner().invoke(main, ["eval", "--data", str(tiny), "--detector", "ideal", "-o", str(out), "-q",
@@ -164,8 +184,8 @@ def test_eval_reads_repeatable_options_from_yaml(tiny, tmp_path):
 
 def test_ideal_recall_feeds_a_learned_policy_observations_with_marks(tmp_path):
     import cv2
-
     from conftest import scopenet_model
+
     from scopecli.policies.scopenet import ScopeNetPolicy
 
     seq_dir = tmp_path / "sequences" / "grey"  # lossless neutral grey: only marks move blue - green
@@ -233,6 +253,7 @@ def test_per_class_ap_scores_each_category_the_detector_names_and_only_those():
     assert per_class_ap50(truth, found, ["person"]) == {}
 
 
+@pytest.mark.slow
 def test_scoring_the_files_scope_detect_wrote_gives_what_scope_eval_measures(tmp_path):
     data = tmp_path / "data"
     write_visdrone(data, "clip", ProceduralScene(960, 540, 20, seed=6, size_range=(24, 44), roads=True,

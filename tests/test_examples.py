@@ -6,16 +6,13 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-
 import pytest
 
-from scopecli import cli
-from scopecli import configfile
+from scopecli import cli, configfile
 from scopecli.core import boxes
 from scopecli.data.datasets import open_dataset
 from scopecli.data.synth import ProceduralScene, write_video
 from scopecli.sources.frames import VideoSource
-
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
@@ -35,6 +32,7 @@ def test_every_shipped_config_is_listed_here():
     assert sorted(p.name for p in (EXAMPLES / "configs").glob("*.yaml")) == sorted(CONFIGS)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(CONFIGS))
 def test_every_example_config_runs_detect_as_written(name, tmp_path, detector):
     from click.testing import CliRunner
@@ -51,6 +49,7 @@ def test_every_example_config_runs_detect_as_written(name, tmp_path, detector):
     assert {k: record["settings"][k] for k in expected} == expected and ratio(record["keyframe_ratio"])
 
 
+@pytest.mark.slow
 def test_folder_example_processes_every_video_and_resumes(tmp_path, detector):  # noqa: F811
     footage = tmp_path / "footage" / "day1"
     footage.mkdir(parents=True)
@@ -60,25 +59,26 @@ def test_folder_example_processes_every_video_and_resumes(tmp_path, detector):  
     for _ in range(2):
         subprocess.run(["bash", str(EXAMPLES / "detect_folder.sh"), str(tmp_path / "footage"), str(out),
                         "--detector", str(detector), "--classes", "car", "-q"], check=True)
-    lines = [json.loads(l) for l in Path(f"{out}.jsonl").read_text().splitlines()]
+    lines = [json.loads(line) for line in Path(f"{out}.jsonl").read_text().splitlines()]
     assert sorted(r["status"] for r in lines) == ["skipped", "skipped"]  # second run resumed
     assert len(list(out.glob("*.mot.txt"))) == 2
 
 
-def test_quick_start_tracks_the_vehicles_of_the_example_clip(tmp_path):
-    """The README's first command: the documented `scope synth` command remakes the clip
-    exactly (and so gives its true boxes), and `scope detect` with every default tracks them."""
+@pytest.mark.slow
+def test_the_procedural_example_is_remade_and_its_vehicles_tracked(tmp_path):
+    """The documented `scope synth` command remakes the procedural clip exactly (and so gives
+    its true boxes), and `scope detect` with every default tracks them."""
     made = subprocess.run(["scope", "synth", str(tmp_path / "truth"), "--seed", "11", "--frames", "288", "--fps", "24",
                            "--objects", "70", "--crf", "28", "--preset", "slow"], check=True, capture_output=True, text=True)
     assert json.loads(made.stdout)["frames"] == 288
-    clip = EXAMPLES / "flyover.mp4"
+    clip = EXAMPLES / "procedural.mp4"
     # the same frames: byte for byte with this libx264 build; another build may round differently
     remade = VideoSource(tmp_path / "truth" / "procedural-11.mp4")
     assert remade.count == 288 and all(cv2.PSNR(a, b) > 45 for a, b in zip(remade, VideoSource(clip)))
     assert clip.stat().st_size <= 2e6
     subprocess.run(["scope", "detect", str(clip), "-o", str(tmp_path / "out"), "-q"], check=True, capture_output=True)
     truth = open_dataset(tmp_path / "truth")[0].truth
-    rows = np.loadtxt(tmp_path / "out" / "flyover.mot.txt", delimiter=",", ndmin=2)
+    rows = np.loadtxt(tmp_path / "out" / "procedural.mot.txt", delimiter=",", ndmin=2)
     recall, precision = [], []
     for i, t in enumerate(truth[24:], 25):  # after the first second, once the policy has looked everywhere
         mine = rows[rows[:, 0] == i, 2:6].copy()
@@ -88,3 +88,32 @@ def test_quick_start_tracks_the_vehicles_of_the_example_clip(tmp_path):
             recall.append((overlap.max(1) >= 0.5).mean())
             precision.append((overlap.max(0) >= 0.5).mean())
     assert np.mean(recall) >= 0.7 and np.mean(precision) >= 0.8
+
+
+@pytest.mark.slow
+def test_the_city_example_is_remade_by_its_script_and_the_first_command_tracks_its_cars(tmp_path):
+    """The README's first command, on the clip over a real drone image: its script (which needs
+    ../shared) remakes it, and `scope detect` with every default finds its real, unlabelled
+    cars, vehicle-sized and held from frame to frame, in well under a minute of run."""
+    from tests.conftest import SHARED, need
+
+    need(SHARED / "data" / "drift-sites" / "SiteB.jpg")
+    clip = EXAMPLES / "city-flyover.mp4"
+    repo = EXAMPLES.parent
+    subprocess.run(["bash", str(EXAMPLES / "city-flyover.sh"), str(tmp_path / "work"), str(tmp_path / "remade.mp4")],
+                   check=True, capture_output=True, cwd=repo)
+    remade = VideoSource(tmp_path / "remade.mp4")
+    assert remade.count == 240 and all(cv2.PSNR(a, b) > 45 for a, b in zip(remade, VideoSource(clip)))
+    assert clip.stat().st_size <= 3e6
+    assert "DRIFT" in (EXAMPLES / "ATTRIBUTION").read_text() and "CC BY 4.0" in (EXAMPLES / "ATTRIBUTION").read_text()
+    done = subprocess.run(["scope", "detect", str(clip), "-o", str(tmp_path / "out"), "-q"], check=True,
+                          capture_output=True, text=True)
+    record = json.loads(done.stdout)
+    assert record["status"] == "ok" and 0.15 <= record["detector_calls_per_frame"] <= 0.35
+    rows = np.loadtxt(tmp_path / "out" / "city-flyover.mot.txt", delimiter=",", ndmin=2)
+    per_frame = np.bincount(rows[:, 0].astype(int))[25:]  # after the first second
+    assert np.median(per_frame) >= 15  # the frames show 30-60 cars, parked and on the road
+    sides = np.maximum(rows[:, 4], rows[:, 5])
+    assert 30 <= np.median(sides) <= 90  # cars 40-70 px long in the 4K image, seen at its own scale
+    lives = np.bincount(rows[:, 1].astype(int))
+    assert np.median(lives[lives > 0]) >= 24  # a car is held for a second or more, not found afresh

@@ -73,6 +73,7 @@ def _conv_inputs(proto) -> list[int]:
     return [weights[n.input[1]][1] for n in proto.graph.node if n.op_type == "Conv" and n.input[1] in weights]
 
 
+@pytest.mark.slow
 def test_export_onnx_rewrites_an_exported_policy_to_the_same_function(raw_policy, tmp_path):
     target = tmp_path / "policy.onnx"
     result = CliRunner().invoke(main, ["export-onnx", str(raw_policy), "-o", str(target)])

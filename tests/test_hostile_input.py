@@ -11,8 +11,8 @@ import av
 import numpy as np
 import pytest
 from click.testing import CliRunner
-
 from conftest import constant_model, records, write_video
+
 from scopecli.cli import main
 from scopecli.core.detections import Detections
 from scopecli.core.errors import ScopeError
@@ -174,6 +174,7 @@ def test_a_training_run_that_cannot_start_leaves_no_run_folder(tmp_path):
     assert result.exit_code == 2 and not out.exists()
 
 
+@pytest.mark.slow
 def test_the_sweep_after_a_cancel_waits_for_workers_that_are_still_exiting(tmp_path):
     from scopecli.batch import sweep_partials
 

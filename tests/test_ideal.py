@@ -108,9 +108,9 @@ def test_size_recall_reads_a_measured_table_and_scales_boxes_to_the_detector_inp
 
 def test_in_training_a_zoom_can_miss_and_the_oracle_then_looks_again():
     pytest.importorskip("gymnasium")
+    from scopecli.data.ideal import SizeRecall
     from scopecli.policies import observation
     from scopecli.training.env import ScopeEnv, Stage
-    from scopecli.data.ideal import SizeRecall
 
     frames = [truth([CAR], [1])] * 6
     stage = Stage("s", np.full((6, 36, 108, 3), 90, np.uint8), frames, TILES, observation.Letterbox.fit(300, 100, (108, 36)))

@@ -8,13 +8,13 @@ import time
 
 import cv2
 import numpy as np
+import pytest
 from click.testing import CliRunner
+from conftest import KIT_MOS, YOLOX, need
 
 from scopecli.cli import main
 from scopecli.core import boxes
 from scopecli.data.synth import ProceduralScene, write_video
-
-from conftest import KIT_MOS, YOLOX, need
 
 
 def yolo_boxes(label_file, width, height):
@@ -23,6 +23,7 @@ def yolo_boxes(label_file, width, height):
     return np.stack([cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2], 1).astype(np.float32)
 
 
+@pytest.mark.slow
 def test_tiles_on_kit_ais_mos_tracks_the_labelled_cars(tmp_path):
     seq, model = need(KIT_MOS), need(YOLOX)
     result = CliRunner().invoke(main, ["detect", str(seq), "-o", str(tmp_path), "--detector", str(model),
@@ -48,6 +49,7 @@ def test_tiles_on_kit_ais_mos_tracks_the_labelled_cars(tmp_path):
     assert np.mean(recall) >= 0.35
 
 
+@pytest.mark.slow
 def test_ctrl_c_stops_cleanly_and_leaves_no_partial_files(tmp_path):
     need(YOLOX)
     clip = tmp_path / "long.mp4"

@@ -50,6 +50,7 @@ def test_only_training_imports_the_training_libraries(heavy):
     assert users and all(part(m) == "training" for m in users), sorted(users)
 
 
+@pytest.mark.slow
 def test_ray_is_imported_only_by_the_cluster_executor_and_only_when_it_runs():
     import subprocess
     import sys

@@ -30,6 +30,7 @@ def _run(clip: Path, out: Path, ahead: int) -> tuple[pipeline.RunStats, dict[str
     return stats, targets
 
 
+@pytest.mark.slow
 def test_work_ahead_on_the_decode_and_flow_threads_gives_the_sequential_run_byte_for_byte(tmp_path):
     # 1280x720 is wider than the flow's 960 px work image, so the grey image made ahead is a
     # resized one; the shipped policy and detector run on the auto 1x2 grid. With ahead=0 the
@@ -61,6 +62,7 @@ def test_each_frame_comes_with_the_next_and_a_source_error_after_the_frame_befor
     assert list(pipeline.with_next(iter([7]))) == [(7, None)] and list(pipeline.with_next(iter([]))) == []
 
 
+@pytest.mark.slow
 def test_at_a_cut_every_track_ends_and_the_default_policy_looks_at_every_tile(tmp_path):
     # two scenes in one real video: the shipped policy under its floor, the real tracker
     clip = tmp_path / "edited.mp4"

@@ -2,6 +2,7 @@ import os
 
 import numpy as np
 import pytest
+from conftest import scopenet_model
 
 from scopecli.core.errors import ScopeError
 from scopecli.core.grid import FULL_FRAME, TileGrid
@@ -9,8 +10,6 @@ from scopecli.policies import observation
 from scopecli.policies.base import SKIP
 from scopecli.policies.registry import make_policy
 from scopecli.policies.scopenet import ScopeNetPolicy
-
-from conftest import scopenet_model
 
 
 def test_observation_is_downsampled_with_a_mark_at_each_tracked_centre():
@@ -265,10 +264,10 @@ def test_the_skip_threshold_moves_the_policy_along_its_compute_curve(tmp_path):
 
 
 def test_eval_puts_each_threshold_beside_round_robin_at_its_key_frame_ratio(tmp_path):
+    from scopecli.data.datasets import open_dataset
+    from scopecli.data.synth import ProceduralScene, write_visdrone
     from scopecli.evaluate.runs import recall_rows
     from scopecli.pipeline import GridSpec
-    from scopecli.data.synth import ProceduralScene, write_visdrone
-    from scopecli.data.datasets import open_dataset
 
     write_visdrone(tmp_path, "s", ProceduralScene(640, 360, 12, seed=2, size_range=(14, 24), roads=True, frames_hint=24), 24,
                    video=False)
@@ -306,7 +305,8 @@ def test_scope_detect_gives_the_policy_one_thread_beside_the_video_and_two_witho
     from scopecli import cli
 
     ctx = cli.detect.make_context("detect", ["clip.mp4", "-o", str(tmp_path), *flags])
-    stages, _ = cli.DetectJob(ctx.params, frozenset(), tmp_path).stages()
+    _, options = cli.split_options({k: v for k, v in ctx.params.items() if k not in ("inputs", "output", "quiet")})
+    stages, _ = cli.DetectJob(options, frozenset(), tmp_path).stages()
     policy = stages.make_policy()
     assert policy.session.get_session_options().intra_op_num_threads == threads
     assert stages.make_policy().session.get_session_options().intra_op_num_threads == threads  # every input's

@@ -45,6 +45,7 @@ def unseen(tmp_path_factory):
     return open_dataset(root)[0]
 
 
+@pytest.mark.slow
 def test_on_an_unseen_scene_it_tracks_more_than_round_robin_at_its_key_frame_ratio(unseen):
     grid = TileGrid(1920, 1080, 2, 3)
 

@@ -17,12 +17,14 @@ import cv2
 import numpy as np
 import pytest
 from click.testing import CliRunner
-
 from conftest import free_port, records
+
 from scopecli.cli import main
 from scopecli.data.synth import ProceduralScene, write_video
 from scopecli.sources import frames as sources
 from scopecli.sources.frames import expand_inputs, is_stream, source_name
+
+pytestmark = pytest.mark.slow  # Ray, live streams and training runs: the full suite only
 
 
 class Handler(http.server.SimpleHTTPRequestHandler):

@@ -97,10 +97,9 @@ def test_auto_grid_in_detect_follows_the_frame_and_the_detector(tmp_path, detect
     import json
 
     from click.testing import CliRunner
+    from conftest import scopenet_model, write_video
 
     from scopecli.cli import main
-
-    from conftest import scopenet_model, write_video
 
     clip = write_video(tmp_path / "wide.mp4", frames=2, size=(1024, 540))
 
@@ -124,3 +123,48 @@ def test_auto_grid_in_detect_follows_the_frame_and_the_detector(tmp_path, detect
                                        "--no-video", "-q", "--policy", "scopenet", "--policy-model", str(policy)])
     record = json.loads(result.stdout)
     assert record["fallback"] == "round-robin:4" and record["grid"] == "8x8" and "does not suit" in result.stderr
+
+
+def test_faint_boxes_are_kept_out_of_tile_merging():
+    """A box below the detector's calibrated threshold must not stretch a vehicle's box."""
+    from scopecli.pipeline import detect_regions
+
+    frame = np.zeros((540, 1280, 3), np.uint8)
+    rects = [(0, 0, 640, 540), (640, 0, 1280, 540)]
+    car = [600, 100, 640, 120]  # cut by the border at x = 640
+    faint = [640, 90, 700, 140]  # a faint box across the border in the next tile
+
+    class Detector:
+        calibrated_conf = 0.5
+
+        def __call__(self, crops):
+            return [Detections([car], [0.9], [0]), Detections(np.array([faint]) - [640, 0, 640, 0], [0.05], [0])]
+
+    found = detect_regions(frame, rects, Detector())
+    np.testing.assert_allclose(found.xyxy[found.confidence >= 0.5], [car])
+    Detector.calibrated_conf = 0.0  # a detector without a calibration merges everything, as before
+    np.testing.assert_allclose(detect_regions(frame, rects, Detector()).xyxy, [[600, 90, 700, 140]])
+
+
+@pytest.mark.slow
+def test_a_low_threshold_leaves_the_calibrated_boxes_of_tiles_as_they_are():
+    """The boxes above the shipped detector's own threshold are the same whether it runs at that
+    threshold or far below it (for a precision-recall curve): on a real frame turned by 30
+    degrees, whose many tiles' borders cross cars."""
+    import cv2
+
+    from scopecli.core.shipped import shipped_model
+    from scopecli.detectors.onnx import OnnxDetector
+    from scopecli.evaluate.metrics import tiled_detections
+    from tests.conftest import SHARED, need
+
+    frame = cv2.imread(str(sorted(need(SHARED / "data" / "aerial-cars" / "dji" / "DJI-00760").rglob("*.jpg"))[0]))
+    h, w = frame.shape[:2]
+    turned = cv2.warpAffine(frame, cv2.getRotationMatrix2D((w / 2, h / 2), 30, 1.0), (w, h), borderValue=(114,) * 3)
+    sure, faint = (OnnxDetector(shipped_model(), conf=c, threads=1) for c in (None, 0.01))
+    at_calibrated = tiled_detections(sure, [turned], sure.size)[0]
+    below = tiled_detections(faint, [turned], faint.size)[0]
+    assert len(below) > 2 * len(at_calibrated) > 0
+    top = below[below.confidence >= sure.conf]
+    order = lambda d: d.xyxy[np.lexsort(d.xyxy.T[::-1])]  # noqa: E731
+    np.testing.assert_allclose(order(top), order(at_calibrated), atol=1e-3)

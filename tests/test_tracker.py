@@ -92,6 +92,7 @@ def test_every_track_ends_where_the_frames_change_scene_and_not_between_frames_o
     assert tracker.next_id == 21
 
 
+@pytest.mark.slow
 def test_csrt_follows_the_same_clip(clip):
     overlaps, _ = follow(clip, OpenCVMotion("csrt"), frames=2 * KEY_EVERY)  # ~20 ms per object per frame
     assert np.median(overlaps) > 0.6

@@ -18,6 +18,8 @@ from scopecli.data.synth import ProceduralScene, write_visdrone  # noqa: E402
 from scopecli.policies import observation  # noqa: E402
 from scopecli.training.policy_net import ScopeNet  # noqa: E402
 
+pytestmark = pytest.mark.slow  # Ray, live streams and training runs: the full suite only
+
 TINY = ["--obs-size", "96x54", "--num-envs", "2", "--num-steps", "4", "-q"]
 # the thesis's model C, trained by A2C alone, zooms that never fail (the defaults train the shipped policy)
 THESIS = ["--model", "C", "--perception-steps", "0", "--imitation-updates", "0", "--no-freeze-perception",
@@ -66,9 +68,7 @@ def test_resume_continues_from_the_checkpoint(run, data, tmp_path):
 
 def test_export_parity_and_detect_runs_the_exported_policy(run, tmp_path):
     import cv2
-
-    from conftest import write_video
-    from conftest import constant_model
+    from conftest import constant_model, write_video
 
     _, record = run
     policy = tmp_path / "policy.onnx"
@@ -183,8 +183,7 @@ def test_model_d_pools_each_tile_over_the_cells_under_it():
 
 
 def test_model_d_keeps_the_detector_trunk_it_starts_from(data, tmp_path):
-    from conftest import write_video
-    from conftest import constant_model
+    from conftest import constant_model, write_video
 
     runner = CliRunner()
     det = runner.invoke(main, ["train", "--target", "detector", "--data", str(data), "--output", str(tmp_path / "det"),
@@ -238,8 +237,8 @@ def test_zoom_recall_is_the_detectors_own_on_the_training_frames(data, tmp_path)
 
 
 def test_mark_cells_see_the_marks_the_observation_draws_and_nothing_else():
-    from scopecli.training.policy_net import mark_cells
     from scopecli.data.synth import ProceduralScene
+    from scopecli.training.policy_net import mark_cells
 
     frame = next(ProceduralScene(1920, 1080, 60, seed=5, roads=True, frames_hint=1).frames(1)).image
     obs, box = observation.downsample(frame, (640, 360))

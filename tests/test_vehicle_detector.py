@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from conftest import SHARED, need
 
 from scopecli.cli import main
 from scopecli.core import boxes
@@ -19,8 +20,6 @@ from scopecli.data.datasets import open_dataset
 from scopecli.data.synth import ProceduralScene
 from scopecli.detectors.onnx import OnnxDetector
 from scopecli.training.augment import random_view, view_matrix, warp_boxes
-
-from conftest import SHARED, need
 
 WEIGHTS = Path(__file__).resolve().parents[1] / "weights_export"
 MANIFEST = WEIGHTS / "vehicles.manifest.json"
@@ -63,6 +62,7 @@ def test_shipped_detector_decodes_through_the_normal_path():
     assert det.size == (640, 640) and det.conf == manifest["validation"]["conf"]  # its own calibrated threshold
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [101, 202])
 def test_finds_the_vehicles_of_a_rendered_frame_on_tiles_and_whole(seed):
     scene = ProceduralScene(1920, 1080, 60, seed=seed, size_range=(24, 56), roads=True, trees=0.0, frames_hint=30)
@@ -78,6 +78,7 @@ def test_finds_the_vehicles_of_a_rendered_frame_on_tiles_and_whole(seed):
     assert recall(whole.xyxy, truth.xyxy) >= 0.7  # 0.73 and 0.83: vehicles of 8-19 px once letterboxed to 640
 
 
+@pytest.mark.slow
 def test_beats_yolox_on_tiles_of_held_out_real_frames():
     """KIT AIS MunichStreet02 was held out of training; per tile, vehicles found at IoU 0.5."""
     folder = need(SHARED / "data" / "aerial-cars" / "kit-ais" / "MunichStreet02")
@@ -156,6 +157,7 @@ def test_random_view_keeps_visible_boxes_and_ignores_cut_ones():
         assert len(v.truth) + len(v.truth.ignore) <= 2
 
 
+@pytest.mark.slow
 def test_training_smoke_run_writes_a_model_that_loads(tmp_path):
     pytest.importorskip("torch")
     from scopecli.data.synth import write_visdrone
@@ -196,6 +198,13 @@ def test_training_smoke_run_writes_a_model_that_loads(tmp_path):
     np.testing.assert_allclose(got, expected, rtol=1e-3, atol=1e-3)
     trunk = load_checkpoint(weights, "--trunk", ("detector",))
     assert "optimizer" not in trunk and trunk["validation"]["val_ap50"] == max(scores)
+    # resumed with another batch: what it has trained on adds up across both runs
+    more = CliRunner().invoke(main, ["train", "--target", "detector", "--data", str(data), "--output", str(tmp_path / "more"),
+                                     "--epochs", "3", "--steps-per-epoch", "3", "--batch", "2", "--view", "128",
+                                     "--input-size", "320", "--resume", str(out / "checkpoints" / "epoch-0002.pt"), "-q"])
+    assert more.exit_code == 0, more.output
+    last = load_checkpoint(tmp_path / "more" / "checkpoints" / "epoch-0003.pt", "checkpoint", ("detector",))
+    assert (last["steps"], last["views"]) == (9, 2 * 3 * 4 + 3 * 2)
 
 
 def test_policy_only_options_are_refused_for_the_detector(tmp_path):

@@ -9,8 +9,8 @@ import cv2
 import numpy as np
 import pytest
 from click.testing import CliRunner
-
 from conftest import write_video
+
 from scopecli.cli import main
 from scopecli.core.errors import DecodeError, ScopeError
 from scopecli.sources.frames import VideoSource

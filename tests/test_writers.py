@@ -102,7 +102,9 @@ def test_coco_file_scores_against_truth_written_by_hand(tmp_path, moved, expecte
     gt = COCO(str(coco_truth(tmp_path / "truth.json", truth)))
     ev = COCOeval(gt, gt.loadRes(data["annotations"]), "bbox")
     ev.params.maxDets = [1, 10, 500]
-    ev.evaluate(); ev.accumulate(); ev.summarize()
+    ev.evaluate()
+    ev.accumulate()
+    ev.summarize()
     # with the cell phone (category 3) moved away, its one box is a miss: that category's AP is 0
     per_category = ev.eval["precision"][0, :, :, 0, 2].max(axis=0)  # IoU 0.5, all areas, 500 dets
     assert per_category[2] == pytest.approx(expected) and per_category[:2] == pytest.approx([1.0, 1.0])

@@ -7,7 +7,6 @@ import cv2
 import numpy as np
 import pytest
 from click.testing import CliRunner
-
 from conftest import FASTESTDET, SHARED, YOLOX, need
 
 torch = pytest.importorskip("torch")
@@ -71,6 +70,7 @@ def test_each_box_is_learnt_at_the_stride_that_suits_its_size():
     assert set(strides[match == 0].tolist()) == {8.0} and set(strides[match == 1].tolist()) == {16.0}
 
 
+@pytest.mark.slow
 def test_fine_tuning_from_coco_through_the_cli_exports_a_one_class_detector(tmp_path):
     pretrained = need(YOLOX)
     data = tmp_path / "data"

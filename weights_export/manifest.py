@@ -65,11 +65,14 @@ def detector_fields(ckpt: dict, args: argparse.Namespace) -> dict:
             "starting_weights": {"file": start.name, "sha256": hashlib.sha256(start.read_bytes()).hexdigest(),
                                  **PRETRAINED.get(start.name, {})} if start.name else "none: trained from scratch",
             "classes": ckpt["classes"],
-            "input": f"images [batch, 3, {ckpt['input_size']}, {ckpt['input_size']}]: RGB / 255, letterboxed at the centre on grey 114",
-            "output": "output0 [batch, 4 + classes, cells]: cx, cy, w, h in input pixels, then per-class scores (ultralytics layout)",
+            "input": f"images [batch, 3, {ckpt['input_size']}, {ckpt['input_size']}]: "
+                     "RGB / 255, letterboxed at the centre on grey 114",
+            "output": "output0 [batch, 4 + classes, cells]: cx, cy, w, h in input pixels, "
+                      "then per-class scores (ultralytics layout)",
             "train_data": DETECTOR_TRAIN, "val_data": DETECTOR_VAL, "epochs": ckpt["epoch"],
-            "steps": ckpt["epoch"] * cfg["steps_per_epoch"],
-            "views": ckpt["epoch"] * cfg["steps_per_epoch"] * cfg["batch"], "validation": ckpt.get("validation", {}),
+            "steps": ckpt.get("steps", ckpt["epoch"] * cfg["steps_per_epoch"]),  # all runs of it, resumed ones too
+            "views": ckpt.get("views", ckpt["epoch"] * cfg["steps_per_epoch"] * cfg["batch"]),
+            "validation": ckpt.get("validation", {}),
             **weights, "metrics": json.loads(args.bench.read_text())}
 
 
@@ -80,7 +83,8 @@ def policy_fields(ckpt: dict, args: argparse.Namespace) -> dict:
             "input": f"observation [batch, 3, {h}, {w}]: BGR / 255, the frame downsampled with a 4x4 px mark at the "
                      "centre of each tracked box; h0, c0 [1, batch, hidden]: LSTM state",
             "output": "logits [batch, 1 + tiles] (skip, then each tile), value, h1, c1, counts (objects, tracked)",
-            "train_data": POLICY_TRAIN, "val_data": POLICY_VAL, "validation": ckpt.get("validation", {}), "sequences": ckpt.get("sequences", []), "checkpoint": args.checkpoint.name,
+            "train_data": POLICY_TRAIN, "val_data": POLICY_VAL, "validation": ckpt.get("validation", {}),
+            "sequences": ckpt.get("sequences", []), "checkpoint": args.checkpoint.name,
             "perception_steps": cfg["perception_steps"], "imitation_updates": cfg["imitation_updates"],
             "updates": ckpt["update"], "env_steps": ckpt["env_steps"],
             "metrics": {name: json.loads(Path(path).read_text()) for name, path in (e.split("=", 1) for e in args.eval)}}

@@ -129,7 +129,8 @@ def _abutting(xyxy: np.ndarray, threshold: float, gap: float = 2.0) -> np.ndarra
     return ((ox > -gap) & (fy > threshold)) | ((oy > -gap) & (fx > threshold))
 
 
-def touches_border(xyxy: np.ndarray, rect: tuple[int, int, int, int], frame_wh: tuple[int, int], margin: float = 2.0) -> np.ndarray:
+def touches_border(xyxy: np.ndarray, rect: tuple[int, int, int, int], frame_wh: tuple[int, int],
+                   margin: float = 2.0) -> np.ndarray:
     """Boxes that touch an edge of `rect` lying inside the frame: objects the crop may have cut."""
     x0, y0, x1, y1 = rect
     w, h = frame_wh

@@ -62,7 +62,8 @@ class Sequence:
         return Sequence(self.name, self.frames, truth, self.ids_assigned)
 
 
-def read_rows(path: Path, fields: int, sep: str | None = ",", integers: tuple[int, ...] = (0, 1)) -> list[tuple[int, list[float]]]:
+def read_rows(path: Path, fields: int, sep: str | None = ",",
+              integers: tuple[int, ...] = (0, 1)) -> list[tuple[int, list[float]]]:
     """(line number, values) of each non-empty line with at least `fields` finite numbers,
     those at `integers` (frame, id, class) whole."""
     raw = path.read_bytes()
@@ -120,8 +121,8 @@ class _Collector:
         where = f"{self.source}:{lineno}"
         if not 1 <= frame <= self.count:
             raise ScopeError(f"{where}: frame {frame} but the sequence has {self.count} images")
-        l, t, w, h = ltwh
-        box = _clip_box([l, t, l + w, t + h], *self.size, where)
+        x, y, w, h = ltwh
+        box = _clip_box([x, y, x + w, y + h], *self.size, where)
         if box is not None:
             (self.ignore if ignored else self.boxes)[frame - 1].append((box, tid, category))
 

@@ -16,8 +16,8 @@ Rules, identical in both:
 - Zooms that fail (training only, `SizeRecall`): a real detector misses some of what a zoom
   covers, no mark appears, and a policy trained on perfect zooms never learns that looking
   again is worth it. With a detector's recall by object size, measured on the training
-  sequences' own frames, each covered object is found with that probability on each zoom. Scoring stays ideal: `scope eval` measures
-  the policy alone, and the real detector separately.
+  sequences' own frames, each covered object is found with that probability on each zoom.
+  Scoring stays ideal: `scope eval` measures the policy alone, and the real detector separately.
 """
 
 from __future__ import annotations

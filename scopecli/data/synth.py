@@ -140,7 +140,8 @@ class ProceduralScene:
         ww = int(width * grow + extra[0]) + 2 * margin
         wh = int(height * grow + extra[1]) + 2 * margin
         self.world = ground_texture(ww, wh, rng)
-        start = (margin + width * grow / 2 + (extra[0] if pan[0] < 0 else 0), margin + height * grow / 2 + (extra[1] if pan[1] < 0 else 0))
+        start = (margin + width * grow / 2 + (extra[0] if pan[0] < 0 else 0),
+                 margin + height * grow / 2 + (extra[1] if pan[1] < 0 else 0))
         drift = 0.03 * min(width, height) if roads else 0.0  # a hand-flown drone wanders a little
         self.camera = Camera(width, height, start, pan, 1.0, altitude_change, roll_degrees, drift, max(frames_hint, 60))
         if not roads:  # the simple world: the camera pans at integer steps and stays inside
@@ -265,7 +266,7 @@ class ProceduralScene:
 
 
 class FlyOver:
-    """A camera flying over a real labelled photo (`labels`: YOLO lines over the photo)."""
+    """A camera flying over a real photo; `world_xyxy` its labelled boxes, in photo pixels."""
 
     def __init__(self, background: np.ndarray, world_xyxy: np.ndarray, category: list[str], width: int = 1920,
                  height: int = 1080, seed: int = 0, frames_hint: int = 300, altitude_change: float = 0.15,
@@ -372,15 +373,16 @@ def roads(width: int, height: int, objects: int, seed: int, frames: int, speed: 
 
 def fly_over_photo(background: Path, labels: Path | None, names: Path | None, width: int, height: int, seed: int,
                    frames: int, altitude_change: float, roll: float) -> FlyOver:
-    """A fly-over of a labelled aerial photo: its YOLO labels, their class names from `names`
-    or a names file beside them."""
+    """A fly-over of an aerial photo: its YOLO labels, their class names from `names` or a
+    names file beside them. Without labels the frames have no true boxes: a clip to look at
+    or to run `scope detect` on, not one to score."""
     from scopecli.data.datasets import find_names, read_labels_file
 
     image = cv2.imread(str(background), cv2.IMREAD_COLOR)
     if image is None:
         raise ScopeError(f"{background}: not a readable image")
     if labels is None:
-        raise ScopeError("--background needs --labels (YOLO boxes of the photo)")
+        return FlyOver(image, np.zeros((0, 4)), [], width, height, seed, frames, altitude_change, roll)
     class_names = [n.strip() for n in names.read_text().splitlines() if n.strip()] if names else find_names(labels.parent)
     xyxy, category = read_labels_file(labels, image.shape[1], image.shape[0], class_names)
     return FlyOver(image, xyxy, list(category), width, height, seed, frames, altitude_change, roll)

@@ -136,8 +136,10 @@ class OnnxDetector:
         self.session = open_session(path, providers, threads)
         inp = _image_input(self.session, path)
         meta = self.session.get_modelmeta().custom_metadata_map
-        # a model may carry the threshold its scores were calibrated for (scope.conf)
-        self.conf = conf if conf is not None else _metadata(meta, "scope.conf", path, _threshold, DEFAULT_CONF)
+        # a model may carry the threshold its scores were calibrated for (scope.conf): the
+        # default, and the least score of a box that tiles merge (`pipeline.detect_regions`)
+        self.calibrated_conf = _metadata(meta, "scope.conf", path, _threshold, DEFAULT_CONF)
+        self.conf = conf if conf is not None else self.calibrated_conf
         self.input_name = inp.name
         self.batched = _static(inp.shape[0]) is None
         self.size = _input_size(inp.shape, meta, path)

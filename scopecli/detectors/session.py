@@ -9,7 +9,6 @@ import onnxruntime as ort
 
 from scopecli.core.errors import ScopeError
 
-
 Provider = str | tuple[str, dict[str, object]]  # a name, or a name and its options
 
 

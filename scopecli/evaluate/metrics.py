@@ -22,6 +22,8 @@ from scopecli.core import boxes
 from scopecli.core.detections import Detections
 from scopecli.core.truth import FrameTruth
 
+F1_THRESHOLDS = np.arange(0.1, 0.81, 0.05)  # the score thresholds best_f1_threshold tries
+
 
 def coco_ap(truth: list[FrameTruth], predictions: list[Detections], max_dets: int = 500) -> dict[str, object]:
     """AP@0.5, AP@[.5:.95] and the precision-recall curve at IoU 0.5, class-agnostic."""
@@ -106,7 +108,7 @@ def tiled_detections(detector: Callable[[list[np.ndarray]], list[Detections]], i
 
 
 def best_f1_threshold(truth: list[FrameTruth], found: list[Detections],
-                      thresholds: np.ndarray = np.arange(0.1, 0.81, 0.05)) -> tuple[float, float]:
+                      thresholds: np.ndarray = F1_THRESHOLDS) -> tuple[float, float]:
     """The score threshold with the best F1 at IoU 0.5 (each true box matched once, best
     scores first; detections mostly inside ignore regions count as neither), and that F1:
     the threshold a detector's boxes should be cut at when only boxes above it are kept."""

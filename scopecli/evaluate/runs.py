@@ -118,7 +118,8 @@ def run_policy(seqs: list[Sequence], spec: str, detector, make_tracker: Callable
     all_tracks, name = [], spec
     for seq in seqs:
         tracker = make_tracker()
-        inner = make_eval_policy(spec, RealTracked(seq.truth, lambda: tracker.tracks.xyxy), reference_ratio, policy_options)
+        tracked = RealTracked(seq.truth, lambda tracker=tracker: tracker.tracks.xyxy)
+        inner = make_eval_policy(spec, tracked, reference_ratio, policy_options)
         name = inner.name
         policy = Recording(inner)
         det = detector if detector is not None else IdealDetector(seq.truth, policy)

@@ -148,4 +148,5 @@ def random_view(labelled: Labelled, size: int, rng: np.random.Generator, scales:
     partial = ~keep & (visible > 0)
     regions = np.concatenate([clipped[partial], boxes.clip_xyxy(warp_boxes(truth.ignore, m), size, size)]).astype(np.float32)
     kept = truth[keep]
-    return Labelled(jitter_colour(warped, rng), FrameTruth.with_regions(clipped[keep], kept.ids, kept.data, kept.class_id, regions))
+    truth = FrameTruth.with_regions(clipped[keep], kept.ids, kept.data, kept.class_id, regions)
+    return Labelled(jitter_colour(warped, rng), truth)

@@ -87,8 +87,8 @@ class VehicleNet(nn.Module):
         logits, sides = self(x)
         _, _, h, w = logits.shape
         cx, cy = centres(h, w, x.device)
-        l, t, r, b = sides.flatten(2).unbind(1)
-        xyxy = torch.stack([cx - l, cy - t, cx + r, cy + b], -1)
+        left, top, right, bottom = sides.flatten(2).unbind(1)
+        xyxy = torch.stack([cx - left, cy - top, cx + right, cy + bottom], -1)
         return logits.flatten(2).transpose(1, 2), xyxy, torch.stack([cx, cy], 1), torch.full_like(cx, float(STRIDE))
 
     def predict(self, x: torch.Tensor) -> torch.Tensor:
@@ -96,8 +96,8 @@ class VehicleNet(nn.Module):
         logits, sides = self(x)
         b, _, h, w = logits.shape
         cx, cy = centres(h, w, x.device)
-        l, t, r, bt = sides.flatten(2).unbind(1)
-        boxes = torch.stack([cx + (r - l) / 2, cy + (bt - t) / 2, l + r, t + bt], 1)
+        left, top, right, bottom = sides.flatten(2).unbind(1)
+        boxes = torch.stack([cx + (right - left) / 2, cy + (bottom - top) / 2, left + right, top + bottom], 1)
         return torch.cat([boxes, torch.sigmoid(logits.flatten(2))], 1)
 
 

@@ -195,7 +195,8 @@ def _detector_metadata(ckpt: dict) -> dict[str, str]:
             # are trained towards the IoU of their box, so 0.5 keeps the boxes expected to hit
             "scope.conf": str(ckpt.get("validation", {}).get("conf", 0.5)),
             "scope.training_data": json.dumps(list(cfg["data"])), "scope.epochs": str(ckpt["epoch"]),
-            "scope.views": str(ckpt["epoch"] * cfg["steps_per_epoch"] * cfg["batch"]), "scope.date": ckpt["date"]}
+            "scope.views": str(ckpt.get("views", ckpt["epoch"] * cfg["steps_per_epoch"] * cfg["batch"])),
+            "scope.date": ckpt["date"]}
 
 
 def check_parity(model: ScopeNet, onnx_path: Path, obs_size: tuple[int, int], samples: int = 32) -> Parity:

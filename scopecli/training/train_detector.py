@@ -142,7 +142,8 @@ def assign(view: Labelled, points: torch.Tensor, strides: torch.Tensor) -> tuple
     ignored = torch.zeros(n, dtype=torch.bool)
     if len(truth.ignore):
         g = torch.from_numpy(truth.ignore)
-        ignored = ((cx[:, None] >= g[:, 0]) & (cx[:, None] <= g[:, 2]) & (cy[:, None] >= g[:, 1]) & (cy[:, None] <= g[:, 3])).any(1)
+        ignored = ((cx[:, None] >= g[:, 0]) & (cx[:, None] <= g[:, 2])
+                   & (cy[:, None] >= g[:, 1]) & (cy[:, None] <= g[:, 3])).any(1)
     return match, ignored & (match < 0), torch.from_numpy(truth.class_id)
 
 
@@ -210,13 +211,16 @@ def train(cfg: DetectorConfig, quiet: bool = False) -> Path:
     warmup = min(200, total // 10)
     schedule = torch.optim.lr_scheduler.LambdaLR(
         optimizer, lambda k: min(1.0, (k + 1) / max(warmup, 1)) * 0.5 * (1 + math.cos(math.pi * min(k, total) / total)))
-    start, wall = 0, 0.0
+    start, wall, seen = 0, 0.0, {"steps": 0, "views": 0}
     if cfg.resume:
         ckpt = load_checkpoint(Path(cfg.resume), "--resume", ("detector",))
         model.load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])
         schedule.load_state_dict(ckpt["schedule"])
         start, wall, best = ckpt["epoch"], ckpt["wall"], ckpt.get("best_val_ap50", -1.0)
+        # what it has trained on so far, with the batch it had (a resumed run may change it)
+        done = ckpt["epoch"] * ckpt["config"]["steps_per_epoch"]
+        seen = {"steps": ckpt.get("steps", done), "views": ckpt.get("views", done * ckpt["config"]["batch"])}
     rng = np.random.default_rng(cfg.seed + start)
     metrics_file = out / "metrics.csv"
     path = Path(cfg.resume) if cfg.resume else None
@@ -245,13 +249,15 @@ def train(cfg: DetectorConfig, quiet: bool = False) -> Path:
                 bar.set_postfix(epoch=epoch + 1, loss=f"{loss.item():.3f}")
             seconds = time.perf_counter() - t0
             wall += seconds
+            seen = {"steps": seen["steps"] + cfg.steps_per_epoch, "views": seen["views"] + cfg.steps_per_epoch * cfg.batch}
             row = {"epoch": epoch + 1, **{k: round(v, 5) for k, v in sums.items()},
                    "lr": f"{schedule.get_last_lr()[0]:.2e}", "views_per_s": round(cfg.batch * cfg.steps_per_epoch / seconds, 1)}
-            path = _save(out, model, optimizer, schedule, cfg, epoch + 1, wall, best)
+            path = _save(out, model, optimizer, schedule, cfg, epoch + 1, wall, seen, best)
             if val:
                 measured = validate(path, val, cfg.input_size)
                 row["val_ap50"] = measured["val_ap50"]
-                path = _save(out, model, optimizer, schedule, cfg, epoch + 1, wall, max(best, row["val_ap50"]), measured)
+                path = _save(out, model, optimizer, schedule, cfg, epoch + 1, wall, seen, max(best, row["val_ap50"]),
+                             measured)
                 best = keep_best(out, path, row["val_ap50"], best)
             if writer is None:
                 writer = csv.DictWriter(log, row.keys())
@@ -265,9 +271,9 @@ def train(cfg: DetectorConfig, quiet: bool = False) -> Path:
 
 
 def _save(out: Path, model: torch.nn.Module, optimizer, schedule, cfg: DetectorConfig, epoch: int, wall: float,
-          best: float, validation: dict | None = None) -> Path:
+          seen: dict[str, int], best: float, validation: dict | None = None) -> Path:
     ckpt = {"kind": "detector", "model": model.state_dict(), "optimizer": optimizer.state_dict(),
-            "schedule": schedule.state_dict(), "epoch": epoch, "wall": wall, "config": dataclasses.asdict(cfg),
+            "schedule": schedule.state_dict(), "epoch": epoch, "wall": wall, **seen, "config": dataclasses.asdict(cfg),
             "best_val_ap50": best, "validation": validation or {},
             "arch": cfg.arch, "classes": list(model.classes), "width": cfg.width, "input_size": cfg.input_size,
             "date": time.strftime("%Y-%m-%d")}

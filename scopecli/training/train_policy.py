@@ -164,7 +164,8 @@ def collect(model: ScopeNet, envs: gym.vector.VectorEnv, run: Running, cfg: Trai
                 action = torch.where(torch.from_numpy(follow), r.oracle[t], action)
             run.obs, reward, terminated, truncated, run.info = envs.step(action.numpy())
             run.done = (terminated | truncated).astype(np.float32)
-            r.actions[t], r.rewards[t], terminals[t] = action, torch.from_numpy(reward.astype(np.float32)), torch.from_numpy(run.done)
+            r.actions[t], r.rewards[t] = action, torch.from_numpy(reward.astype(np.float32))
+            terminals[t] = torch.from_numpy(run.done)
             run.episode_reward += reward
             for i in np.flatnonzero(run.done):
                 run.finished.append(run.episode_reward[i])
@@ -409,7 +410,7 @@ def validate(checkpoint: Path, seqs: list, cfg: TrainConfig) -> float:
             grid = TileGrid(seq.frames.width, seq.frames.height, rows, cols, cfg.overlap)
             mine = ideal_recall(seq, lambda world: ScopeNetPolicy(model), grid, parse_size(cfg.obs_size), (cfg.containment,))
             every = max(1, round(1 / max(mine.keyframe_ratio, 1e-6)))
-            fixed = ideal_recall(seq, lambda world: RoundRobin(every), grid, thresholds=(cfg.containment,))
+            fixed = ideal_recall(seq, lambda world, every=every: RoundRobin(every), grid, thresholds=(cfg.containment,))
             gains.append(mine.recall[cfg.containment] - fixed.recall[cfg.containment])
     return float(np.mean(gains))
 

@@ -15,9 +15,9 @@ from pathlib import Path
 from scopecli.writers.background import BackgroundWriters
 from scopecli.writers.base import Clip, Writer
 from scopecli.writers.coco import COCO_SUFFIX, CocoWriter
-from scopecli.writers.mot import MotWriter
 from scopecli.writers.encoder import VideoEncoderError
 from scopecli.writers.frames import FramesWriter
+from scopecli.writers.mot import MotWriter
 from scopecli.writers.video import VideoWriter
 from scopecli.writers.visdrone import VisDroneWriter
 
