@@ -59,3 +59,13 @@ def test_stopping_early_stops_the_run():
     first = [next(frames) for _ in range(3)]
     frames.close()  # the decode thread ends with it
     assert [r.index for r in first] == [0, 1, 2] and first[0].regions and not first[1].regions
+
+
+def test_track_takes_the_options_scope_detect_builds():
+    from scopecli.options import DetectOptions, SourceOptions, ViewOptions
+
+    frames = [np.full((480, 640, 3), 90 + 10 * i, np.uint8) for i in range(6)]
+    options = DetectOptions(view=ViewOptions(policy="round-robin:4"), source=SourceOptions(max_frames=5))
+    results = list(scopecli.track(iter(frames), fps=10, options=options))
+    assert [r.index for r in results] == [0, 1, 2, 3, 4]  # max_frames from the options, not the keywords
+    assert [bool(r.regions) for r in results] == [True, False, False, False, True]  # round-robin:4 on one tile
