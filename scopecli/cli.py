@@ -179,7 +179,7 @@ CONFIG = click.option("--config", type=click.Path(dir_okay=False), callback=_loa
 DETECTOR_OPTIONS = [
     click.option("--detector-format", type=click.Choice(["auto", *FAMILIES]), default="auto", show_default=True,
                  help="Output layout of the detector; auto reads it off the model."),
-    click.option("--labels", type=click.Path(exists=True, dir_okay=False),
+    click.option("--labels", type=click.Path(exists=True, dir_okay=False, path_type=Path),
                  help="Class names, one per line (else from the model)."),
     click.option("--conf", type=click.FloatRange(0, 1),
                  help="Confidence threshold [default: the model's own (scope.conf metadata), else 0.25]."),
