@@ -59,12 +59,6 @@ def build_detector(path: str | Path | None = None, *, fmt: str = "auto", conf: f
                         threads=threads)
 
 
-def build_tracker(name: str = "flow", match_iou: float = Tracker.MATCH_IOU, max_misses: int = Tracker.MAX_MISSES,
-                  max_lost: int = Tracker.MAX_LOST) -> Tracker:
-    """A fresh tracker (it holds one video's tracks)."""
-    return Tracker(make_motion(name), match_iou, max_misses, max_lost)
-
-
 def detector_of(o: DetectorOptions) -> OnnxDetector:
     """The detector these options name: the shipped one where they name none."""
     return build_detector(o.detector, fmt=o.detector_format, conf=o.conf, nms_iou=o.nms_iou, classes=split_list(o.classes),
@@ -81,7 +75,7 @@ def policy_options(d: DetectorOptions, v: ViewOptions, detector_input: tuple[int
 
 def tracker_of(o: TrackerOptions) -> Tracker:
     """A fresh tracker of these options (it holds one video's tracks)."""
-    return build_tracker(o.tracker, o.match_iou, o.max_misses, o.max_lost)
+    return Tracker(make_motion(o.tracker), o.match_iou, o.max_misses, o.max_lost)
 
 
 def view(policy: Policy, grid: tuple[int, int] = AUTO, overlap: float = 0.0, tile: tuple[int, int] = DETECTOR_INPUT,
