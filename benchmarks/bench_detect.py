@@ -41,6 +41,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import onnxruntime as ort
@@ -53,6 +54,7 @@ from scopecli.data.datasets import read_visdrone
 from scopecli.data.synth import ProceduralScene, write_video
 from scopecli.detectors.ideal import IdealDetector
 from scopecli.detectors.onnx import OnnxDetector
+from scopecli.options import DEFAULT_POLICY
 from scopecli.policies import observation
 from scopecli.policies.base import Recording
 from scopecli.policies.registry import make_policy
@@ -182,10 +184,24 @@ def stages_alone(clip: Path, tmp: Path, frames: int = 30) -> dict[str, float | i
     policy = make_policy("scopenet", detector_input=detector.size)
     grid = policy.fit(pipeline.GridSpec(tile=detector.size).build(source.width, source.height, clip.stem))
     policy.reset(grid)
+    scout = make_policy("scout", detector_input=detector.size)
+    scout.reset(grid)
     x0, y0, x1, y1 = region(grid, 0)
     views = [observation.render(image, t.xyxy) for image, t in zip(images, truth)]
     tracker = Tracker(make_motion("flow"))
     greys = [tracker.motion.prepare(image) for image in images]
+    tracker.advance(images[0], greys[0])
+    tracker.update(truth[0], [])
+    # what scout reads of the tracker on each frame (its tracks, camera motion, grey image), kept
+    # so that scout's own work is timed alone
+    states = []
+    for image, grey, t in zip(images, greys, truth):
+        tracker.advance(image, grey)
+        tracker.update(t, [])
+        states.append(SimpleNamespace(motion=SimpleNamespace(prev=grey, camera=tracker.motion.camera.copy()),
+                                      tracks=tracker.tracks[np.arange(len(tracker.tracks))], lost=tracker.lost.copy(),
+                                      frame=image))
+    tracker = Tracker(make_motion("flow"))
     tracker.advance(images[0], greys[0])
     tracker.update(truth[0], [])
     writer = VideoWriter(tmp / f"alone-{clip.stem}.mp4", detector.names, source.width, source.height, source.fps, 1920)
@@ -194,7 +210,9 @@ def stages_alone(clip: Path, tmp: Path, frames: int = 30) -> dict[str, float | i
                                                   images),
            "tracker, the main thread's part (flow and association)":
                cpu(lambda i: (tracker.advance(images[i], greys[i]), tracker.update(None)), range(1, len(images))),
-           "policy": cpu(lambda i: policy(i, views[i]), range(len(views))),
+           "policy: scopenet (on its view)": cpu(lambda i: policy(i, views[i]), range(len(views))),
+           "policy: scout (its maps and features, from the tracker)": cpu(lambda i: scout(i, states[i]),
+                                                                          range(len(states))),
            "detector, one tile call": cpu(lambda im: detector([im[y0:y1, x0:x1]]), images[:20]),
            # last: it draws on the frames
            "annotate and encode the video (at most 1920 wide)":
@@ -211,7 +229,7 @@ def ahead(label: str, clip: Path, tmp: Path, repeats: int) -> None:
         for depth in fps:
             out = tmp / f"ahead-{label}-{depth}-{r}"
             out.mkdir()
-            stats = in_process(clip, out, "clip", make_policy("scopenet", detector_input=detector.size), detector,
+            stats = in_process(clip, out, "clip", make_policy(DEFAULT_POLICY, detector_input=detector.size), detector,
                                Tracker(make_motion("flow")), pipeline.GridSpec(tile=detector.size), detector.names,
                                ahead=depth, video_width=1920)
             fps[depth].append(stats.summary()["fps"])

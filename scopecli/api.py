@@ -70,7 +70,7 @@ def policy_options(d: DetectorOptions, v: ViewOptions, detector_input: tuple[int
     """The keyword arguments of `make_policy` that come from options and the detector; the
     policy's threads follow whether a video is encoded beside it."""
     return {"model": v.policy_model, "providers": providers(d.device, split_list(d.providers)), "max_look_gap": v.max_look_gap,
-            "detector_input": detector_input, "threads": d.threads or policy_threads(video)}
+            "detector_input": detector_input, "threads": d.threads or policy_threads(video), "budget": v.budget}
 
 
 def tracker_of(o: TrackerOptions) -> Tracker:
@@ -105,7 +105,8 @@ def view(policy: Policy, grid: tuple[int, int] = AUTO, overlap: float = 0.0, til
 def track(source: str | Path | Iterable[np.ndarray], *, detector: str | Path | OnnxDetector | None = None,
           policy: str | Policy | None = None, tracker: str | Tracker = "flow", conf: float | None = None,
           classes: list[str] | None = None, device: str | None = None, grid: tuple[int, int] | None = None,
-          overlap: float = 0.0, max_look_gap: int | None = None, policy_model: str | Path | None = None,
+          overlap: float = 0.0, max_look_gap: int | None = None, budget: float | None = None,
+          policy_model: str | Path | None = None,
           fps: float | None = None, start: float = 0.0, end: float | None = None, max_frames: int | None = None,
           reconnect: int = 3, options: DetectOptions | None = None) -> Iterator[FrameResult]:
     """Track the objects of a video, image folder, stream URL or camera (`camera:0`), or of
@@ -114,7 +115,8 @@ def track(source: str | Path | Iterable[np.ndarray], *, detector: str | Path | O
     `index` (the source's frame), `image` (BGR), `tracks` (`Detections` with `tracker_id` and
     `class_id`; class names in `detector.names`) and `regions` (the rectangles the detector looked
     at; none on a skipped frame). Defaults are `scope detect`'s: the shipped detector and
-    policy, the optical-flow tracker, the auto grid. Stop iterating to stop the run.
+    policy, the optical-flow tracker, the auto grid. `budget` holds the policy to that many
+    detector calls a frame. Stop iterating to stop the run.
 
     `options` (a `DetectOptions`, as `scope detect` builds from its command line) sets every
     option at once, in place of the keywords; a detector, policy or tracker object passed
@@ -124,7 +126,7 @@ def track(source: str | Path | Iterable[np.ndarray], *, detector: str | Path | O
             "detector": Path(detector) if isinstance(detector, (str, Path)) else None, "conf": conf,
             "classes": ",".join(classes) if classes else None, "device": device,
             "policy": policy if isinstance(policy, str) else DEFAULT_POLICY,
-            "policy_model": Path(policy_model) if policy_model else None, "max_look_gap": max_look_gap,
+            "policy_model": Path(policy_model) if policy_model else None, "max_look_gap": max_look_gap, "budget": budget,
             "grid": tuple(grid) if grid else AUTO, "overlap": overlap,
             "tracker": tracker if isinstance(tracker, str) else "flow",
             "fps": fps, "start": start, "end": end, "max_frames": max_frames, "reconnect": reconnect, "outputs": ()})

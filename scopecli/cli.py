@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import importlib
 import json
 import logging
 import sys
@@ -23,8 +24,10 @@ from scopecli.detectors.decoders import FAMILIES
 from scopecli.detectors.session import DEVICES
 from scopecli.options import DEFAULT_POLICY, NMS_IOU, DetectOptions, ViewOptions, split_list
 from scopecli.policies.base import Policy
+from scopecli.policies.floor import parse_budgets
 from scopecli.policies.registry import POLICY_NAMES, Spec, make_policy
 from scopecli.policies.scopenet import shipped_policy
+from scopecli.policies.scout import shipped_scout
 from scopecli.sources.frames import expand_inputs
 from scopecli.tracking.motion import TRACKERS, check_opencv
 from scopecli.tracking.tracker import Tracker
@@ -197,10 +200,15 @@ DETECTOR_OPTIONS = [
 VIEW_OPTIONS = [
     click.option("--policy-model", type=click.Path(exists=True, dir_okay=False, path_type=Path),
                  help="ScopeNet ONNX model for --policy scopenet [default: the shipped one, if any]."),
+    click.option("--budget", type=click.FloatRange(0, 1, min_open=True),
+                 help="Detector calls a frame, on average: scout, scopenet and round-robin (without :N) spend this "
+                      "many, the policy choosing where and when, no tile waiting more than twice round-robin's "
+                      "turn [default: scout 0.25; scopenet and round-robin none]."),
     click.option("--max-look-gap", type=click.IntRange(0),
-                 help="scopenet's floor: look at any tile unvisited for this many frames, and use round-robin:4 on "
-                      "frames the policy was not made for (0: no floor, the policy alone) [default: 4 frames per "
-                      "tile, 24 on 2x3, so that a policy that stops zooming becomes round-robin:4]."),
+                 help="The learned policy's floor: look at any tile unvisited for this many frames, and use "
+                      "round-robin:4 on frames the policy was not made for (0: no floor, the policy alone) [default: "
+                      "under a budget B, 2 x tiles / B; without one 4 frames per tile, 24 on 2x3, so that a policy "
+                      "that stops zooming becomes round-robin:4]."),
     click.option("--grid", type=GRID, default="auto", show_default=True,
                  help="Zoom grid, ROWSxCOLS; auto: tiles of about the detector's input at full resolution (2x3 on 1080p). "
                       "scopenet uses the grid it was trained for."),
@@ -238,7 +246,7 @@ def _given(ctx: click.Context) -> frozenset[str]:
 
 def _unused_policy_model(v: ViewOptions, learned: bool) -> None:
     if v.policy_model is not None and not learned:
-        log.warning(f"--policy-model {v.policy_model}: not used by this policy (only by scopenet)")
+        log.warning(f"--policy-model {v.policy_model}: not used by this policy (only by scopenet and scout)")
 
 
 @main.command(epilog=EXAMPLES)
@@ -361,7 +369,7 @@ class DetectJob:
         policy_options = api.policy_options(d, v, detector.size, out.video)
         policy = make_policy(v.policy, **policy_options)
         grid, obs_size = api.view(policy, v.grid, v.overlap, detector.size, v.obs_size, self.given)
-        _unused_policy_model(v, hasattr(policy, "obs_size"))
+        _unused_policy_model(v, getattr(policy, "path", None) is not None)
         models = {"detector": detector.path, "policy_model": getattr(policy, "path", None),
                   "labels": Path(d.labels) if d.labels else None}
         settings = {k: ({"path": str(p), "sha256": batch.sha256(p)} if p is not None else None) for k, p in models.items()}
@@ -472,8 +480,8 @@ Examples:
   scope eval --data data/ --results out/               # score files scope detect (or another tracker) wrote
 """
 IDEAL_TILE = DETECTOR_INPUT  # the ideal detector has no input size: tiles sized as for the shipped one
-DEFAULT_EVAL_POLICIES = ("full-frame", "tiles", "interval:5", "round-robin:4", *(["scopenet"] if shipped_policy() else []),
-                         "oracle")
+DEFAULT_EVAL_POLICIES = ("full-frame", "tiles", "interval:5", "round-robin:4", *(["scout"] if shipped_scout() else []),
+                         *(["scopenet"] if shipped_policy() else []), "oracle")
 
 
 @main.command(name="eval", epilog=EVAL_EXAMPLES)
@@ -494,18 +502,25 @@ DEFAULT_EVAL_POLICIES = ("full-frame", "tiles", "interval:5", "round-robin:4", *
 @click.option("--containment", default=",".join(f"{c:.1f}" for c in (0.5, 0.6, 0.7, 0.8, 0.9, 1.0)), show_default=True,
               help="Containment thresholds of the ideal-recall table.")
 @click.option("--ideal-recall/--no-ideal-recall", default=True, help="Also the ideal detector and tracker recall table.")
+@click.option("--budgets", help="Compare the policies (default: scout) with round-robin at each of these budgets, "
+                                "detector calls a frame (0.05,0.1,0.25), per sequence, instead of the tables above.")
 @click.option("-o", "--output", type=click.Path(file_okay=False, path_type=Path), help="Folder for CSV, JSON and plots.")
 @click.option("-q", "--quiet", is_flag=True, help="No log lines.")
 @click.pass_context
 def evaluate(ctx: click.Context, data: tuple[Path, ...], detector: str, policies: tuple[str, ...], results: Path | None,
-             categories: str | None, containment: str, ideal_recall: bool, output: Path | None, quiet: bool,
-             **o: object) -> None:
+             categories: str | None, containment: str, ideal_recall: bool, budgets: str | None, output: Path | None,
+             quiet: bool, **o: object) -> None:
     """Run policies through the same pipeline over annotated sequences and compare them.
 
     Prints Markdown tables: per policy, AP@0.5, AP@[.5:.95], MOTA, IDF1 and the cost
     (key-frames, detector calls and megapixels per frame, fps, ms per stage); then the recall
     of each policy alone with an ideal detector and tracker, against round-robin and random
     at the same key-frame ratio and the oracle. Tracking always uses the real tracker.
+
+    With --budgets, per budget and sequence: each policy and round-robin held to that many
+    detector calls a frame, their AP@0.5, MOTA, HOTA and discovery latency (frames from a
+    vehicle's first labelled frame to its first tracked one: median and 90th percentile),
+    and with the ideal detector the recall of object-frames beside the oracle's.
     """
     from scopecli.data.datasets import open_dataset
     from scopecli.evaluate import report
@@ -519,17 +534,20 @@ def evaluate(ctx: click.Context, data: tuple[Path, ...], detector: str, policies
             raise ScopeError("--results scores files already written; --policy and --detector run the pipeline: give one")
         _score_results(results, seqs, output)
         return
-    specs = list(policies or DEFAULT_EVAL_POLICIES)
+    budget_list = _budgets(budgets, o.get("budget"))
+    specs = list(policies or (["scout"] if budget_list else DEFAULT_EVAL_POLICIES))
     options = DetectOptions.from_flat({**o, "detector": Path(detector) if detector and detector != "ideal" else None})
     d, v = options.detection, options.view
     det = None if detector == "ideal" else api.detector_of(d)
     tile = det.size if det is not None else IDEAL_TILE
     policy_options = api.policy_options(d, v, tile, video=False)
-    probe = next((s for s in specs if Spec.parse(s).learned), None)
+    # the learned policy whose view (grid, observation size) the learned ones share: ScopeNet's,
+    # which has one, before scout, which reads the tracker
+    probe = next((s for s in sorted(specs, key=lambda s: Spec.parse(s).name != "scopenet") if Spec.parse(s).learned), None)
     view_policy = make_policy(probe, **policy_options) if probe else None
-    for spec in specs:  # fail early on a bad name
-        if spec != probe:
-            make_policy(spec, **policy_options, view=None)
+    for spec in specs:  # fail early on a bad name, or one no budget holds
+        if spec != probe or budget_list:
+            make_policy(spec, **{**policy_options, "budget": budget_list[0] if budget_list else v.budget}, view=None)
     learned_grid, obs_size = api.view(view_policy, v.grid, v.overlap, tile, v.obs_size, _given(ctx), strict_grid=False)
     _unused_policy_model(v, view_policy is not None)
     fixed_grid = pipeline.GridSpec(*v.grid, v.overlap, tile)
@@ -545,8 +563,22 @@ def evaluate(ctx: click.Context, data: tuple[Path, ...], detector: str, policies
         _prepare_output(output)
     notes = [f"{s.name}: no track ids in the labels; ids assigned by IoU association of consecutive frames"
              for s in seqs if s.ids_assigned]
+    if ideal_recall and not budget_list:
+        notes += [f"{spec} reads the real tracker: it has no ideal-tracker row; scope eval --budgets measures it with the "
+                  "ideal detector and the real tracker" for spec in specs
+                  if Spec.parse(spec).learned and make_policy(spec, **policy_options).reads_tracker]
     frames = sum(len(s.truth) for s in seqs)
     log.info(f"{len(seqs)} sequences, {frames} frames, {sum(len(t.xyxy) for s in seqs for t in s.truth)} boxes")
+    setting = f"{'ideal detector' if det is None else det.path.name}, {options.tracking.tracker} tracker, {frames} frames " \
+              f"in {len(seqs)} sequences"
+    if budget_list:
+        with exiting_with(EXIT_INPUT_FAILED):
+            table = ev.budget_rows(seqs, specs, budget_list, det, lambda: api.tracker_of(options.tracking), grid_of,
+                                   obs_size, policy_options)
+        click.echo(report.budget_text(table, setting))
+        if output is not None:
+            report.save_budgets(output, table)
+        return
     with exiting_with(EXIT_INPUT_FAILED):
         rows = []
         for spec in specs:
@@ -555,9 +587,7 @@ def evaluate(ctx: click.Context, data: tuple[Path, ...], detector: str, policies
             rows.append(ev.score(run, seqs, det.names if det is not None else None))
             log.info(f"{run.name}: AP@0.5 {rows[-1]['AP50']:.3f}, {run.stats.summary()['fps']} fps")
         recall = ev.recall_rows(seqs, specs, grid_of, obs_size, thresholds, policy_options) if ideal_recall else []
-    detector_name = "ideal detector" if det is None else det.path.name
-    click.echo(report.text(rows, recall, thresholds, notes,
-                           f"{detector_name}, {options.tracking.tracker} tracker, {frames} frames in {len(seqs)} sequences"))
+    click.echo(report.text(rows, recall, thresholds, notes, setting))
     if output is not None:
         report.save(output, rows, recall, thresholds, notes)
 
@@ -583,6 +613,18 @@ def _train_options(f: object) -> object:
             option = click.option(f"--{flag}", type=kind, default=None, help=text)
         f = option(f)
     return f
+
+
+def _budgets(value: str | None, budget: object) -> list[float]:
+    """`--budgets 0.05,0.1,0.25` as numbers; none given is the empty list."""
+    if value is None:
+        return []
+    if budget is not None:
+        raise ScopeError("--budget runs the tables at one budget, --budgets compares several: give one")
+    try:
+        return parse_budgets(value)
+    except ValueError as exc:
+        raise ScopeError(f"--budgets {exc}") from None
 
 
 def _score_results(folder: Path, seqs: list, output: Path | None) -> None:
@@ -622,7 +664,7 @@ Examples:
 @main.command(epilog=TRAIN_EXAMPLES)
 @CONFIG
 @click.option("--target", type=click.Choice(list(hyperparameters.TARGETS)), default="scopenet", show_default=True,
-              help="What to train: the ScopeNet policy (A2C) or the aerial-vehicle detector.")
+              help="What to train: the ScopeNet policy (A2C), the aerial-vehicle detector, or the scout policy.")
 @_train_options
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
 @click.pass_context
@@ -643,10 +685,7 @@ def train(ctx: click.Context, target: str, quiet: bool, **options: object) -> No
     if not given.get("data"):
         raise ScopeError("no --data given (annotated sequences to train on)")
     cfg = hyperparameters.TARGETS[target](**{k: tuple(v) if isinstance(v, tuple) else v for k, v in given.items()})
-    if target == "detector":
-        from scopecli.training import train_detector as trainer
-    else:
-        from scopecli.training import train_policy as trainer
+    trainer = importlib.import_module(f"scopecli.training.{hyperparameters.TRAINERS[target]}")
     checkpoint = trainer.train(cfg, quiet)
     click.echo(json.dumps({"checkpoint": str(checkpoint), "metrics": str(Path(cfg.output) / "metrics.csv")}))
 

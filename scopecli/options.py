@@ -16,13 +16,14 @@ from pathlib import Path
 from scopecli.core.defaults import OBS_SIZE
 from scopecli.core.errors import ScopeError
 from scopecli.core.grid import AUTO
-from scopecli.policies.scopenet import shipped_policy
+from scopecli.policies.scout import shipped_scout
 from scopecli.tracking.tracker import Tracker
 from scopecli.writers import WRITERS
 
-# The shipped learned policy where this installation has it (it ships with the package); the
-# fixed schedule it beats at the same compute otherwise.
-DEFAULT_POLICY = "scopenet" if shipped_policy() else "round-robin:4"
+# The shipped scout where this installation has it (it ships with the package): at its default
+# budget it spends round-robin:4's calls a frame, where it chooses, at under a millisecond a
+# frame (README, "The shipped policy"); else the fixed schedule it beats at the same compute.
+DEFAULT_POLICY = "scout" if shipped_scout() else "round-robin:4"
 NMS_IOU = 0.45  # class-aware NMS of the detector's boxes
 SUMMARY = "summary"  # the output that is no writer's: <name>.summary.json, written last
 OUTPUTS = (*WRITERS, SUMMARY)  # every output, by name (each a --NAME/--no-NAME flag)
@@ -67,7 +68,8 @@ class ViewOptions:
 
     policy: str = DEFAULT_POLICY
     policy_model: Path | None = None  # scopenet's ONNX model; None: the shipped one
-    max_look_gap: int | None = None  # scopenet's floor; None: 4 frames per tile; 0: none
+    max_look_gap: int | None = None  # the learned policy's floor; None: its default; 0: none
+    budget: float | None = None  # detector calls a frame; None: scout's default, none for the others
     grid: tuple[int, int] = AUTO  # rows x cols; AUTO: tiles of about the detector's input
     overlap: float = 0.0
     obs_size: tuple[int, int] = OBS_SIZE  # the policy's observation, width x height

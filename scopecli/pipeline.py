@@ -274,6 +274,8 @@ def results(
             if policy.needs_observation:
                 small, box = view or observation.downsample(frame, obs_size)
                 obs = observation.draw_marks(small, tracks.xyxy, box)
+            elif policy.reads_tracker:
+                obs = tracker
             clock.lap("observe")
             plan = policy(index, obs)
             clock.lap("policy")

@@ -134,3 +134,14 @@ def detector(tmp_path_factory):
     out[0, :, 40] = [32, 32, 12, 8, 0.9, 0.1]
     return constant_model(tmp_path_factory.mktemp("det") / "det.onnx", {"output0": out},
                           metadata={"names": "{0: 'car', 1: 'truck'}"})
+
+
+@pytest.fixture(scope="session")
+def unseen(tmp_path_factory):
+    """A procedural scene of a seed no shipped model trained on."""
+    from scopecli.data.datasets import open_dataset
+    from scopecli.data.synth import ProceduralScene, write_visdrone
+
+    root = tmp_path_factory.mktemp("unseen")
+    write_visdrone(root, "seed-9", ProceduralScene(1920, 1080, 60, seed=9, roads=True, frames_hint=150), 150, video=False)
+    return open_dataset(root)[0]

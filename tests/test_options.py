@@ -21,12 +21,12 @@ def test_the_command_lines_defaults_are_the_options_defaults():
 
 def test_flags_and_a_yaml_config_make_the_same_options(tmp_path):
     config = tmp_path / "run.yaml"
-    config.write_text("policy: round-robin:4\ngrid: 3x4\nconf: 0.3\nclasses: car,truck\nmax-lost: 10\n"
+    config.write_text("policy: round-robin\nbudget: 0.1\ngrid: 3x4\nconf: 0.3\nclasses: car,truck\nmax-lost: 10\n"
                       "video: false\nsave-frames: true\nstart: 2.5\n")
-    flags = options_of(["--policy", "round-robin:4", "--grid", "3x4", "--conf", "0.3", "--classes", "car,truck",
-                        "--max-lost", "10", "--no-video", "--save-frames", "--start", "2.5"])
+    flags = options_of(["--policy", "round-robin", "--budget", "0.1", "--grid", "3x4", "--conf", "0.3", "--classes",
+                        "car,truck", "--max-lost", "10", "--no-video", "--save-frames", "--start", "2.5"])
     assert options_of(["--config", str(config)]) == flags
-    assert flags.view == ViewOptions(policy="round-robin:4", grid=(3, 4))
+    assert flags.view == ViewOptions(policy="round-robin", budget=0.1, grid=(3, 4))
     assert flags.detection == DetectorOptions(conf=0.3, classes="car,truck")
     assert flags.tracking.max_lost == 10 and flags.source.start == 2.5
     assert "frames" in flags.output.outputs and not flags.output.video

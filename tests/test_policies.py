@@ -7,7 +7,7 @@ from conftest import scopenet_model
 from scopecli.core.errors import ScopeError
 from scopecli.core.grid import FULL_FRAME, TileGrid
 from scopecli.policies import observation
-from scopecli.policies.base import SKIP
+from scopecli.policies.base import SKIP, Policy
 from scopecli.policies.registry import make_policy
 from scopecli.policies.scopenet import ScopeNetPolicy
 
@@ -55,14 +55,15 @@ def test_round_robin_without_an_interval_looks_on_every_frame():
 
 
 @pytest.mark.parametrize("spec,message", [
-    ("tile", "unknown policy 'tile'; choose one of scopenet[:P], full-frame, tiles, tiles+full, interval:N, round-robin[:N]"),
+    ("tile", "unknown policy 'tile'; choose one of scout[:T], scopenet[:P], full-frame, tiles, tiles+full, interval:N, "
+             "round-robin[:N]"),
     ("oracle", "unknown policy 'oracle'"),  # eval-only baselines need the ground truth
     ("interval", "policy 'interval' needs a frame interval, e.g. interval:5"),
     ("interval:0", "policy 'interval:0': the interval must be a positive integer"),
     ("round-robin:x", "policy 'round-robin:x': the interval must be a positive integer"),
     ("scopenet:2", "policy 'scopenet:2': the skip threshold must be a probability between 0 and 1, e.g. scopenet:0.7"),
     ("scopenet:1", "policy 'scopenet:1': the skip threshold must be a probability between 0 and 1"),
-    ("tiles:3", "policy 'tiles:3' takes no argument; choose one of scopenet[:P], full-frame, tiles, tiles+full, "
+    ("tiles:3", "policy 'tiles:3' takes no argument; choose one of scout[:T], scopenet[:P], full-frame, tiles, tiles+full, "
                 "interval:N, round-robin[:N]"),
 ])
 def test_bad_policy_specs_say_what_is_wrong(spec, message):
@@ -113,10 +114,10 @@ def test_scopenet_decides_skip_or_zoom_first_then_the_tile():
     assert decide(np.log(np.array([0.6, 0.3, 0.02, 0.02, 0.02, 0.02, 0.02]))) == SKIP
 
 
-class _Scripted:
+class _Scripted(Policy):
     """A stand-in learned policy: plays a fixed list of plans, then skips."""
 
-    name, needs_observation, uses_tiles = "scripted", False, True
+    name = "scripted"
 
     def __init__(self, plans):
         self.plans = plans
@@ -304,7 +305,7 @@ def test_a_policy_with_a_cell_map_runs_on_any_grid_and_zooms_where_its_best_cell
 def test_scope_detect_gives_the_policy_one_thread_beside_the_video_and_two_without(tmp_path, flags, threads):
     from scopecli import cli
 
-    ctx = cli.detect.make_context("detect", ["clip.mp4", "-o", str(tmp_path), *flags])
+    ctx = cli.detect.make_context("detect", ["clip.mp4", "-o", str(tmp_path), "--policy", "scopenet", *flags])
     _, options = cli.split_options({k: v for k, v in ctx.params.items() if k not in ("inputs", "output", "quiet")})
     stages, _ = cli.DetectJob(options, frozenset(), tmp_path).stages()
     policy = stages.make_policy()

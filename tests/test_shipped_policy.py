@@ -7,10 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from scopecli.api import DEFAULT_POLICY
 from scopecli.core.grid import TileGrid
-from scopecli.data.datasets import open_dataset
-from scopecli.data.synth import ProceduralScene, write_visdrone
 from scopecli.evaluate import runs as ev
 from scopecli.policies.registry import make_policy
 from scopecli.policies.scopenet import shipped_policy
@@ -29,20 +26,11 @@ def test_installed_policy_is_the_one_in_weights_export_and_matches_its_manifest(
     assert {"ideal", "yolox"} <= set(manifest["metrics"])
 
 
-def test_the_shipped_policy_is_the_default_and_loads_without_a_path():
-    assert DEFAULT_POLICY == "scopenet"
+def test_the_shipped_scopenet_loads_without_a_path():
     policy = make_policy("scopenet")
     assert (policy.rows, policy.cols) == (2, 3) and policy.obs_size == (640, 360)
     strip = TileGrid(1284, 377, 1, 2)  # it exports its cell map: it runs on any grid, no fallback
     assert policy.any_grid and policy.fit(strip) is strip and policy.fallback is None
-
-
-@pytest.fixture(scope="module")
-def unseen(tmp_path_factory):
-    """A procedural scene of a seed no shipped model trained on."""
-    root = tmp_path_factory.mktemp("unseen")
-    write_visdrone(root, "seed-9", ProceduralScene(1920, 1080, 60, seed=9, roads=True, frames_hint=150), 150, video=False)
-    return open_dataset(root)[0]
 
 
 @pytest.mark.slow

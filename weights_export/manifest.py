@@ -2,8 +2,10 @@
 
     python weights_export/manifest.py CHECKPOINT MODEL --script weights_export/vehicles.sh --bench bench.json
     python weights_export/manifest.py CHECKPOINT MODEL --script weights_export/scopenet.sh --eval ideal=eval.json ...
+    python weights_export/manifest.py RUN/scout.json MODEL --script weights_export/scout.sh --eval budgets=eval.json
 
-The checkpoint says which kind it is (detector or ScopeNet policy); `--bench` takes the JSON of
+The checkpoint says which kind it is (detector or ScopeNet policy; a scout run's scout.json,
+with the run's config.json and metrics.csv beside it); `--bench` takes the JSON of
 benchmarks/bench_detector.py, `--eval NAME=FILE` the eval.json that `scope eval -o` writes.
 `--weights` names the weights-only file that ships with a detector (model D's trunk), and
 `--output` where the manifest goes (default: beside MODEL, as MODEL's stem + .manifest.json).
@@ -90,6 +92,41 @@ def policy_fields(ckpt: dict, args: argparse.Namespace) -> dict:
             "metrics": {name: json.loads(Path(path).read_text()) for name, path in (e.split("=", 1) for e in args.eval)}}
 
 
+SCOUT_TRAIN = ["scope synth procedural scenes, seeds 1, 2, 3, 300 frames each, 1920x1080",
+               "scope synth procedural scene, seed 11, 200 frames, 3840x2160, 300 vehicles",
+               "scope synth fly-overs over the dji/DJI_0005 frames 0041, 0099, 0147 and 0203, 300 frames each, 1920x1080"]
+SCOUT_VAL = ["scope synth procedural scene, seed 5, 300 frames, 1920x1080",
+             "scope synth procedural scene, seed 15, 200 frames, 3840x2160, 300 vehicles",
+             "scope synth fly-over over the dji/DJI_0005 frame 0118, 300 frames"]
+SCOUT_HELD_OUT = ["scope synth procedural scenes, seeds 7 and 8 (1920x1080) and 17 (3840x2160)",
+                  "scope synth fly-over over the dji/DJI-00760 frame 00021 (another drone video)",
+                  "kit-ais/MunichStreet02 (real consecutive frames)"]
+
+
+def scout_manifest(args: argparse.Namespace) -> dict:
+    """A scout network: its run's config, rounds and choice, and the held-out budget tables."""
+    run = args.checkpoint.parent
+    model = json.loads(args.model.read_text())
+    meta = model["meta"]
+    return {
+        "file": args.model.name, "sha256": hashlib.sha256(args.model.read_bytes()).hexdigest(),
+        "bytes": args.model.stat().st_size, "made_by": commands(args.script), "script": args.script.name,
+        "interface": model["interface"], "features": model["features"],
+        "network": f"{len(model['layers']) - 1} hidden ReLU layers of {len(model['layers'][0][1])} units, "
+                   "standardised features in, log(1 + untracked vehicles in the tile) out",
+        "look_threshold": model["threshold"], "chosen_round": meta["round"], "validation_gain": meta["gain"],
+        "thresholds_tried": meta["thresholds"], "records": meta["samples"],
+        "rounds": (run / "metrics.csv").read_text().splitlines(),
+        "data": {"train": SCOUT_TRAIN, "validation": SCOUT_VAL, "held_out": SCOUT_HELD_OUT,
+                 "split": "by scene and source: held-out seeds, another drone video's frame and a real sequence; the "
+                          "round and threshold were chosen on the validation split", "attribution": ATTRIBUTION},
+        "wall_time_s": meta["wall_s"], "hardware": "2 CPU cores, torch CPU build",
+        "hyperparameters": {k: v for k, v in json.loads((run / "config.json").read_text()).items()
+                            if k not in ("data", "val", "output")},
+        "metrics": {name: json.loads(Path(path).read_text()) for name, path in (e.split("=", 1) for e in args.eval)},
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("checkpoint", type=Path)
@@ -100,6 +137,11 @@ def main() -> None:
     parser.add_argument("--weights", type=Path, help="detector: the weights-only file shipped beside it (model D's trunk)")
     parser.add_argument("--output", type=Path, help="where the manifest goes (default: beside MODEL)")
     args = parser.parse_args()
+    target = args.output or args.model.with_name(args.model.stem + ".manifest.json")
+    if args.checkpoint.suffix == ".json":
+        target.write_text(json.dumps(scout_manifest(args), indent=1) + "\n")
+        print(target)
+        return
     ckpt = torch.load(args.checkpoint, map_location="cpu", weights_only=False)
     cfg = ckpt["config"]
     detector = ckpt.get("kind") == "detector"
@@ -119,7 +161,6 @@ def main() -> None:
                         "split": "by source and sequence: no frame of a held-out sequence or still was seen in training; "
                                  "the checkpoint was chosen on the validation split",
                         "attribution": ATTRIBUTION}
-    target = args.output or args.model.with_name(args.model.stem + ".manifest.json")
     target.write_text(json.dumps(manifest, indent=1) + "\n")
     print(target)
 

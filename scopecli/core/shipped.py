@@ -8,6 +8,7 @@ from scopecli.core.errors import ScopeError
 
 DETECTOR = "vehicles.onnx"  # the aerial-vehicle detector in weights_export/, installed as scopecli.weights
 POLICY = "scopenet.onnx"  # the trained policy beside it, when one ships
+SCOUT = "scout.json"  # the scout policy's network (`policies.scout`), when one ships
 TRUNK = "vehicle-net.pt"  # the compact detector's weights: the frozen trunk of model D (the shipped policy's)
 
 

@@ -27,16 +27,23 @@ class IdealDetector:
     tracker then carries them (marked, unscored), as in the ideal world (`data.ideal`).
 
     With `cost`, a real detector also runs on every crop, its answer discarded: the compute of
-    that detector with a perfect answer, for speed measurements at a known object count.
+    that detector with a perfect answer, for speed measurements at a known object count. With
+    `recall` (a `data.ideal.SizeRecall`), each true box is found only with a real detector's
+    recall at its size: zooms fail as they would with that detector.
     """
 
-    def __init__(self, truth: list[FrameTruth], policy: LastPlan, cost: Callable | None = None) -> None:
-        self.truth, self.policy, self.cost = truth, policy, cost
+    def __init__(self, truth: list[FrameTruth], policy: LastPlan, cost: Callable | None = None,
+                 recall=None, seed: int = 0) -> None:
+        self.truth, self.policy, self.cost, self.recall = truth, policy, cost, recall
+        self.rng = np.random.default_rng(seed)
 
     def __call__(self, crops: list[np.ndarray]) -> list[Detections]:
         if self.cost is not None:
             self.cost(crops)
         t = self.truth[self.policy.index]
-        found = [t.crop(region(self.policy.grid, k)) for k in self.policy.last]
+        rects = [region(self.policy.grid, k) for k in self.policy.last]
+        found = [t.crop(rect) for rect in rects]
+        if self.recall is not None:
+            found = [f[self.recall.finds(rect, self.rng)(f.xyxy)] for f, rect in zip(found, rects)]
         return [Detections(np.concatenate([f.xyxy, f.ignore]), np.ones(len(f.xyxy) + len(f.ignore)),
                            np.zeros(len(f.xyxy) + len(f.ignore))) for f in found]

@@ -6,6 +6,10 @@
   detection inside one counts as neither hit nor false positive.
 - `per_class_ap50`: AP@0.5 per category, where the detector names the dataset's categories.
 - `mot_metrics`: MOTA and IDF1 by motmetrics, on IoU >= 0.5; `hota`: HOTA, DetA, AssA.
+- `tracked` and `discovery`: which true objects a track covers (IoU >= 0.5) frame by frame,
+  the share of object-frames covered (with the ideal detector: the policy's recall through
+  the real tracker), and how many frames each object waits from its first labelled frame to
+  its first covered one.
 - `best_f1_threshold` and `recall_by_size`: a detector's calibration and where it fails.
 """
 
@@ -234,3 +238,36 @@ def hota(truth: list[list[FrameTruth]], predictions: list[list[Detections]]) -> 
 
 
 # --- running policies over sequences -------------------------------------------------------
+
+
+def covered(t: FrameTruth, p: Detections, iou: float = 0.5) -> np.ndarray:
+    """Which of a frame's true objects some track overlaps by at least `iou`."""
+    if not len(t.xyxy) or not len(p):
+        return np.zeros(len(t.xyxy), bool)
+    return boxes.iou(t.xyxy, p.xyxy).max(1) >= iou
+
+
+def discovery(truth: list[list[FrameTruth]], predictions: list[list[Detections]]) -> dict[str, float]:
+    """The share of true object-frames a track covers (`tracked`), and the discovery latency:
+    per object (its id, per sequence), the frames from its first labelled frame to the first
+    frame a track covers it; an object never covered waits until its last labelled frame, one
+    past it (its wait is then longer than its life, as the policy made it). Median and 90th
+    percentile over objects (`latency_median`, `latency_p90`)."""
+    hits = total = 0
+    waits: list[int] = []
+    for seq_truth, seq_pred in zip(truth, predictions):
+        first: dict[int, int] = {}
+        found: dict[int, int] = {}
+        last: dict[int, int] = {}
+        for i, (t, p) in enumerate(zip(seq_truth, seq_pred)):
+            hit = covered(t, p)
+            hits, total = hits + int(hit.sum()), total + len(hit)
+            for obj, h in zip(t.ids.tolist(), hit.tolist()):
+                first.setdefault(obj, i)
+                last[obj] = i
+                if h:
+                    found.setdefault(obj, i)
+        waits += [found.get(obj, last[obj] + 1) - start for obj, start in first.items()]
+    w = np.array(waits or [0], np.float64)
+    return {"tracked": hits / total if total else 1.0, "latency_median": float(np.median(w)),
+            "latency_p90": float(np.percentile(w, 90))}

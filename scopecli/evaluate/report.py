@@ -55,6 +55,12 @@ def recall_columns(thresholds=CONTAINMENT_THRESHOLDS) -> list[tuple[str, str, st
            [(f"recall@{c:.1f}", f"recall @{c:.1f}", ".3f") for c in thresholds]
 
 
+BUDGET_COLUMNS = [("sequence", "sequence", ""), ("budget", "budget", "g"), ("policy", "policy", ""),
+                  ("detector_calls_per_frame", "calls / frame", ".3f"), ("AP50", "AP@0.5", ".3f"), ("MOTA", "MOTA", ".3f"),
+                  ("HOTA", "HOTA", ".3f"), ("latency_median", "discovery median", ".0f"),
+                  ("latency_p90", "discovery p90", ".0f"), ("ideal_tracked", "ideal-detector recall", ".3f"),
+                  ("oracle_tracked", "oracle's", ".3f"), ("gap_closed", "gap closed", ".2f")]
+
 RESULT_COLUMNS = [c for c in PIPELINE_COLUMNS
                   if c[0] in ("policy", "AP50", "AP50_per_class", "AP", "MOTA", "IDF1", "HOTA", "DetA", "AssA")]
 
@@ -78,6 +84,19 @@ def csv_text(table: list[dict]) -> str:
     writer.writeheader()
     writer.writerows(table)
     return buffer.getvalue()
+
+
+def budget_text(rows: list[dict], setting: str) -> str:
+    """The table of `scope eval --budgets`."""
+    return "\n".join([f"Budgets ({setting}; discovery in frames from a vehicle's first labelled frame to its first "
+                      "tracked one; recall of object-frames with the ideal detector and the real tracker):", "",
+                      markdown(rows, BUDGET_COLUMNS)])
+
+
+def save_budgets(output: Path, rows: list[dict]) -> None:
+    """budgets.csv and eval.json's `budgets`."""
+    write_atomic(output / "budgets.csv", csv_text(rows))
+    write_atomic(output / "eval.json", json.dumps(json_safe({"budgets": rows}), indent=2, allow_nan=False) + "\n")
 
 
 def save(output: Path, rows: list[dict], recall: list[dict], thresholds: list[float], notes: list[str]) -> None:

@@ -6,6 +6,10 @@
   becomes tracked when a zoom contains it (containment threshold) and stays tracked while
   in view; ignore regions are neither scored nor charged.
 - `RealTracked`: what the oracle baseline (`policies.baselines`) reads of a real tracker.
+- `budget_rows`: policies held to each of several budgets (detector calls a frame) against
+  round-robin at the same budget, per sequence: accuracy, discovery latency and, with the
+  ideal detector and the real tracker, the share of object-frames tracked beside the
+  oracle's at that budget.
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ from scopecli.core.truth import FrameTruth
 from scopecli.data.datasets import Sequence
 from scopecli.data.ideal import IdealTracker
 from scopecli.detectors.ideal import IdealDetector
-from scopecli.evaluate.metrics import coco_ap, mot_metrics, per_class_ap50
+from scopecli.evaluate.metrics import coco_ap, discovery, mot_metrics, per_class_ap50
 from scopecli.policies import observation
 from scopecli.policies.base import Policy, Recording
 from scopecli.policies.registry import Spec, make_policy
@@ -158,7 +162,9 @@ def recall_rows(seqs: list[Sequence], specs: list[str], grid_of: Callable, obs_s
     """Ideal-detector, ideal-tracker recall per policy: the learned ones given, then the fixed
     tile schedules given (round-robin, interval), round-robin and random at the learned policy's
     key-frame ratio (25% without one), then the oracle; `grid_of(spec)` is each one's grid."""
-    learned = [s for s in specs if Spec.parse(s).learned]
+    # a policy that reads the real tracker has no ideal world to read: `budget_rows` measures it
+    learned = [s for s in specs if Spec.parse(s).learned
+               and not make_eval_policy(s, None, 0.25, policy_options).reads_tracker]
     schedules = [s for s in specs if Spec.parse(s).name in ("round-robin", "interval")]
     rows: list[dict[str, object]] = []
     added: dict[str, float] = {}  # spec -> its key-frame ratio: each policy is one row
@@ -198,3 +204,51 @@ def recall_rows(seqs: list[Sequence], specs: list[str], grid_of: Callable, obs_s
     return rows
 
 
+
+
+BUDGET_BASELINE = "round-robin"  # what `budget_rows` compares every policy with, at the same budget
+
+
+def budget_rows(seqs: list[Sequence], specs: list[str], budgets: list[float], detector, make_tracker: Callable,
+                grid_of: Callable, obs_size, policy_options: dict) -> list[dict[str, object]]:
+    """For each budget, each policy of `specs` and round-robin under it, per sequence and
+    pooled (`all`): calls a frame, AP@0.5, MOTA, HOTA and discovery latency with `detector`;
+    the share of object-frames tracked with the ideal detector (`ideal_tracked`), and the
+    oracle's at the same budget; `gap_closed`, the share of round-robin's gap to the oracle
+    the policy closes there."""
+    from scopecli import pipeline
+
+    rows: list[dict[str, object]] = []
+    groups = [(s.name, [s]) for s in seqs] + ([("all", seqs)] if len(seqs) > 1 else [])
+    for budget in budgets:
+        options = {**policy_options, "budget": budget}
+        runs: dict[tuple[str, str], tuple[PolicyRun | None, PolicyRun]] = {}
+        for spec in [*specs, BUDGET_BASELINE, "oracle"]:
+            for seq in seqs:
+                real = None if spec == "oracle" else run_policy([seq], spec, detector, make_tracker, grid_of(spec),
+                                                                obs_size, policy_options=options)
+                ideal = run_policy([seq], spec, None, make_tracker, grid_of(spec), obs_size, policy_options=options)
+                runs[spec, seq.name] = real, ideal
+        for group, members in groups:
+            truth = [s.truth for s in members]
+            oracle = discovery(truth, [runs["oracle", s.name][1].tracks[0] for s in members])["tracked"]
+            baseline = None
+            for spec in [BUDGET_BASELINE, *specs]:
+                real = [runs[spec, s.name][0] for s in members]
+                tracks = [r.tracks[0] for r in real]
+                stats = pipeline.RunStats()
+                for r in real:
+                    stats.add(r.stats)
+                ideal = discovery(truth, [runs[spec, s.name][1].tracks[0] for s in members])["tracked"]
+                acc = accuracy(real[0].name, tracks, members)
+                row = {"sequence": group, "budget": budget, "policy": real[0].name,
+                       "detector_calls_per_frame": stats.summary()["detector_calls_per_frame"],
+                       "AP50": acc["AP50"], "MOTA": acc["MOTA"], "HOTA": acc["HOTA"],
+                       **{k: v for k, v in discovery(truth, tracks).items() if k != "tracked"},
+                       "ideal_tracked": ideal, "oracle_tracked": oracle}
+                if baseline is None:
+                    baseline = ideal
+                gap = oracle - baseline
+                row["gap_closed"] = (ideal - baseline) / gap if gap > 1e-9 else float("nan")
+                rows.append(row)
+    return rows

@@ -2,9 +2,12 @@
 
 A policy has `needs_observation`, `fit(grid)`, `reset(grid)`, `new_scene()` and
 `__call__(frame_index, observation) -> plan`, where a plan is a tuple of tile indices
-(`FULL_FRAME` for the whole frame downsampled); the empty tuple skips detection. A new
-policy is a subclass with a `plan` method, in its own module, plus one entry in
-`registry.POLICIES`.
+(`FULL_FRAME` for the whole frame downsampled); the empty tuple skips detection. Its
+observation is the downsampled frame with marks (`needs_observation`), the run's `Tracker`
+itself (`reads_tracker`: its tracks and camera motion, at no cost), or None. After the floor
+has settled a frame's plan it tells the policy what was looked at (`looked`), and when it
+must spend a look the policy did not ask for, asks for its `best` tile. A new policy is a
+subclass with a `plan` method, in its own module, plus one entry in `registry.POLICIES`.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ class Policy:
 
     name = "policy"
     needs_observation = False
+    reads_tracker = False
     uses_tiles = True
     fallback: Policy | None = None  # the fixed schedule running in this policy's place, if any (`Floor`)
 
@@ -43,6 +47,14 @@ class Policy:
     def plan(self, frame_index: int, observation: np.ndarray | None) -> Plan:
         raise NotImplementedError
 
+    def looked(self, frame_index: int, plan: Plan) -> None:
+        """What was looked at on this frame, the floor's looks included."""
+
+    def best(self) -> int | None:
+        """The tile this policy would look at on the frame it last planned, had it to look (None:
+        no preference; the floor then takes the tile it has looked at least recently)."""
+        return None
+
 
 class Recording(Policy):
     """Wraps a policy to remember the frame it last planned for and its plan: the detector is
@@ -52,6 +64,7 @@ class Recording(Policy):
     def __init__(self, inner: Policy, observe: bool = False) -> None:
         self.inner, self.name, self.observe = inner, inner.name + ("+obs" if observe else ""), observe
         self.needs_observation, self.uses_tiles = inner.needs_observation or observe, inner.uses_tiles
+        self.reads_tracker = inner.reads_tracker
         self.last: Plan = SKIP
         self.index = -1
 

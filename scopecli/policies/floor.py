@@ -1,8 +1,10 @@
-"""The floor under a learned policy: never worse than the fixed schedule it replaces."""
+"""The floor under a learned policy: never worse than the fixed schedule it replaces; and
+the budget that holds a learned policy to a number of detector calls a frame."""
 
 from __future__ import annotations
 
 import logging
+import math
 
 import numpy as np
 
@@ -19,6 +21,27 @@ log = logging.getLogger("scope")
 # the largest gap, 24 frames, that keeps the weakest one at round-robin:4's recall
 # (benchmarks/bench_floor.py; README, "The floor").
 LOOK_EVERY = 4
+# The budget of a policy that runs on one unless given another (scout), in detector calls a
+# frame: round-robin:4's.
+DEFAULT_BUDGET = 0.25
+# Under a budget of B calls a frame, round-robin at B looks at each of n tiles every n/B
+# frames; the floor lets a tile wait BUDGET_SLACK times that before it is looked at whatever
+# the policy wants, so that the policy can spend up to half of its looks where it chooses.
+BUDGET_SLACK = 2.0
+# Looks the budget lets a policy save up and spend in a row: one saved look, so it can look
+# on the frame something appears rather than on the schedule's, and no long run of calls.
+BURST = 2.0
+
+
+def parse_budgets(text: str) -> list[float]:
+    """`0.05,0.1,0.25` as budgets; anything else (empty, a word, outside (0, 1]) is a ValueError."""
+    try:
+        values = [float(b) for b in text.split(",") if b.strip()]
+    except ValueError:
+        values = []
+    if not values or not all(0 < b <= 1 for b in values):
+        raise ValueError(f"{text!r}: comma-separated detector calls a frame, each in (0, 1], e.g. 0.05,0.1,0.25")
+    return values
 
 
 class Floor(Policy):
@@ -55,12 +78,29 @@ class Floor(Policy):
        tracker ending its tracks at each cut: 0.104 AP@0.5 without this look, 0.269 with
        it, against 0.274 for full-frame.
 
+    4. **A budget** (`budget`, detector calls a frame). Every look is paid for from an
+       account that gains `budget` a frame; there is no look without a whole call in it, so
+       a run's calls a frame stay at the budget on any footage and grid (the floor's looks
+       and the looks at a cut are paid for too: at a cut every tile falls due at once, and
+       they come in turn). A paid look goes to the tile longest overdue (unvisited for the
+       gap, by default `BUDGET_SLACK` times the n/budget frames of round-robin at that
+       budget), else where the policy asks; when the account holds `BURST` calls and the
+       policy asks for nothing, it goes to the policy's `best` tile, or without one to the
+       tile looked at least recently. Frames the policy was not made for (1.) get
+       round-robin at the budget's interval. A policy that sees nothing thus
+       becomes round-robin at the budget; one that looks where things are spends its calls
+       there, in its own time. The account starts full, so the first frame is looked at
+       (nothing is tracked yet) and N frames make at most 2 + budget x (N - 1) calls.
+
     The learned policy's own attributes (model path, grid, observation size) read through.
     """
 
-    def __init__(self, inner: Policy, gap: int | None, detector_input: tuple[int, int] = DETECTOR_INPUT) -> None:
+    def __init__(self, inner: Policy, gap: int | None, detector_input: tuple[int, int] = DETECTOR_INPUT,
+                 budget: float | None = None) -> None:
         self.inner, self.gap, self.name, self.detector_input = inner, gap, inner.name, detector_input
+        self.budget = budget
         self.needs_observation, self.uses_tiles = inner.needs_observation, inner.uses_tiles
+        self.reads_tracker = inner.reads_tracker
 
     def __getattr__(self, name: str) -> object:
         if name == "inner":  # not set yet: no recursion
@@ -90,23 +130,31 @@ class Floor(Policy):
             return grid
         rows, cols = grid_for(grid.width, grid.height, self.detector_input)
         auto = TileGrid(grid.width, grid.height, rows, cols)
-        self.fallback = RoundRobin(4)
+        self.fallback = RoundRobin(4 if self.budget is None else max(1, round(1 / self.budget)))
         log.warning(f"the {self.name} policy does not suit these frames ({reason}): "
-                    f"round-robin:4 on a {rows}x{cols} grid instead")
+                    f"{self.fallback.name} on a {rows}x{cols} grid instead")
         return auto
 
     def reset(self, grid: TileGrid) -> None:
         super().reset(grid)
         self.scene_look = False
         self.needs_observation = self.fallback is None and self.inner.needs_observation
+        self.reads_tracker = self.fallback is None and self.inner.reads_tracker
         if self.fallback is not None:
             self.fallback.reset(grid)
             return
         self.inner.reset(grid)
         n = len(grid)
-        self.effective_gap = max(self.gap or LOOK_EVERY * n, n)
-        # tile k is first due at frame k * gap / n
-        self.last_look = np.array([k * self.effective_gap // n - self.effective_gap for k in range(n)])
+        if self.budget is None:
+            self.effective_gap = max(self.gap or LOOK_EVERY * n, n)
+        else:  # gap 0: the budget alone, no tile's look forced
+            self.effective_gap = math.inf if self.gap == 0 else self.gap or math.ceil(BUDGET_SLACK * n / self.budget)
+            # full at the first frame, which is looked at (nothing is tracked yet): a run of N
+            # frames makes at most 2 + budget x (N - 1) calls
+            self.account = BURST - self.budget
+        # tile k is first due at frame k * gap / n (under a budget, tile 0 is the oldest)
+        period = self.effective_gap if self.budget is None else n / self.budget
+        self.last_look = np.array([k * period // n - period for k in range(n)])
 
     def new_scene(self) -> None:
         self.scene_look = True
@@ -119,19 +167,47 @@ class Floor(Policy):
             plan = self.fallback(frame_index, observation)
             return tuple(range(len(self.grid))) if everywhere else plan
         plan = self.inner(frame_index, observation)  # it sees the new scene's first frame too
-        if everywhere:
+        n = len(self.grid)
+        if self.budget is not None:
+            plan = self._paid(frame_index, plan, everywhere)
+        elif everywhere:
             # every tile seen; their clocks staggered again, tile k due (k + 1) * gap / n frames
             # on, so that a policy that never zooms goes on as round-robin, each tile within the
             # gap (all clocks at this frame would bunch the looks a gap later, and the floor's
             # one look a frame would keep the last tiles waiting longer than the gap)
-            n = len(self.grid)
-            self.last_look = frame_index + (np.arange(n) + 1) * self.effective_gap // n - self.effective_gap
-            return tuple(range(n))
-        stale = frame_index - self.last_look
-        oldest = int(np.argmax(stale))
-        if stale[oldest] >= self.effective_gap and oldest not in plan:
-            plan = (*plan, oldest)
+            plan = tuple(range(n))
+        else:
+            stale = frame_index - self.last_look
+            oldest = int(np.argmax(stale))
+            if stale[oldest] >= self.effective_gap and oldest not in plan:
+                plan = (*plan, oldest)
         for k in plan:
             if k >= 0:
                 self.last_look[k] = frame_index
+        if everywhere and self.budget is None:
+            self.last_look = frame_index + (np.arange(n) + 1) * self.effective_gap // n - self.effective_gap
+        self.inner.looked(frame_index, plan)
         return plan
+
+    def _paid(self, frame_index: int, wanted: Plan, everywhere: bool) -> Plan:
+        """This frame's look under the budget (see 4. above): at most one, paid for."""
+        if everywhere and math.isfinite(self.effective_gap):  # every tile overdue, tile 0 the oldest
+            self.last_look = frame_index - self.effective_gap - len(self.grid) + np.arange(len(self.grid))
+        # never above BURST + budget: a full account is spent below; rounded, so that 0.2 a frame
+        # makes a whole call in exactly 5 frames, not 6
+        self.account = round(self.account + self.budget, 9)
+        if self.account < 1.0:
+            return ()
+        stale = frame_index - self.last_look
+        oldest = int(np.argmax(stale))
+        if stale[oldest] >= self.effective_gap:
+            chosen = oldest
+        elif wanted:
+            chosen = wanted[0]
+        elif self.account >= BURST:
+            best = self.inner.best()
+            chosen = oldest if best is None else best
+        else:
+            return ()
+        self.account -= 1.0
+        return (chosen,)

@@ -2,20 +2,23 @@
 and config files all go through `make_policy`.
 
 A name is `NAME` or `NAME:ARG` ("round-robin:4", "scopenet:0.7"). Eval-only baselines (the
-oracle and random) need the ground truth and are refused by `scope detect`.
+oracle and random) need the ground truth and are refused by `scope detect`. A budget
+(`--budget B`, detector calls a frame) holds a learned policy, round-robin without an
+interval and the oracle to B through their floor (`floor.Floor`); a schedule whose cost is
+fixed refuses one.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from scopecli.core.defaults import DETECTOR_INPUT
 from scopecli.core.errors import ScopeError
 from scopecli.policies.base import Policy
 from scopecli.policies.baselines import OraclePolicy, RandomPolicy
-from scopecli.policies.floor import Floor
+from scopecli.policies.floor import DEFAULT_BUDGET, Floor
 from scopecli.policies.schedules import FullFrame, RoundRobin, Tiles
 
 
@@ -50,6 +53,15 @@ class Spec:
             raise ScopeError(f"policy {self.text!r}: the interval must be a positive integer")
         return int(self.arg)
 
+    def positive(self, what: str, example: str) -> float:
+        try:
+            value = float(self.arg)
+        except ValueError:
+            value = float("nan")
+        if not value > 0:
+            raise ScopeError(f"policy {self.text!r}: {what} must be a positive number, e.g. {example}")
+        return value
+
     def probability(self, what: str, example: str) -> float:
         try:
             value = float(self.arg)
@@ -69,8 +81,17 @@ class Options:
     max_look_gap: int | None = None  # the floor's look gap in frames (None: LOOK_EVERY per tile; 0: no floor)
     detector_input: tuple[int, int] = DETECTOR_INPUT
     threads: int = 0  # the policy's onnxruntime threads (0: scopenet.POLICY_THREADS)
+    budget: float | None = None  # detector calls a frame (None: scout's default, the others none)
     view: object = None  # eval only: the ground truth's view of what is tracked (the oracle's)
     reference_ratio: float = 0.25  # eval only: the key-frame ratio of `random` without one
+
+
+def _floored(learned: Policy, o: Options) -> Policy:
+    """A learned policy on its floor, under the budget if there is one; gap 0 and no budget:
+    the policy alone."""
+    if o.max_look_gap == 0 and o.budget is None:
+        return learned
+    return Floor(learned, o.max_look_gap, o.detector_input, o.budget)
 
 
 def _scopenet(spec: Spec, o: Options) -> Policy:
@@ -80,8 +101,32 @@ def _scopenet(spec: Spec, o: Options) -> Policy:
     if model is None:
         raise ScopeError("policy 'scopenet' needs a model: pass --policy-model policy.onnx (none ships with this installation)")
     threshold = spec.probability("the skip threshold", "scopenet:0.7") if spec.arg else SKIP_THRESHOLD
-    learned = ScopeNetPolicy(model, o.providers, threshold, o.threads)
-    return learned if o.max_look_gap == 0 else Floor(learned, o.max_look_gap, o.detector_input)
+    return _floored(ScopeNetPolicy(model, o.providers, threshold, o.threads), o)
+
+
+def _scout(spec: Spec, o: Options) -> Policy:
+    from scopecli.policies.scout import ScoutPolicy, shipped_scout
+
+    model = o.model or shipped_scout()
+    if model is None:
+        raise ScopeError("policy 'scout' needs a model: pass --policy-model scout.json (none ships with this installation)")
+    threshold = spec.positive("the look threshold (untracked vehicles)", "scout:2") if spec.arg else None
+    return _floored(ScoutPolicy(model, threshold), replace(o, budget=o.budget or DEFAULT_BUDGET))
+
+
+def _round_robin(spec: Spec, o: Options) -> Policy:
+    """`round-robin:N` a key-frame every N frames; `round-robin` under a budget, as often as it
+    allows (the floor's order, with a policy that asks for nothing); else every frame."""
+    if o.budget is not None and spec.arg is None:
+        return Floor(_Nothing(), 0, o.detector_input, o.budget)
+    return RoundRobin(every=spec.every(1))
+
+
+class _Nothing(Policy):
+    name = "round-robin"
+
+    def plan(self, frame_index: int, observation: object) -> tuple[int, ...]:
+        return ()
 
 
 def _fixed(make: Callable[[], Policy]) -> Callable[[Spec, Options], Policy]:
@@ -96,33 +141,45 @@ class Entry:
     usage: str  # the name as the help lists it
     build: Callable[[Spec, Options], Policy]
     eval_only: bool = False
+    budgeted: bool = False  # takes a budget
 
 
 POLICIES: dict[str, Entry] = {
-    "scopenet": Entry("scopenet[:P]", _scopenet),
+    "scout": Entry("scout[:T]", _scout, budgeted=True),
+    "scopenet": Entry("scopenet[:P]", _scopenet, budgeted=True),
     "full-frame": Entry("full-frame", _fixed(FullFrame)),
     "tiles": Entry("tiles", _fixed(Tiles)),
     "tiles+full": Entry("tiles+full", _fixed(lambda: Tiles(with_full_frame=True))),
     "interval": Entry("interval:N", lambda spec, o: Tiles(every=spec.every(None))),
-    "round-robin": Entry("round-robin[:N]", lambda spec, o: RoundRobin(every=spec.every(1))),
-    "oracle": Entry("oracle", lambda spec, o: OraclePolicy(o.view), eval_only=True),
+    "round-robin": Entry("round-robin[:N]", _round_robin, budgeted=True),
+    "oracle": Entry("oracle", lambda spec, o: OraclePolicy(o.view) if o.budget is None else
+                    Floor(OraclePolicy(o.view), 0, o.detector_input, o.budget), eval_only=True, budgeted=True),
     "random": Entry("random[:RATIO]", lambda spec, o: RandomPolicy(
         spec.probability("the key-frame ratio", "random:0.25") if spec.arg else o.reference_ratio), eval_only=True),
 }
-LEARNED = {"scopenet"}
+LEARNED = {"scopenet", "scout"}
 POLICY_NAMES = tuple(e.usage for e in POLICIES.values() if not e.eval_only)
 
 
 def make_policy(spec: str, model: str | Path | None = None, providers: list[str] | None = None,
                 max_look_gap: int | None = None, detector_input: tuple[int, int] = DETECTOR_INPUT, threads: int = 0,
-                **eval_only: object) -> Policy:
+                budget: float | None = None, **eval_only: object) -> Policy:
     """Build a policy from its command-line name (see POLICY_NAMES); a learned one stands on
-    a `Floor` with this look gap in frames (None: `LOOK_EVERY` per tile; 0: no floor, the
-    learned policy alone) and its onnxruntime `threads` (0: `scopenet.POLICY_THREADS`).
-    The eval-only baselines are built only when their `view` (oracle) or `reference_ratio`
-    (random) is passed."""
+    a `Floor` with this look gap in frames (None: the default; 0: no forced looks, and without
+    a budget the learned policy alone), under `budget` detector calls a frame (None: scout's
+    `DEFAULT_BUDGET`, none for the others), with its onnxruntime `threads` (0:
+    `scopenet.POLICY_THREADS`). The eval-only baselines are built only when their `view`
+    (oracle) or `reference_ratio` (random) is passed."""
     parsed = Spec.parse(spec)
     entry = POLICIES.get(parsed.name)
     if entry is None or (entry.eval_only and not eval_only):
         raise ScopeError(f"unknown policy {spec!r}; choose one of {', '.join(POLICY_NAMES)}")
-    return entry.build(parsed, Options(model, providers, max_look_gap, detector_input, threads, **eval_only))
+    if budget is not None:
+        if not 0 < budget <= 1:
+            raise ScopeError(f"--budget {budget:g}: detector calls a frame must be above 0 and at most 1 (a tile a "
+                             "frame), e.g. 0.1; for more, --policy interval:N or tiles")
+        if not entry.budgeted or (parsed.name == "round-robin" and parsed.arg is not None):
+            raise ScopeError(f"--budget: policy {spec!r} has a fixed cost; a budget holds "
+                             f"{', '.join(k for k, e in POLICIES.items() if e.budgeted and not e.eval_only)} "
+                             "(round-robin without an interval)")
+    return entry.build(parsed, Options(model, providers, max_look_gap, detector_input, threads, budget, **eval_only))

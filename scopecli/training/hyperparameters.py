@@ -113,7 +113,42 @@ class DetectorConfig:
     resume: str = _h("checkpoint to continue from", "", file=True)
 
 
-TARGETS = {"scopenet": TrainConfig, "detector": DetectorConfig}  # `scope train --target`
+@dataclass
+class ScoutConfig:
+    """Hyperparameters of `scope train --target scout`; each is an option and a YAML key."""
+
+    data: tuple[str, ...] = _h("annotated sequences, fully labelled (repeatable)", ())
+    output: str = _h("run folder: each round's network, metrics.csv, scout.json", "runs/scout")
+    val: tuple[str, ...] = _h("fully labelled sequences the round and the look threshold are chosen on; keep them "
+                              "apart from --data and from the sets you report on (repeatable)", ())
+    budgets: str = _h("detector calls a frame the rounds act under and validation scores, comma-separated",
+                      "0.05,0.1,0.25")
+    rounds: int = _h("rounds of acting and fitting: the first acts at random, each later one with the last network",
+                     3, least=1)
+    explore: float = _h("share of a later round's looks sent to a random tile", 0.2)
+    hidden: int = _h("units of each hidden layer", 32, least=1)
+    layers: int = _h("hidden layers", 2, least=0)
+    epochs: int = _h("passes over the records per fit", 20, least=1)
+    batch: int = _h("records per Adam step", 256, least=1)
+    lr: float = _h("Adam learning rate", 3e-3)
+    zoom_recall: str = _h("how zooms fail: 'shipped' (the shipped detector's recall by size, measured on --data), a "
+                          "detector ONNX file, or 'ideal'", "shipped")
+    categories: str = _h("dataset categories that count as objects, comma-separated (default: all)", "")
+    seed: int = _h("random seed", 0)
+    threads: int = _h("torch threads (0: torch's default)", 0, least=0)
+
+    def budget_list(self) -> list[float]:
+        from scopecli.policies.floor import parse_budgets
+
+        try:
+            return parse_budgets(self.budgets)
+        except ValueError as exc:
+            raise ValueError(f"--budgets {exc}") from None
+
+
+TARGETS = {"scopenet": TrainConfig, "detector": DetectorConfig, "scout": ScoutConfig}  # `scope train --target`
+# the module of each target's trainer, whose `train(config, quiet)` runs it
+TRAINERS = {"scopenet": "train_policy", "detector": "train_detector", "scout": "train_scout"}
 
 
 def fields_by_target() -> dict[str, dict[str, dataclasses.Field]]:

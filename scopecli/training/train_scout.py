@@ -1,0 +1,196 @@
+"""`scope train --target scout`: the scout policy's network, by imitation of the ground truth,
+read top to bottom.
+
+1. Every training sequence runs through the real pipeline and the real tracker, zooms
+   answered by the ground truth inside them at the shipped detector's recall by size
+   (`--zoom-recall`), under each budget of `--budgets`. On every frame the scout's features
+   of every tile (`policies.scout.TileFeatures`) are recorded beside the target: how many
+   true vehicles in that tile no track covers (IoU < 0.5), the number a look there would
+   catch. The first round acts at random under the budget; each later round acts with the
+   network the round before fitted, so the states it learns from are the states it causes
+   (DAgger).
+2. After each round the network is fitted on all the rounds' records (Adam, squared error on
+   log(1 + count)).
+3. Each round's network is scored on the `--val` sequences: the share of true object-frames
+   tracked (IoU >= 0.5) at each budget, against round-robin at the same budget. The round
+   with the largest mean gain, and the look threshold that serves it best, are written as
+   `scout.json`; `metrics.csv` holds every round.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from scopecli import pipeline
+from scopecli.core import boxes
+from scopecli.core.errors import ScopeError
+from scopecli.data.datasets import open_dataset
+from scopecli.data.ideal import tile_counts
+from scopecli.detectors.ideal import IdealDetector
+from scopecli.evaluate.metrics import discovery
+from scopecli.policies.base import Policy, Recording
+from scopecli.policies.floor import Floor
+from scopecli.policies.registry import make_policy
+from scopecli.policies.scout import FEATURES, ScoutModel, ScoutPolicy, TileFeatures
+from scopecli.tracking.motion import FlowMotion
+from scopecli.tracking.tracker import Tracker
+from scopecli.training.hyperparameters import ScoutConfig
+from scopecli.training.train_policy import zoom_recall
+
+THRESHOLDS = (0.5, 1.0, 2.0, float("inf"))  # look thresholds tried on --val (inf: only the floor's looks)
+
+
+class Recorder(Policy):
+    """Acts as a scout (at random without a model) and records each frame's features and
+    targets."""
+
+    name = "scout"
+    reads_tracker = True
+
+    def __init__(self, truth: list, model: ScoutModel | None, rng: np.random.Generator, explore: float) -> None:
+        self.truth, self.model, self.rng, self.explore = truth, model, rng, explore
+        self.features = TileFeatures()
+        self.x: list[np.ndarray] = []
+        self.y: list[np.ndarray] = []
+
+    def reset(self, grid) -> None:
+        super().reset(grid)
+        self.features.reset(grid)
+
+    def plan(self, frame_index: int, tracker: Tracker) -> tuple[int, ...]:
+        x = self.features(tracker)
+        t = self.truth[frame_index]
+        untracked = t.xyxy[~_covered(t.xyxy, tracker.tracks.xyxy)]
+        self.x.append(x)
+        self.y.append(tile_counts(untracked, self.grid.tiles, 0.5).astype(np.float32))
+        explore = self.model is None or self.rng.random() < self.explore
+        worth = self.rng.random(len(x)) if explore else self.model.predict(x)
+        self.choice = int(np.argmax(worth))
+        return (self.choice,) if not explore and worth[self.choice] >= self.model.threshold else ()
+
+    def best(self) -> int:
+        return self.choice
+
+    def looked(self, frame_index: int, plan: tuple[int, ...]) -> None:
+        self.features.looked(plan)
+
+
+def _covered(truth_xyxy: np.ndarray, tracks_xyxy: np.ndarray) -> np.ndarray:
+    if not len(truth_xyxy) or not len(tracks_xyxy):
+        return np.zeros(len(truth_xyxy), bool)
+    return boxes.iou(truth_xyxy, tracks_xyxy).max(1) >= 0.5
+
+
+def run(seq, policy: Policy, recall, seed: int) -> list:
+    """One sequence through the real pipeline and tracker, zooms answered by the truth; the
+    tracks of each frame."""
+    recording = Recording(policy)
+    detector = IdealDetector(seq.truth, recording, recall=recall, seed=seed)
+    return [r.tracks for r in pipeline.results(seq.frames, seq.name, recording, detector, Tracker(FlowMotion()),
+                                               pipeline.GridSpec())]
+
+
+def fit(x: np.ndarray, y: np.ndarray, cfg: ScoutConfig, model_seed: int) -> ScoutModel:
+    """The MLP on standardised features, squared error on log(1 + untracked)."""
+    torch.manual_seed(model_seed)
+    mean, std = x.mean(0), x.std(0) + 1e-3
+    sizes = [len(FEATURES), *[cfg.hidden] * cfg.layers, 1]
+    layers = []
+    for a, b in zip(sizes[:-1], sizes[1:]):
+        layers += [torch.nn.Linear(a, b), torch.nn.ReLU()]
+    net = torch.nn.Sequential(*layers[:-1])
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+    xt = torch.from_numpy((x - mean) / std).float()
+    yt = torch.from_numpy(np.log1p(y)).float()[:, None]
+    rng = np.random.default_rng(model_seed)
+    for _ in range(cfg.epochs):
+        for batch in np.array_split(rng.permutation(len(xt)), max(1, len(xt) // cfg.batch)):
+            loss = torch.nn.functional.mse_loss(net(xt[batch]), yt[batch])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    linear = [m for m in net if isinstance(m, torch.nn.Linear)]
+    return ScoutModel(mean.astype(np.float32), std.astype(np.float32),
+                      [(m.weight.detach().numpy().T.copy(), m.bias.detach().numpy().copy()) for m in linear], 1.0)
+
+
+def validate(val: list, model: ScoutModel | None, cfg: ScoutConfig, recall, threshold: float | None = None) -> dict[float, float]:
+    """Per budget, the share of true object-frames tracked on the --val sequences (pooled):
+    the scout with `model`, or round-robin at that budget without one."""
+    out = {}
+    for budget in cfg.budget_list():
+        truth, tracks = [], []
+        for k, seq in enumerate(val):
+            if model is None:
+                policy = make_policy("round-robin", budget=budget)
+            else:
+                policy = Floor(ScoutPolicy(model, threshold), None, budget=budget)
+            truth.append(seq.truth)
+            tracks.append(run(seq, policy, recall, cfg.seed + k))
+        out[budget] = discovery(truth, tracks)["tracked"]
+    return out
+
+
+def train(cfg: ScoutConfig, quiet: bool = False) -> Path:
+    start = time.perf_counter()
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    cats = [c for c in cfg.categories.split(",") if c] or None
+    seqs = [s.select(cats) for d in cfg.data for s in open_dataset(d)]
+    val = [s.select(cats) for d in cfg.val for s in open_dataset(d)]
+    if not val:
+        raise ScopeError("--target scout needs --val sequences to choose its round and threshold on")
+    budgets = cfg.budget_list()
+    recall = zoom_recall(cfg.zoom_recall, seqs)
+    out = Path(cfg.output)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=1) + "\n")
+    rng = np.random.default_rng(cfg.seed)
+    baseline = validate(val, None, cfg, recall)
+    xs, ys, rows, model, best = [], [], [], None, None
+    bar = tqdm(total=cfg.rounds * len(seqs) * len(budgets), disable=quiet, desc="scout", unit="run")
+    for round_ in range(cfg.rounds):
+        for k, seq in enumerate(seqs):
+            for budget in budgets:
+                recorder = Recorder(seq.truth, model, rng, cfg.explore)
+                run(seq, Floor(recorder, None, budget=budget), recall, cfg.seed + 1000 * round_ + k)
+                xs += recorder.x
+                ys += recorder.y
+                bar.update()
+        x, y = np.concatenate(xs), np.concatenate(ys)
+        model = fit(x, y, cfg, cfg.seed + round_)
+        score = validate(val, model, cfg, recall)
+        gain = float(np.mean([score[b] - baseline[b] for b in budgets]))
+        rows.append({"round": round_, "samples": len(x), "gain": round(gain, 4),
+                     **{f"tracked@{b:g}": round(score[b], 4) for b in budgets},
+                     **{f"round_robin@{b:g}": round(baseline[b], 4) for b in budgets}})
+        (out / f"round-{round_}.json").write_text(model.to_json())
+        with open(out / "metrics.csv", "w", newline="") as f:  # after every round: a long run shows where it is
+            writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+            writer.writeheader()
+            writer.writerows(rows)
+        if best is None or gain > best[0]:
+            best = (gain, model, round_)
+        bar.set_postfix(gain=f"{gain:+.3f}")
+    bar.close()
+    gain, model, round_ = best
+    tried = {}
+    for threshold in THRESHOLDS:  # the look threshold, on the chosen round's network
+        score = validate(val, model, cfg, recall, threshold) if threshold != model.threshold else None
+        tried[threshold] = gain if score is None else float(np.mean([score[b] - baseline[b] for b in budgets]))
+    threshold = max(tried, key=tried.get)
+    model.threshold = threshold if np.isfinite(threshold) else 1e9
+    model.meta = {"round": round_, "gain": round(tried[threshold], 4), "thresholds": {f"{t:g}": round(g, 4) for t, g in
+                  tried.items()}, "samples": int(len(np.concatenate(ys))), "wall_s": round(time.perf_counter() - start, 1),
+                  "budgets": list(budgets), "data": [s.name for s in seqs], "val": [s.name for s in val]}
+    path = out / "scout.json"
+    path.write_text(model.to_json())
+    return path

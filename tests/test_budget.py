@@ -1,0 +1,303 @@
+"""The budget (detector calls a frame) that the floor holds a policy to, and the scout policy."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from scopecli.core.detections import Detections
+from scopecli.core.errors import ScopeError
+from scopecli.core.grid import TileGrid
+from scopecli.core.truth import FrameTruth
+from scopecli.evaluate.metrics import discovery
+from scopecli.policies.base import SKIP, Policy
+from scopecli.policies.floor import BUDGET_SLACK, Floor
+from scopecli.policies.registry import make_policy
+from scopecli.policies.scout import FEATURES, ScoutModel, ScoutPolicy, TileFeatures
+from scopecli.tracking.motion import FlowMotion
+from scopecli.tracking.tracker import Tracker
+
+
+class _Wants(Policy):
+    """Asks for a look at `tile` on frames where `when(i)` (a greedy, fixated or silent policy)."""
+
+    name = "wants"
+
+    def __init__(self, tile=0, when=lambda i: True):
+        self.tile, self.when = tile, when
+
+    def plan(self, frame_index, observation):
+        return (self.tile if not callable(self.tile) else self.tile(frame_index),) if self.when(frame_index) else SKIP
+
+
+def _run(policy, grid, frames, cut_at=()):
+    policy.reset(grid)
+    plans = []
+    for i in range(frames):
+        if i in cut_at:
+            policy.new_scene()
+        plans.append(policy(i, None))
+    return plans
+
+
+def _gaps(plans, tiles):
+    """Per tile, the longest run of frames between its looks (from the start, to the end)."""
+    last, worst = [-1] * tiles, [0] * tiles
+    for i, p in enumerate(plans):
+        for k in p:
+            worst[k], last[k] = max(worst[k], i - last[k]), i
+    return [max(w, len(plans) - at) for w, at in zip(worst, last)]
+
+
+@pytest.mark.parametrize("grid", [TileGrid(1920, 1080, 2, 3), TileGrid(3840, 2160, 4, 6), TileGrid(1024, 540, 1, 2)])
+@pytest.mark.parametrize("budget", [0.05, 0.1, 0.25, 0.6])
+@pytest.mark.parametrize("kind", ["greedy", "silent", "random"])
+def test_a_budget_holds_any_policy_to_its_calls_a_frame_and_no_tile_waits_past_the_floor(grid, budget, kind):
+    rng = np.random.default_rng(0)
+    n = len(grid)
+    inner = {"greedy": _Wants(0), "silent": _Wants(0, lambda i: False),
+             "random": _Wants(lambda i: int(rng.integers(n)), lambda i: rng.random() < 0.5)}[kind]
+    frames = 2000
+    plans = _run(Floor(inner, None, budget=budget), grid, frames)
+    calls = sum(len(p) for p in plans) / frames
+    assert abs(calls - budget) <= 0.1 * budget
+    assert all(len(p) <= 1 for p in plans)
+    gap = BUDGET_SLACK * n / budget
+    assert max(_gaps(plans, n)) <= gap + n / budget + 1  # overdue tiles take the next paid looks, in turn
+
+
+def test_a_policy_that_asks_for_nothing_becomes_round_robin_at_the_budget():
+    grid = TileGrid(1920, 1080, 2, 3)
+    plans = _run(Floor(_Wants(0, lambda i: False), None, budget=0.1), grid, 120)
+    assert [(i, p) for i, p in enumerate(plans) if p] == [(10 * k, (k % 6,)) for k in range(12)]
+    assert plans == _run(make_policy("round-robin", budget=0.1), grid, 120)
+
+
+@pytest.mark.parametrize("frames,budget", [(20, 0.05), (20, 0.25), (7, 0.1), (200, 0.05)])
+def test_a_short_run_spends_no_more_than_one_saved_call_over_the_budget(frames, budget):
+    greedy = _run(Floor(_Wants(0), None, budget=budget), TileGrid(1920, 1080, 2, 3), frames)
+    assert greedy[0] and sum(map(len, greedy)) <= 2 + budget * (frames - 1) + 1e-9
+
+
+def test_a_policy_spends_its_budget_where_it_asks_and_when():
+    grid = TileGrid(1920, 1080, 2, 3)
+    # it asks for tile 4 from frame 35 on: the look comes at once (a saved call), not on the schedule
+    plans = _run(Floor(_Wants(4, lambda i: i >= 35), None, budget=0.1), grid, 200)
+    assert plans[35] == (4,)
+    looks = [p[0] for p in plans if p]
+    assert looks.count(4) > len(looks) / 2  # most of its calls where it asks ...
+    assert set(looks) == set(range(6))  # ... and the floor still visits every tile
+
+
+def test_at_a_cut_every_tile_is_looked_at_in_turn_within_the_budget():
+    grid = TileGrid(1920, 1080, 2, 3)
+    plans = _run(Floor(_Wants(0), None, budget=0.25), grid, 400, cut_at={100})
+    after = [p[0] for p in plans[100:] if p][:6]
+    assert sorted(after) == list(range(6))  # every tile first, the policy's wish after
+    assert abs(sum(len(p) for p in plans) / 400 - 0.25) <= 0.025
+
+
+@pytest.mark.parametrize("spec", ["tiles", "full-frame", "round-robin:4", "interval:5"])
+def test_a_fixed_schedule_refuses_a_budget(spec):
+    with pytest.raises(ScopeError, match="fixed cost"):
+        make_policy(spec, budget=0.1)
+
+
+@pytest.mark.parametrize("budget", [0.0, 1.5, -1.0])
+def test_a_budget_outside_0_to_1_is_refused(budget):
+    with pytest.raises(ScopeError, match="--budget"):
+        make_policy("round-robin", budget=budget)
+
+
+def _tracker_on(frames):
+    tracker = Tracker(FlowMotion())
+    for f in frames:
+        tracker.advance(f)
+    return tracker
+
+
+def _texture(h, w, seed=0):
+    rng = np.random.default_rng(seed)
+    return cv2.GaussianBlur(rng.integers(0, 255, (h, w, 3), np.uint8), (0, 0), 2)
+
+
+def test_scout_sees_new_ground_where_the_camera_moves_and_forgets_it_where_it_looks():
+    world = _texture(1080, 2400)
+    grid = TileGrid(1920, 1080, 2, 3)
+    features, tracker = TileFeatures(), Tracker(FlowMotion())
+    features.reset(grid)
+    never = FEATURES.index("never")
+    x = None
+    for step in range(12):  # the camera pans right: new ground enters at the right edge
+        frame = np.ascontiguousarray(world[:, 20 * step: 20 * step + 1920])
+        tracker.advance(frame)
+        x = features(tracker)
+        if step == 0:
+            features.looked(tuple(range(6)))  # everything seen once
+    right, left = x[[2, 5], never], x[[0, 3], never]
+    assert (right > 0.05).all() and (left == 0).all()
+    age = FEATURES.index("age")
+    assert (x[[0, 3], age] > 0).all()
+    features.looked((2,))
+    x = features(tracker)
+    assert x[2, never] == 0 and x[2, age] < x[5, age]
+
+
+def test_scout_feels_change_where_nothing_is_tracked_and_counts_births_and_tracks():
+    grid = TileGrid(1920, 1080, 2, 3)
+    base = _texture(1080, 1920)
+    features, tracker = TileFeatures(), Tracker(FlowMotion())
+    features.reset(grid)
+    x = None
+    for step in range(6):  # a dark car drives through tile 4 (bottom middle); nothing tracks it
+        frame = base.copy()
+        cv2.rectangle(frame, (700 + 15 * step, 800), (760 + 15 * step, 830), (20, 20, 20), -1)
+        tracker.advance(frame)
+        if step == 3:  # a track is born in tile 0
+            tracker.update(Detections(np.array([[100, 100, 150, 130]], np.float32), np.ones(1), np.zeros(1)),
+                           [(0, 0, 640, 540)])
+        x = features(tracker)
+    change, births, tracks = (FEATURES.index(k) for k in ("change", "births", "tracks"))
+    assert x[4, change] > 0.5 and np.delete(x[:, change], 4).max() < 0.01 * x[4, change]
+    assert x[0, births] > 0 and np.delete(x[:, births], 0).max() == 0
+    assert x[0, tracks] == pytest.approx(np.log1p(1)) and np.delete(x[:, tracks], 0).max() == 0
+
+
+def test_a_scout_model_survives_its_file_and_a_bad_file_is_one_line(tmp_path):
+    rng = np.random.default_rng(1)
+    n = len(FEATURES)
+    model = ScoutModel(rng.normal(size=n).astype(np.float32), np.ones(n, np.float32),
+                       [(rng.normal(size=(n, 4)).astype(np.float32), rng.normal(size=4).astype(np.float32)),
+                        (rng.normal(size=(4, 1)).astype(np.float32), np.zeros(1, np.float32))], 1.5)
+    path = tmp_path / "scout.json"
+    path.write_text(model.to_json())
+    x = rng.normal(size=(6, n)).astype(np.float32)
+    assert np.allclose(ScoutPolicy(path).model.predict(x), model.predict(x))
+    assert ScoutPolicy(path).threshold == 1.5 and ScoutPolicy(path, 3.0).name == "scout:3"
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"interface": "scout/1", "features": ["age"]}))
+    with pytest.raises(ScopeError, match="bad.json: not a scout model"):
+        ScoutPolicy(bad)
+
+
+def test_discovery_latency_counts_frames_from_first_label_to_first_tracked():
+    box = np.array([[10, 10, 50, 50]], np.float32)
+    truth = [FrameTruth(box, np.array([7]), np.array(["car"], dtype=object)) for _ in range(10)]
+    miss, hit = Detections.empty(), Detections(box.copy(), np.ones(1), np.zeros(1), np.array([1]))
+    tracks = [miss] * 4 + [hit] * 6
+    out = discovery([truth], [tracks])
+    assert out["tracked"] == pytest.approx(0.6) and out["latency_median"] == 4
+    never = discovery([truth], [[miss] * 10])
+    assert never["tracked"] == 0 and never["latency_median"] == 10  # never found: its whole life, and one more
+
+
+@pytest.fixture(scope="module")
+def clip(tmp_path_factory):
+    """A labelled synthetic sequence, 60 frames of 1280x720 (a 1x2 auto grid)."""
+    from click.testing import CliRunner
+
+    from scopecli.cli import main
+
+    root = tmp_path_factory.mktemp("clip")
+    result = CliRunner().invoke(main, ["synth", str(root), "--seed", "3", "--frames", "60", "--size", "1280x720",
+                                       "--objects", "30"])
+    assert result.exit_code == 0, result.output
+    return root
+
+
+def _random_scout(path):
+    rng = np.random.default_rng(2)
+    n = len(FEATURES)
+    model = ScoutModel(np.zeros(n, np.float32), np.ones(n, np.float32),
+                       [(rng.normal(size=(n, 8)).astype(np.float32), np.zeros(8, np.float32)),
+                        (rng.normal(size=(8, 1)).astype(np.float32), np.zeros(1, np.float32))], 0.5)
+    path.write_text(model.to_json())
+    return path
+
+
+@pytest.mark.parametrize("policy", ["scout", "round-robin"])
+def test_scope_detect_holds_a_budget(clip, tmp_path, policy):
+    from click.testing import CliRunner
+
+    from scopecli.cli import main
+
+    video = clip / "procedural-3.mp4"
+    args = ["detect", str(video), "-o", str(tmp_path / "out"), "--policy", policy, "--budget", "0.2", "-q", "--no-video"]
+    if policy == "scout":
+        args += ["--policy-model", str(_random_scout(tmp_path / "s.json"))]
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 0, result.output
+    summary = json.loads((tmp_path / "out" / "procedural-3.summary.json").read_text())
+    assert summary["settings"]["budget"] == 0.2
+    assert abs(summary["detector_calls_per_frame"] - 0.2) <= 0.02
+
+
+def test_scope_detect_refuses_a_budget_for_a_fixed_schedule_before_writing(clip, tmp_path):
+    from click.testing import CliRunner
+
+    from scopecli.cli import main
+
+    result = CliRunner().invoke(main, ["detect", str(clip / "procedural-3.mp4"), "-o", str(tmp_path / "out"),
+                                       "--policy", "tiles", "--budget", "0.2"])
+    assert result.exit_code == 2 and "fixed cost" in result.output
+    assert len(result.output.strip().splitlines()) == 1 and not (tmp_path / "out").exists()
+
+
+def test_scope_eval_budgets_compares_a_policy_with_round_robin_at_each_budget(clip, tmp_path):
+    from click.testing import CliRunner
+
+    from scopecli.cli import main
+
+    out = tmp_path / "eval"
+    result = CliRunner().invoke(main, ["eval", "--data", str(clip), "--policy", "scout", "--policy-model",
+                                       str(_random_scout(tmp_path / "s.json")), "--budgets", "0.1,0.25", "-q",
+                                       "-o", str(out)])
+    assert result.exit_code == 0, result.output
+    rows = json.loads((out / "eval.json").read_text())["budgets"]
+    assert [(r["budget"], r["policy"]) for r in rows] == [(0.1, "round-robin"), (0.1, "scout"),
+                                                          (0.25, "round-robin"), (0.25, "scout")]
+    for r in rows:
+        assert abs(r["detector_calls_per_frame"] - r["budget"]) <= 0.1 * r["budget"] + 1 / 60
+        assert 0 <= r["ideal_tracked"] <= r["oracle_tracked"] + 0.05 and r["latency_p90"] >= r["latency_median"]
+    assert rows[0]["gap_closed"] == 0  # round-robin is where the gap is measured from
+    # a higher budget tracks more of the vehicles, sooner
+    assert rows[2]["ideal_tracked"] > rows[0]["ideal_tracked"] and rows[2]["latency_p90"] <= rows[0]["latency_p90"]
+    assert "| procedural-3 | 0.1 | scout |" in result.output
+
+
+@pytest.mark.slow
+def test_scope_train_scout_runs_its_rounds_and_writes_a_model_scope_detect_runs(clip, tmp_path):
+    pytest.importorskip("torch")
+    pytest.importorskip("gymnasium")
+    from click.testing import CliRunner
+
+    from scopecli.cli import main
+
+    val = tmp_path / "val"
+    assert CliRunner().invoke(main, ["synth", str(val), "--seed", "4", "--frames", "40", "--size", "1280x720",
+                                     "--objects", "30", "--no-video"]).exit_code == 0
+    run = tmp_path / "run"
+    result = CliRunner().invoke(main, ["train", "--target", "scout", "--data", str(clip), "--val", str(val),
+                                       "--output", str(run), "--rounds", "2", "--budgets", "0.1,0.25", "--epochs", "2",
+                                       "--zoom-recall", "ideal", "-q"])
+    assert result.exit_code == 0, result.output
+    assert json.loads(result.output)["checkpoint"] == str(run / "scout.json")
+    rounds = (run / "metrics.csv").read_text().splitlines()
+    assert rounds[0].startswith("round,samples,gain") and len(rounds) == 3
+    model = ScoutModel.load(run / "scout.json")
+    assert model.meta["round"] in (0, 1) and model.meta["data"] == ["procedural-3"] and model.meta["val"] == ["procedural-4"]
+    # round 0 records 60 frames x 2 tiles per budget; round 1 as many again
+    assert model.meta["samples"] == 2 * 2 * 60 * 2
+    out = tmp_path / "out"
+    detect = CliRunner().invoke(main, ["detect", str(clip / "procedural-3.mp4"), "-o", str(out), "--policy", "scout",
+                                       "--policy-model", str(run / "scout.json"), "-q", "--no-video"])
+    assert detect.exit_code == 0, detect.output
+    assert abs(json.loads((out / "procedural-3.summary.json").read_text())["detector_calls_per_frame"] - 0.25) <= 0.03
+
+
+def test_the_python_api_takes_a_budget(clip):
+    import scopecli
+
+    looks = [len(r.regions) for r in scopecli.track(clip / "procedural-3.mp4", policy="round-robin", budget=0.2)]
+    assert len(looks) == 60 and sum(looks) == 12 and all(looks[::5])  # every 5th frame
