@@ -153,6 +153,7 @@ EXAMPLES = """
 \b
 Examples:
   scope detect flight.mp4 -o out/
+  scope detect flight.mp4 -o out/ --budget 0.1                         # a detector call every 10 frames
   scope detect flight.mp4 -o out/ --detector yolox_nano.onnx --classes car,truck,bus
   scope detect sequences/uav0000086_00000_v/ -o out/ --policy tiles --detector model.onnx
   find footage -name '*.mp4' | scope detect - -o out/ --skip-existing --config detect.yaml
@@ -375,7 +376,7 @@ class DetectJob:
         settings = {k: ({"path": str(p), "sha256": batch.sha256(p)} if p is not None else None) for k, p in models.items()}
         settings.update({k: value for k, value in sorted(self.options.flat().items()) if k not in _NOT_SETTINGS},
                         grid=grid.label, overlap=grid.overlap, obs_size=f"{obs_size[0]}x{obs_size[1]}",
-                        conf=detector.conf)
+                        conf=detector.conf, budget=getattr(policy, "budget", None))  # scout's default too
         built = [policy]  # the first input runs the policy built here; the others get fresh ones
 
         def fresh_policy() -> Policy:
@@ -478,6 +479,7 @@ Examples:
   scope eval --data visdrone/ --detector ideal --policy scopenet --policy-model policy.onnx --policy oracle
   scope eval --data data/ --detector model.onnx -o results/ --policy tiles --policy interval:5
   scope eval --data data/ --results out/               # score files scope detect (or another tracker) wrote
+  scope eval --data data/ --budgets 0.05,0.1,0.25      # scout against round-robin at each budget
 """
 IDEAL_TILE = DETECTOR_INPUT  # the ideal detector has no input size: tiles sized as for the shipped one
 DEFAULT_EVAL_POLICIES = ("full-frame", "tiles", "interval:5", "round-robin:4", *(["scout"] if shipped_scout() else []),
@@ -503,7 +505,8 @@ DEFAULT_EVAL_POLICIES = ("full-frame", "tiles", "interval:5", "round-robin:4", *
               help="Containment thresholds of the ideal-recall table.")
 @click.option("--ideal-recall/--no-ideal-recall", default=True, help="Also the ideal detector and tracker recall table.")
 @click.option("--budgets", help="Compare the policies (default: scout) with round-robin at each of these budgets, "
-                                "detector calls a frame (0.05,0.1,0.25), per sequence, instead of the tables above.")
+                                "detector calls a frame (0.05,0.1,0.25), per sequence, in place of the pipeline and "
+                                "recall tables.")
 @click.option("-o", "--output", type=click.Path(file_okay=False, path_type=Path), help="Folder for CSV, JSON and plots.")
 @click.option("-q", "--quiet", is_flag=True, help="No log lines.")
 @click.pass_context

@@ -233,6 +233,17 @@ def test_scope_detect_holds_a_budget(clip, tmp_path, policy):
     assert abs(summary["detector_calls_per_frame"] - 0.2) <= 0.02
 
 
+def test_the_summary_records_the_budget_the_default_ran_at(clip, tmp_path):
+    from click.testing import CliRunner
+
+    from scopecli.cli import main
+
+    result = CliRunner().invoke(main, ["detect", str(clip / "procedural-3.mp4"), "-o", str(tmp_path), "-q", "--no-video"])
+    assert result.exit_code == 0, result.output
+    summary = json.loads((tmp_path / "procedural-3.summary.json").read_text())
+    assert summary["policy"] == "scout" and summary["settings"]["budget"] == 0.25
+
+
 def test_scope_detect_refuses_a_budget_for_a_fixed_schedule_before_writing(clip, tmp_path):
     from click.testing import CliRunner
 

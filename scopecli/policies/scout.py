@@ -102,10 +102,13 @@ class TileFeatures:
         camera = np.array(getattr(motion, "camera", np.eye(2, 3)), np.float64).copy()
         camera[:, 2] *= self.cols / gray.shape[1]
         size = (self.cols, self.rows)
-        warp = dict(flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-        self.age = cv2.warpAffine(self.age, camera, size, borderValue=NEVER, **warp) + 1
-        self.births = cv2.warpAffine(self.births, camera, size, borderValue=0, **warp) * BIRTHS_KEEP
-        self.change = cv2.warpAffine(self.change, camera, size, borderValue=0, **warp)
+        # the three maps in one call: each OpenCV call lets the other threads take the GIL,
+        # and on a busy run the main thread waits to get it back
+        maps = cv2.warpAffine(np.dstack([self.age, self.change, self.births]), camera, size, flags=cv2.INTER_LINEAR,
+                              borderMode=cv2.BORDER_CONSTANT, borderValue=(NEVER, 0, 0))
+        self.age, self.change, self.births = (np.ascontiguousarray(maps[..., c]) for c in range(3))
+        self.age += 1
+        self.births *= BIRTHS_KEEP
         small = cv2.resize(gray, size, interpolation=cv2.INTER_AREA).astype(np.float32)
         tracks = tracker.tracks
         if self.small is not None and self.small.shape == small.shape:
