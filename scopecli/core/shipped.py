@@ -20,3 +20,11 @@ def shipped_model(name: str = DETECTOR, option: str = "--detector") -> Path:
         if (folder / name).is_file():
             return folder / name
     raise ScopeError(f"{name}: the shipped model is missing from this installation; reinstall scope or pass {option}")
+
+
+def shipped_if_any(name: str) -> Path | None:
+    """The shipped model of this name, or None where this installation has none."""
+    try:
+        return shipped_model(name)
+    except ScopeError:
+        return None

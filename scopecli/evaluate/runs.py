@@ -47,8 +47,6 @@ class RealTracked:
         return t if not len(held) or not len(t) else t[boxes.iou(t, held).max(1) < 0.5]
 
 
-
-
 @dataclass
 class RecallResult:
     recall: dict[float, float]
@@ -101,8 +99,6 @@ def make_eval_policy(spec: str, view, reference_ratio: float, policy_options: di
     (see `baselines.OraclePolicy`), `random` zooms at `reference_ratio` without a ratio of its
     own; `policy_options` are the keyword arguments of `make_policy` (model, providers, ...)."""
     return make_policy(spec, **(policy_options or {}), view=view, reference_ratio=reference_ratio)
-
-
 
 
 @dataclass
@@ -202,8 +198,6 @@ def recall_rows(seqs: list[Sequence], specs: list[str], grid_of: Callable, obs_s
     add("random", reference)
     add("oracle", reference)
     return rows
-
-
 
 
 BUDGET_BASELINE = "round-robin"  # what `budget_rows` compares every policy with, at the same budget

@@ -53,23 +53,18 @@ class Spec:
             raise ScopeError(f"policy {self.text!r}: the interval must be a positive integer")
         return int(self.arg)
 
-    def positive(self, what: str, example: str) -> float:
-        try:
-            value = float(self.arg)
-        except ValueError:
-            value = float("nan")
-        if not value > 0:
-            raise ScopeError(f"policy {self.text!r}: {what} must be a positive number, e.g. {example}")
-        return value
-
-    def probability(self, what: str, example: str) -> float:
+    def number(self, what: str, example: str, ok: Callable[[float], bool], kind: str) -> float:
+        """The argument as a number that passes `ok`; else one line saying it must be `kind`."""
         try:
             value = float(self.arg)
         except ValueError:
             value = float("nan")  # refused below, as out of range is
-        if not 0 < value < 1:
-            raise ScopeError(f"policy {self.text!r}: {what} must be a probability between 0 and 1, e.g. {example}")
+        if not ok(value):
+            raise ScopeError(f"policy {self.text!r}: {what} must be {kind}, e.g. {example}")
         return value
+
+    def probability(self, what: str, example: str) -> float:
+        return self.number(what, example, lambda v: 0 < v < 1, "a probability between 0 and 1")
 
 
 @dataclass(frozen=True)
@@ -110,7 +105,8 @@ def _scout(spec: Spec, o: Options) -> Policy:
     model = o.model or shipped_scout()
     if model is None:
         raise ScopeError("policy 'scout' needs a model: pass --policy-model scout.json (none ships with this installation)")
-    threshold = spec.positive("the look threshold (untracked vehicles)", "scout:2") if spec.arg else None
+    threshold = spec.number("the look threshold (untracked vehicles)", "scout:2", lambda v: v > 0,
+                            "a positive number") if spec.arg else None
     return _floored(ScoutPolicy(model, threshold), replace(o, budget=o.budget or DEFAULT_BUDGET))
 
 

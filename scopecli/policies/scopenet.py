@@ -10,7 +10,7 @@ import numpy as np
 from scopecli.core.defaults import GRID_TEXT, OBS_SIZE_TEXT
 from scopecli.core.errors import ScopeError
 from scopecli.core.grid import TileGrid, parse_grid, parse_size
-from scopecli.core.shipped import POLICY, shipped_model
+from scopecli.core.shipped import POLICY, shipped_if_any
 from scopecli.detectors.session import open_session
 from scopecli.policies.base import SKIP, Plan, Policy
 from scopecli.policies.observation import CELL, Letterbox, cell_span
@@ -19,10 +19,7 @@ INTERFACE = "scopenet/1"
 
 
 def shipped_policy() -> Path | None:
-    try:
-        return shipped_model(POLICY)
-    except ScopeError:
-        return None
+    return shipped_if_any(POLICY)
 
 
 SKIP_THRESHOLD = 0.5  # the default of `decide`, and of `scopenet:P`

@@ -27,7 +27,7 @@ import numpy as np
 
 from scopecli.core.errors import ScopeError
 from scopecli.core.grid import FULL_FRAME, TileGrid
-from scopecli.core.shipped import SCOUT, shipped_model
+from scopecli.core.shipped import SCOUT, shipped_if_any
 from scopecli.policies.base import SKIP, Plan, Policy
 
 INTERFACE = "scout/1"
@@ -41,10 +41,7 @@ STALE_UNITS = 10.0  # a track's staleness: 10 at AGE_SCALE frames since its grou
 
 
 def shipped_scout() -> Path | None:
-    try:
-        return shipped_model(SCOUT)
-    except ScopeError:
-        return None
+    return shipped_if_any(SCOUT)
 
 
 class TileFeatures:
