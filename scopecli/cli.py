@@ -568,8 +568,7 @@ def evaluate(ctx: click.Context, data: tuple[Path, ...], detector: str, policies
              for s in seqs if s.ids_assigned]
     if ideal_recall and not budget_list:
         notes += [f"{spec} reads the real tracker: it has no ideal-tracker row; scope eval --budgets measures it with the "
-                  "ideal detector and the real tracker" for spec in specs
-                  if Spec.parse(spec).learned and make_policy(spec, **policy_options).reads_tracker]
+                  "ideal detector and the real tracker" for spec in ev.tracker_readers(specs, policy_options)]
     frames = sum(len(s.truth) for s in seqs)
     log.info(f"{len(seqs)} sequences, {frames} frames, {sum(len(t.xyxy) for s in seqs for t in s.truth)} boxes")
     setting = f"{'ideal detector' if det is None else det.path.name}, {options.tracking.tracker} tracker, {frames} frames " \

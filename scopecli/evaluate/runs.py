@@ -153,14 +153,19 @@ def score(run: PolicyRun, seqs: list[Sequence], names: list[str] | None = None) 
             **{f"ms_{k}": v for k, v in ms.items() if k != "observe"}, "pr": row["pr"]}
 
 
+def tracker_readers(specs: list[str], policy_options: dict | None = None) -> list[str]:
+    """The learned policies among `specs` that read the real tracker: the ideal world of
+    `recall_rows` has none for them to read (`budget_rows` measures them)."""
+    return [s for s in specs if Spec.parse(s).learned and make_eval_policy(s, None, 0.25, policy_options).reads_tracker]
+
+
 def recall_rows(seqs: list[Sequence], specs: list[str], grid_of: Callable, obs_size, thresholds=CONTAINMENT_THRESHOLDS,
                 policy_options: dict | None = None) -> list[dict[str, object]]:
     """Ideal-detector, ideal-tracker recall per policy: the learned ones given, then the fixed
     tile schedules given (round-robin, interval), round-robin and random at the learned policy's
     key-frame ratio (25% without one), then the oracle; `grid_of(spec)` is each one's grid."""
-    # a policy that reads the real tracker has no ideal world to read: `budget_rows` measures it
-    learned = [s for s in specs if Spec.parse(s).learned
-               and not make_eval_policy(s, None, 0.25, policy_options).reads_tracker]
+    readers = tracker_readers(specs, policy_options)
+    learned = [s for s in specs if Spec.parse(s).learned and s not in readers]
     schedules = [s for s in specs if Spec.parse(s).name in ("round-robin", "interval")]
     rows: list[dict[str, object]] = []
     added: dict[str, float] = {}  # spec -> its key-frame ratio: each policy is one row
@@ -213,28 +218,28 @@ def budget_rows(seqs: list[Sequence], specs: list[str], budgets: list[float], de
     from scopecli import pipeline
 
     rows: list[dict[str, object]] = []
-    groups = [(s.name, [s]) for s in seqs] + ([("all", seqs)] if len(seqs) > 1 else [])
+    groups = [(s.name, [k]) for k, s in enumerate(seqs)] + ([("all", list(range(len(seqs))))] if len(seqs) > 1 else [])
     for budget in budgets:
         options = {**policy_options, "budget": budget}
-        runs: dict[tuple[str, str], tuple[PolicyRun | None, PolicyRun]] = {}
+        runs: dict[tuple[str, int], tuple[PolicyRun | None, PolicyRun]] = {}  # (spec, sequence's position)
         for spec in [*specs, BUDGET_BASELINE, "oracle"]:
-            for seq in seqs:
+            for k, seq in enumerate(seqs):
                 real = None if spec == "oracle" else run_policy([seq], spec, detector, make_tracker, grid_of(spec),
                                                                 obs_size, policy_options=options)
                 ideal = run_policy([seq], spec, None, make_tracker, grid_of(spec), obs_size, policy_options=options)
-                runs[spec, seq.name] = real, ideal
+                runs[spec, k] = real, ideal
         for group, members in groups:
-            truth = [s.truth for s in members]
-            oracle = discovery(truth, [runs["oracle", s.name][1].tracks[0] for s in members])["tracked"]
+            truth = [seqs[k].truth for k in members]
+            oracle = discovery(truth, [runs["oracle", k][1].tracks[0] for k in members])["tracked"]
             baseline = None
             for spec in [BUDGET_BASELINE, *specs]:
-                real = [runs[spec, s.name][0] for s in members]
+                real = [runs[spec, k][0] for k in members]
                 tracks = [r.tracks[0] for r in real]
                 stats = pipeline.RunStats()
                 for r in real:
                     stats.add(r.stats)
-                ideal = discovery(truth, [runs[spec, s.name][1].tracks[0] for s in members])["tracked"]
-                acc = accuracy(real[0].name, tracks, members)
+                ideal = discovery(truth, [runs[spec, k][1].tracks[0] for k in members])["tracked"]
+                acc = accuracy(real[0].name, tracks, [seqs[k] for k in members])
                 row = {"sequence": group, "budget": budget, "policy": real[0].name,
                        "detector_calls_per_frame": stats.summary()["detector_calls_per_frame"],
                        "AP50": acc["AP50"], "MOTA": acc["MOTA"], "HOTA": acc["HOTA"],

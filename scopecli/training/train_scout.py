@@ -30,12 +30,11 @@ import torch
 from tqdm import tqdm
 
 from scopecli import pipeline
-from scopecli.core import boxes
 from scopecli.core.errors import ScopeError
 from scopecli.data.datasets import open_dataset
 from scopecli.data.ideal import tile_counts
 from scopecli.detectors.ideal import IdealDetector
-from scopecli.evaluate.metrics import discovery
+from scopecli.evaluate.metrics import covered, discovery
 from scopecli.policies.base import Policy, Recording
 from scopecli.policies.floor import Floor
 from scopecli.policies.registry import make_policy
@@ -68,7 +67,7 @@ class Recorder(Policy):
     def plan(self, frame_index: int, tracker: Tracker) -> tuple[int, ...]:
         x = self.features(tracker)
         t = self.truth[frame_index]
-        untracked = t.xyxy[~_covered(t.xyxy, tracker.tracks.xyxy)]
+        untracked = t.xyxy[~covered(t, tracker.tracks)]
         self.x.append(x)
         self.y.append(tile_counts(untracked, self.grid.tiles, 0.5).astype(np.float32))
         explore = self.model is None or self.rng.random() < self.explore
@@ -81,12 +80,6 @@ class Recorder(Policy):
 
     def looked(self, frame_index: int, plan: tuple[int, ...]) -> None:
         self.features.looked(plan)
-
-
-def _covered(truth_xyxy: np.ndarray, tracks_xyxy: np.ndarray) -> np.ndarray:
-    if not len(truth_xyxy) or not len(tracks_xyxy):
-        return np.zeros(len(truth_xyxy), bool)
-    return boxes.iou(truth_xyxy, tracks_xyxy).max(1) >= 0.5
 
 
 def run(seq, policy: Policy, recall, seed: int) -> list:
