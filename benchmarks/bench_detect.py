@@ -9,10 +9,10 @@ checkout of another version, e.g. `git worktree add /tmp/base v0.9`; repeat it f
 its `scope detect` runs beside, in the same run. Ceiling rows run the 1080p clip with no
 policy network (round-robin:4) and without the video, to show what the other stages allow.
 A GPU row runs when onnxruntime has the CUDA provider. In-process, the same clips with and
-without the work done ahead on the decode thread, and each stage alone (`--stages`): CPU ms
-per frame of decoding, the grey image and policy view, the tracker (carrying the true boxes
-of the first frame), the policy, one detector call on a tile and the annotated video, one
-after the other on 30 frames of each clip.
+without the work done ahead on the decode thread, and each stage alone (`--stages`): CPU ms per
+frame of decoding, the grey image and policy view (or scout's grey cells), the tracker
+(carrying the true boxes of the first frame), the policy, one detector call on a tile and the
+annotated video, one after the other on 30 frames of each clip.
 
 Part 2, policies with YOLOX-Nano, in-process. Two groups of rows:
 - "yolox": the real YOLOX-Nano on the crops, its own boxes to the tracker;
@@ -192,15 +192,16 @@ def stages_alone(clip: Path, tmp: Path, frames: int = 30) -> dict[str, float | i
     greys = [tracker.motion.prepare(image) for image in images]
     tracker.advance(images[0], greys[0])
     tracker.update(truth[0], [])
-    # what scout reads of the tracker on each frame (its tracks, camera motion, grey image), kept
-    # so that scout's own work is timed alone
+    # what scout reads of the tracker on each frame (its tracks, camera motion) and its grey
+    # cells (made on the decode thread), kept so that scout's own work is timed alone
     states = []
     for image, grey, t in zip(images, greys, truth):
         tracker.advance(image, grey)
         tracker.update(t, [])
-        states.append(SimpleNamespace(motion=SimpleNamespace(prev=grey, camera=tracker.motion.camera.copy()),
-                                      tracks=tracker.tracks[np.arange(len(tracker.tracks))], lost=tracker.lost.copy(),
-                                      frame=image))
+        state = SimpleNamespace(motion=SimpleNamespace(prev=grey, camera=tracker.motion.camera.copy()),
+                                tracks=tracker.tracks[np.arange(len(tracker.tracks))], lost=tracker.lost.copy(),
+                                frame=image)
+        states.append(observation.Glance(state, observation.cells(image, grey)))
     tracker = Tracker(make_motion("flow"))
     tracker.advance(images[0], greys[0])
     tracker.update(truth[0], [])
@@ -208,10 +209,11 @@ def stages_alone(clip: Path, tmp: Path, frames: int = 30) -> dict[str, float | i
     row = {"objects tracked": len(truth[0]), "decode": decode,
            "grey work image and policy view": cpu(lambda im: (tracker.motion.prepare(im), observation.downsample(im)),
                                                   images),
+           "grey work image and scout's cells": cpu(lambda im: observation.cells(im, tracker.motion.prepare(im)), images),
            "tracker, the main thread's part (flow and association)":
                cpu(lambda i: (tracker.advance(images[i], greys[i]), tracker.update(None)), range(1, len(images))),
            "policy: scopenet (on its view)": cpu(lambda i: policy(i, views[i]), range(len(views))),
-           "policy: scout (its maps and features, from the tracker)": cpu(lambda i: scout(i, states[i]),
+           "policy: scout (its maps and features, from the tracker and cells)": cpu(lambda i: scout(i, states[i]),
                                                                           range(len(states))),
            "detector, one tile call": cpu(lambda im: detector([im[y0:y1, x0:x1]]), images[:20]),
            # last: it draws on the frames

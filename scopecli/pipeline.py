@@ -230,26 +230,28 @@ def results(
     """The frame loop: one `FrameResult` per frame, as the frames come. `stats` (pass your own
     to keep it when a decode error ends the run midway) counts what was done.
 
-    Three threads' worth of work: the decode thread, `ahead` frames in front (0: none, all on
-    this thread), also does what needs only the frame (the tracker's grey work image, the
-    policy's downsampled view); this thread does what depends on the last frame's tracks
-    (track, observe, plan, detect); and while it plans, detects and updates frame t, a flow
-    thread moves the tracks as they stand to frame t+1 (`Tracker.forecast`), which on a
-    frame without detections is all of t+1's flow. The results do not depend on `ahead`
-    (with 0, no flow thread either). Times per stage are
-    this thread's, so "decode" counts only the waits for the decode thread, and "write" the
-    time the consumer held each result. `first` is the source index of the first frame (a part
-    of a video): results carry source indices, the policy counts frames from the part's start."""
+    Three threads' worth of work: the decode thread, `ahead` frames in front (0: none, all
+    on this thread), also does what needs only the frame (the tracker's grey work image, the
+    policy's downsampled view or grey cells); this thread does what depends on the last
+    frame's tracks (track, observe, plan, detect); and while it plans, detects and updates
+    frame t, a flow thread moves the tracks as they stand to frame t+1 (`Tracker.forecast`),
+    which on a frame without detections is all of t+1's flow. The results do not depend on
+    `ahead` (with 0, no flow thread either). Times per stage are this thread's, so "decode"
+    counts only the waits for the decode thread, and "write" the time the consumer held each
+    result. `first` is the source index of the first frame (a part of a video): results
+    carry source indices, the policy counts frames from the part's start."""
     stats = stats if stats is not None else RunStats()
     start = time.perf_counter()
     grid: TileGrid | None = None
     clock = _Clock(stats)
 
-    def prepare(frame: np.ndarray) -> tuple[np.ndarray, object, tuple | None]:
-        # needs_observation may still change at the first frame's reset (a fallback): a view
-        # made for nothing is dropped, a missing one is made below
-        view = observation.downsample(frame, obs_size) if policy.needs_observation else None
-        return frame, tracker.motion.prepare(frame), view
+    def prepare(frame: np.ndarray) -> tuple[np.ndarray, object, object]:
+        # what the policy sees may still change at the first frame's reset (a fallback): a
+        # view made for nothing is dropped, a missing one is made below
+        work = tracker.motion.prepare(frame)
+        if policy.needs_observation:
+            return frame, work, observation.downsample(frame, obs_size)
+        return frame, work, observation.cells(frame, work) if policy.reads_tracker else None
 
     forecast = None
     with contextlib.closing(prefetch(frames, ahead, prepare)) as stream, \
@@ -275,7 +277,7 @@ def results(
                 small, box = view or observation.downsample(frame, obs_size)
                 obs = observation.draw_marks(small, tracks.xyxy, box)
             elif policy.reads_tracker:
-                obs = tracker
+                obs = observation.Glance(tracker, observation.cells(frame, motion_input) if view is None else view)
             clock.lap("observe")
             plan = policy(index, obs)
             clock.lap("policy")

@@ -8,11 +8,12 @@ import pytest
 
 from scopecli.core.detections import Detections
 from scopecli.core.errors import ScopeError
-from scopecli.core.grid import TileGrid
+from scopecli.core.grid import FULL_FRAME, TileGrid
 from scopecli.core.truth import FrameTruth
 from scopecli.evaluate.metrics import discovery
 from scopecli.policies.base import SKIP, Policy
 from scopecli.policies.floor import BUDGET_SLACK, Floor
+from scopecli.policies.observation import Glance, cells
 from scopecli.policies.registry import make_policy
 from scopecli.policies.scout import FEATURES, ScoutModel, ScoutPolicy, TileFeatures
 from scopecli.tracking.motion import FlowMotion
@@ -90,12 +91,26 @@ def test_a_policy_spends_its_budget_where_it_asks_and_when():
     assert set(looks) == set(range(6))  # ... and the floor still visits every tile
 
 
-def test_at_a_cut_every_tile_is_looked_at_in_turn_within_the_budget():
+def test_at_a_cut_the_frame_is_seen_whole_and_every_tile_in_turn_within_the_budget():
     grid = TileGrid(1920, 1080, 2, 3)
     plans = _run(Floor(_Wants(0), None, budget=0.25), grid, 400, cut_at={100})
-    after = [p[0] for p in plans[100:] if p][:6]
+    assert [i for i, p in enumerate(plans) if FULL_FRAME in p] == [100]  # the whole look, outside the budget
+    tiles = [[k for k in p if k != FULL_FRAME] for p in plans]
+    after = [p[0] for p in tiles[100:] if p][:6]
     assert sorted(after) == list(range(6))  # every tile first, the policy's wish after
-    assert abs(sum(len(p) for p in plans) / 400 - 0.25) <= 0.025
+    assert abs(sum(len(p) for p in tiles) / 400 - 0.25) <= 0.025
+
+
+@pytest.mark.parametrize("budget", [0.05, 0.25])
+def test_a_folder_of_unrelated_stills_sees_every_image_whole(budget):
+    grid = TileGrid(3840, 2160, 4, 6)
+    stills = 40
+    plans = _run(Floor(_Wants(3), None, budget=budget), grid, stills, cut_at=set(range(1, stills)))
+    assert all(FULL_FRAME in p for p in plans[1:])  # each still seen at least as full-frame sees it
+    assert sum(len(p) - 1 for p in plans[1:]) <= 2 + budget * (stills - 1)  # the tiles still on the budget
+    one = _run(Floor(_Wants(0, lambda i: False), None, budget=budget), TileGrid(640, 512, 1, 1), stills,
+               cut_at=set(range(1, stills)))
+    assert one[1:] == [(0,)] * (stills - 1)  # one tile: it is the whole frame, looked at once
 
 
 @pytest.mark.parametrize("spec", ["tiles", "full-frame", "round-robin:4", "interval:5"])
@@ -132,7 +147,7 @@ def test_scout_sees_new_ground_where_the_camera_moves_and_forgets_it_where_it_lo
     for step in range(12):  # the camera pans right: new ground enters at the right edge
         frame = np.ascontiguousarray(world[:, 20 * step: 20 * step + 1920])
         tracker.advance(frame)
-        x = features(tracker)
+        x = features(Glance(tracker, cells(frame)))
         if step == 0:
             features.looked(tuple(range(6)))  # everything seen once
     right, left = x[[2, 5], never], x[[0, 3], never]
@@ -140,7 +155,7 @@ def test_scout_sees_new_ground_where_the_camera_moves_and_forgets_it_where_it_lo
     age = FEATURES.index("age")
     assert (x[[0, 3], age] > 0).all()
     features.looked((2,))
-    x = features(tracker)
+    x = features(Glance(tracker, cells(frame)))
     assert x[2, never] == 0 and x[2, age] < x[5, age]
 
 
@@ -157,7 +172,7 @@ def test_scout_feels_change_where_nothing_is_tracked_and_counts_births_and_track
         if step == 3:  # a track is born in tile 0
             tracker.update(Detections(np.array([[100, 100, 150, 130]], np.float32), np.ones(1), np.zeros(1)),
                            [(0, 0, 640, 540)])
-        x = features(tracker)
+        x = features(Glance(tracker, cells(frame)))
     change, births, tracks = (FEATURES.index(k) for k in ("change", "births", "tracks"))
     assert x[4, change] > 0.5 and np.delete(x[:, change], 4).max() < 0.01 * x[4, change]
     assert x[0, births] > 0 and np.delete(x[:, births], 0).max() == 0

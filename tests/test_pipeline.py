@@ -18,28 +18,29 @@ from scopecli.writers import WRITERS, Clip, open_writers
 from scopecli.writers.encoder import Mp4Encoder
 
 
-def _run(clip: Path, out: Path, ahead: int) -> tuple[pipeline.RunStats, dict[str, Path]]:
+def _run(clip: Path, out: Path, ahead: int, policy: str) -> tuple[pipeline.RunStats, dict[str, Path]]:
     source = VideoSource(clip)
     out.mkdir()
     detector = OnnxDetector(shipped_model())
     targets = {k: out / f"clip{w.suffix}" for k, w in WRITERS.items()}
     writers = open_writers(targets, Clip("clip", detector.names, source.width, source.height, source.fps))
-    stats = pipeline.run(source, "clip", make_policy("scopenet", detector_input=detector.size), detector,
+    stats = pipeline.run(source, "clip", make_policy(policy, detector_input=detector.size), detector,
                          Tracker(FlowMotion()), writers, pipeline.GridSpec(tile=detector.size), ahead=ahead)
     writers.commit()
     return stats, targets
 
 
 @pytest.mark.slow
-def test_work_ahead_on_the_decode_and_flow_threads_gives_the_sequential_run_byte_for_byte(tmp_path):
+@pytest.mark.parametrize("policy", ["scopenet", "scout"])  # its view made ahead; its grey cells made ahead
+def test_work_ahead_on_the_decode_and_flow_threads_gives_the_sequential_run_byte_for_byte(tmp_path, policy):
     # 1280x720 is wider than the flow's 960 px work image, so the grey image made ahead is a
-    # resized one; the shipped policy and detector run on the auto 1x2 grid. With ahead=0 the
+    # resized one; the shipped policies and detector run on the auto 1x2 grid. With ahead=0 the
     # flow thread does not run either: each frame's flow starts after the last one's update
     clip = tmp_path / "clip.mp4"
     write_video(str(clip), ProceduralScene(1280, 720, n_objects=40, seed=3, size_range=(24, 40), roads=True,
                                            frames_hint=60), 60)
-    sequential, files = _run(clip, tmp_path / "inline", ahead=0)
-    overlapped, ahead_files = _run(clip, tmp_path / "ahead", ahead=3)
+    sequential, files = _run(clip, tmp_path / "inline", ahead=0, policy=policy)
+    overlapped, ahead_files = _run(clip, tmp_path / "ahead", ahead=3, policy=policy)
     assert sequential.keyframes > 5 and sequential.detector_calls == overlapped.detector_calls
     tracked = np.loadtxt(files["mot"], delimiter=",", ndmin=2)
     assert len(np.unique(tracked[:, 1])) >= 10  # it tracks vehicles: the comparison is not of empty files
@@ -73,7 +74,7 @@ def test_at_a_cut_every_track_ends_and_the_default_policy_looks_at_every_tile(tm
             encoder.write(scene.step().image)
     encoder.close()
     detector = OnnxDetector(shipped_model())
-    out = list(pipeline.results(VideoSource(clip), "edited", make_policy("scopenet", detector_input=detector.size),
+    out = list(pipeline.results(VideoSource(clip), "edited", make_policy(policy, detector_input=detector.size),
                                 detector, Tracker(FlowMotion()), pipeline.GridSpec(tile=detector.size)))
     everywhere = [r.index for r in out if len(r.regions) == 6]  # 1080p: the 2x3 grid
     assert everywhere == [20]

@@ -33,7 +33,7 @@ cp $W/run/scout.json weights_export/scout.json
 scope eval $(printf -- "--data %s " $W/held/*) --data $S/kit-ais/MunichStreet02 --policy scout --budgets 0.05,0.1,0.25 -o $W/eval-held
 evals=""
 for d in $W/held/* $S/kit-ais/MunichStreet02 $S/kit-ais/MOS $S/dji/DJI-00760 ../shared/data/hit-uav/val; do
-  n=$(basename $d)
+  n=$(basename $d); [ "$n" = val ] && n=HIT-UAV-val
   scope eval --data $d --policy scout --policy round-robin:4 --policy full-frame --policy scopenet --no-ideal-recall -o $W/default/$n
   evals="$evals --eval default-$n=$W/default/$n/eval.json"
 done

@@ -4,7 +4,8 @@ A policy has `needs_observation`, `fit(grid)`, `reset(grid)`, `new_scene()` and
 `__call__(frame_index, observation) -> plan`, where a plan is a tuple of tile indices
 (`FULL_FRAME` for the whole frame downsampled); the empty tuple skips detection. Its
 observation is the downsampled frame with marks (`needs_observation`), the run's `Tracker`
-itself (`reads_tracker`: its tracks and camera motion, at no cost), or None. After the floor
+with the frame's grey in coarse cells (`reads_tracker`: `observation.Glance`, its tracks and
+camera motion at no cost), or None. After the floor
 has settled a frame's plan it tells the policy what was looked at (`looked`), and when it
 must spend a look the policy did not ask for, asks for its `best` tile. A new policy is a
 subclass with a `plan` method, in its own module, plus one entry in `registry.POLICIES`.

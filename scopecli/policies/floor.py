@@ -9,7 +9,7 @@ import math
 import numpy as np
 
 from scopecli.core.defaults import DETECTOR_INPUT
-from scopecli.core.grid import TileGrid, grid_for
+from scopecli.core.grid import FULL_FRAME, TileGrid, grid_for
 from scopecli.policies.base import Plan, Policy
 from scopecli.policies.observation import Letterbox
 from scopecli.policies.schedules import RoundRobin
@@ -81,8 +81,8 @@ class Floor(Policy):
     4. **A budget** (`budget`, detector calls a frame). Every look is paid for from an
        account that gains `budget` a frame; there is no look without a whole call in it, so
        a run's calls a frame stay at the budget on any footage and grid (the floor's looks
-       and the looks at a cut are paid for too: at a cut every tile falls due at once, and
-       they come in turn). A paid look goes to the tile longest overdue (unvisited for the
+       and the tile looks at a cut are paid for too: at a cut every tile falls due at once,
+       and they come in turn). A paid look goes to the tile longest overdue (unvisited for the
        gap, by default `BUDGET_SLACK` times the n/budget frames of round-robin at that
        budget), else where the policy asks; when the account holds `BURST` calls and the
        policy asks for nothing, it goes to the policy's `best` tile, or without one to the
@@ -90,7 +90,14 @@ class Floor(Policy):
        round-robin at the budget's interval. A policy that sees nothing thus
        becomes round-robin at the budget; one that looks where things are spends its calls
        there, in its own time. The account starts full, so the first frame is looked at
-       (nothing is tracked yet) and N frames make at most 2 + budget x (N - 1) calls.
+       (nothing is tracked yet) and N frames make at most 2 + budget x (N - 1) calls, plus
+       one a cut: the frame after a cut is also looked at whole, downsampled, outside the
+       budget. The new scene's tiles take n / budget frames to come round, and on footage
+       that is all cuts (a folder of unrelated stills) they never would; the whole look
+       shows each scene's larger vehicles at once, as `full-frame` does (HIT-UAV's
+       validation stills: README, "Budgets"). The learned policy is not told of it: at a third of the tile's
+       resolution or less, the ground is not seen as a tile look sees it. On a grid of one
+       tile that tile is the whole frame, so the free look is the tile's.
 
     The learned policy's own attributes (model path, grid, observation size) read through.
     """
@@ -147,7 +154,7 @@ class Floor(Policy):
         n = len(grid)
         if self.budget is None:
             self.effective_gap = max(self.gap or LOOK_EVERY * n, n)
-        else:  # gap 0: the budget alone, no tile's look forced
+        else:  # gap 0: the budget alone, no tile's look forced (but the whole look at a cut)
             self.effective_gap = math.inf if self.gap == 0 else self.gap or math.ceil(BUDGET_SLACK * n / self.budget)
             # full at the first frame, which is looked at (nothing is tracked yet): a run of N
             # frames makes at most 2 + budget x (N - 1) calls
@@ -168,7 +175,11 @@ class Floor(Policy):
             return tuple(range(len(self.grid))) if everywhere else plan
         plan = self.inner(frame_index, observation)  # it sees the new scene's first frame too
         n = len(self.grid)
-        if self.budget is not None:
+        if self.budget is not None and everywhere and n == 1:
+            # the one tile is the whole frame: the cut's free look is the tile's (4.)
+            self.account = min(round(self.account + self.budget, 9), BURST)
+            plan, everywhere = (0,), False
+        elif self.budget is not None:
             plan = self._paid(frame_index, plan, everywhere)
         elif everywhere:
             # every tile seen; their clocks staggered again, tile k due (k + 1) * gap / n frames
@@ -187,7 +198,8 @@ class Floor(Policy):
         if everywhere and self.budget is None:
             self.last_look = frame_index + (np.arange(n) + 1) * self.effective_gap // n - self.effective_gap
         self.inner.looked(frame_index, plan)
-        return plan
+        # under a budget a cut's frame is also looked at whole, and the policy is not told (4.)
+        return (FULL_FRAME, *plan) if everywhere and self.budget is not None else plan
 
     def _paid(self, frame_index: int, wanted: Plan, everywhere: bool) -> Plan:
         """This frame's look under the budget (see 4. above): at most one, paid for."""

@@ -1,21 +1,29 @@
-"""What the policy sees: the frame downsampled whole, with a mark on every tracked object.
+"""What the policy sees: the frame downsampled whole, with a mark on every tracked object;
+or, for a policy that reads the tracker, the tracker and the frame's grey in coarse cells
+(`Glance`).
 
 `scope detect`, `scope eval` and the training environment all build it from `downsample`
-and `draw_marks` (`render` is the two in one; `scope detect` downsamples on its decode
-thread), so a policy sees in deployment exactly what it saw in training.
+and `draw_marks` (`render` is the two in one) or from `cells`, and `scope detect` makes
+the frame-only part (`downsample`, `cells`) on its decode thread, so a policy sees in
+deployment exactly what it saw in training.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, NamedTuple
 
 import cv2
 import numpy as np
 
 from scopecli.core.defaults import OBS_SIZE
 
+if TYPE_CHECKING:
+    from scopecli.tracking.tracker import Tracker
+
 MARK_COLOR = (255, 0, 255)  # BGR magenta: rare in aerial scenes, so marks read as marks
 MARK_SIZE_AT_640 = 4  # the thesis's 4x4 px mark at 640x360
+CELLS_ACROSS = 32  # a tracker-reading policy's cells: 1/32 of the frame's width
 
 
 @dataclass(frozen=True)
@@ -96,3 +104,27 @@ def render(frame: np.ndarray, tracked_xyxy: np.ndarray, size: tuple[int, int] = 
     """
     obs, box = downsample(frame, size)
     return draw_marks(obs, tracked_xyxy, box)
+
+
+def cell_shape(width: int, height: int) -> tuple[int, int]:
+    """Rows and columns of `cells` for a frame of this size: square-ish cells, 32 across."""
+    return max(1, round(CELLS_ACROSS * height / width)), CELLS_ACROSS
+
+
+def cells(frame: np.ndarray, work: np.ndarray | None = None) -> np.ndarray:
+    """The frame's grey averaged into `cell_shape` cells (float32, about 32x18). `work`: the
+    flow tracker's grey work image of this frame (the same picture, smaller to average), if
+    it has one."""
+    if work is None:
+        work = cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY) if frame.ndim == 3 else frame
+    rows, cols = cell_shape(frame.shape[1], frame.shape[0])
+    return cv2.resize(work, (cols, rows), interpolation=cv2.INTER_AREA).astype(np.float32)
+
+
+class Glance(NamedTuple):
+    """The observation of a policy that reads the tracker (`Policy.reads_tracker`): the
+    run's tracker after it moved to this frame (tracks, lost counts, camera motion) and the
+    frame's `cells`."""
+
+    tracker: Tracker
+    cells: np.ndarray

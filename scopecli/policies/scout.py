@@ -1,20 +1,21 @@
 """Scout: a learned policy that costs almost nothing, because it reads what the pipeline already
 knows instead of looking at pixels.
 
-The run's tracker has, every frame, its tracks, how long each has been lost, the camera's
-motion and a grey work image. Scout keeps a few coarse maps of the ground, in cells of 1/32
-of the frame's width, moved with the camera every frame (`cv2.warpAffine` on maps of about
-32x18): how many frames since the detector last saw each cell (cells the camera brings into
-view have never been seen), how much the ground changed there, camera motion taken out,
-outside every tracked box (a vehicle nobody tracks moves there), and where new tracks were
-born (the roads and edges traffic comes from). Per tile it sums these and counts its tracks,
-the tracks weighted by how long since a look re-anchored them (a track carried by flow alone
-drifts off its vehicle) and the tracks the flow lost (`FEATURES`); a small network trained on ground truth (`scope train --target
-scout`) turns them into the number of untracked vehicles a look at that tile would find.
+Its observation (`observation.Glance`) is the run's tracker, with its tracks, how long each has
+been lost and the camera's motion, and the frame's grey in cells of 1/32 of its width (made on
+the decode thread). Scout keeps a few coarse maps of the ground in those cells, moved with the
+camera every frame (`cv2.warpAffine` on maps of about 32x18): how many frames since the detector
+last saw each cell (cells the camera brings into view have never been seen), how much the ground
+changed there, camera motion taken out, outside every tracked box (a vehicle nobody tracks moves
+there), and where new tracks were born (the roads and edges traffic comes from). Per tile it
+sums these and counts its tracks, the tracks weighted by how long since a look re-anchored them
+(a track carried by flow alone drifts off its vehicle) and the tracks the flow lost
+(`FEATURES`); a small network trained on ground truth (`scope train --target scout`) turns them
+into the number of untracked vehicles a look at that tile would find.
 
-It asks to look when a tile is worth at least `threshold` of them and ranks the tiles for
-the floor's looks (`best`); the floor holds it to its budget (`floor.Floor`). It runs on any
-grid: its maps are in frame cells, its tiles the run's.
+It asks to look when a tile is worth at least `threshold` of them and ranks the tiles for the
+floor's looks (`best`); the floor holds it to its budget (`floor.Floor`). It runs on any grid:
+its maps are in frame cells, its tiles the run's.
 """
 
 from __future__ import annotations
@@ -29,10 +30,10 @@ from scopecli.core.errors import ScopeError
 from scopecli.core.grid import FULL_FRAME, TileGrid
 from scopecli.core.shipped import SCOUT, shipped_if_any
 from scopecli.policies.base import SKIP, Plan, Policy
+from scopecli.policies.observation import Glance, cell_shape
 
 INTERFACE = "scout/1"
 FEATURES = ("age", "never", "tracks", "stale", "lost", "change", "births")
-CELLS_ACROSS = 32
 NEVER = 1e4  # the age of ground no look has seen
 AGE_SCALE = 300.0  # frames: ages are read as min(age, AGE_SCALE) / AGE_SCALE
 BIRTHS_KEEP = 0.995  # a frame's share of the birth map kept: births of the last ~200 frames count
@@ -48,8 +49,7 @@ class TileFeatures:
     """The per-tile features of `FEATURES` from the run's tracker, frame by frame."""
 
     def reset(self, grid: TileGrid) -> None:
-        self.cols = CELLS_ACROSS
-        self.rows = max(1, round(CELLS_ACROSS * grid.height / grid.width))
+        self.rows, self.cols = cell_shape(grid.width, grid.height)
         self.cell = (grid.width / self.cols, grid.height / self.rows)  # frame px per cell
         centres_x = (np.arange(self.cols) + 0.5) * self.cell[0]
         centres_y = (np.arange(self.rows) + 0.5) * self.cell[1]
@@ -89,15 +89,15 @@ class TileFeatures:
             np.add.at(mark, (y1, x1), 1)
         return mark.cumsum(0).cumsum(1)[:-1, :-1] > 0
 
-    def __call__(self, tracker) -> np.ndarray:
+    def __call__(self, glance: Glance) -> np.ndarray:
         """(tiles, len(FEATURES)) for this frame: call once a frame, after the tracker advanced."""
+        tracker, small = glance
         motion = tracker.motion
-        gray = getattr(motion, "prev", None)
-        if gray is None:  # a motion model without a work image (the OpenCV trackers)
-            gray = cv2.cvtColor(tracker.frame, cv2.COLOR_BGR2GRAY)
-        # the camera's frame-to-frame motion in cells (the flow tracker's, in its work pixels)
+        # the camera's frame-to-frame motion in cells (the flow tracker's, in its work pixels;
+        # the OpenCV trackers have none)
         camera = np.array(getattr(motion, "camera", np.eye(2, 3)), np.float64).copy()
-        camera[:, 2] *= self.cols / gray.shape[1]
+        gray = getattr(motion, "prev", None)
+        camera[:, 2] *= self.cols / (tracker.frame.shape[1] if gray is None else gray.shape[1])
         size = (self.cols, self.rows)
         # the three maps in one call: each OpenCV call lets the other threads take the GIL,
         # and on a busy run the main thread waits to get it back
@@ -106,7 +106,6 @@ class TileFeatures:
         self.age, self.change, self.births = (np.ascontiguousarray(maps[..., c]) for c in range(3))
         self.age += 1
         self.births *= BIRTHS_KEEP
-        small = cv2.resize(gray, size, interpolation=cv2.INTER_AREA).astype(np.float32)
         tracks = tracker.tracks
         if self.small is not None and self.small.shape == small.shape:
             before = cv2.warpAffine(self.small, camera, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
@@ -201,7 +200,7 @@ class ScoutPolicy(Policy):
         self.features.reset(grid)
         self.ranking = np.zeros(len(grid), np.float32)
 
-    def plan(self, frame_index: int, observation) -> Plan:
+    def plan(self, frame_index: int, observation: Glance) -> Plan:
         x = self.features(observation)
         self.worth = self.model.predict(x)
         # ties (a scene with nothing worth a look) go to the tile unseen longest: round-robin

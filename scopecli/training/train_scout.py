@@ -37,6 +37,7 @@ from scopecli.detectors.ideal import IdealDetector
 from scopecli.evaluate.metrics import covered, discovery
 from scopecli.policies.base import Policy, Recording
 from scopecli.policies.floor import Floor
+from scopecli.policies.observation import Glance
 from scopecli.policies.registry import make_policy
 from scopecli.policies.scout import FEATURES, ScoutModel, ScoutPolicy, TileFeatures
 from scopecli.tracking.motion import FlowMotion
@@ -64,10 +65,10 @@ class Recorder(Policy):
         super().reset(grid)
         self.features.reset(grid)
 
-    def plan(self, frame_index: int, tracker: Tracker) -> tuple[int, ...]:
-        x = self.features(tracker)
+    def plan(self, frame_index: int, glance: Glance) -> tuple[int, ...]:
+        x = self.features(glance)
         t = self.truth[frame_index]
-        untracked = t.xyxy[~covered(t, tracker.tracks)]
+        untracked = t.xyxy[~covered(t, glance.tracker.tracks)]
         self.x.append(x)
         self.y.append(tile_counts(untracked, self.grid.tiles, 0.5).astype(np.float32))
         explore = self.model is None or self.rng.random() < self.explore
