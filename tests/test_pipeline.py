@@ -64,8 +64,10 @@ def test_each_frame_comes_with_the_next_and_a_source_error_after_the_frame_befor
 
 
 @pytest.mark.slow
-def test_at_a_cut_every_track_ends_and_the_default_policy_looks_at_every_tile(tmp_path):
-    # two scenes in one real video: the shipped policy under its floor, the real tracker
+@pytest.mark.parametrize("policy", ["scopenet", "scout"])
+def test_at_a_cut_every_track_ends_and_the_policy_looks_at_every_tile_or_the_whole_frame(tmp_path, policy):
+    # two scenes in one real video: the shipped policies under their floor, the real tracker;
+    # scopenet's floor looks at every tile of the cut's frame, scout's budget at the whole frame
     clip = tmp_path / "edited.mp4"
     encoder = Mp4Encoder(clip, 30, 1920, 1080)
     for seed in (3, 4):
@@ -76,8 +78,10 @@ def test_at_a_cut_every_track_ends_and_the_default_policy_looks_at_every_tile(tm
     detector = OnnxDetector(shipped_model())
     out = list(pipeline.results(VideoSource(clip), "edited", make_policy(policy, detector_input=detector.size),
                                 detector, Tracker(FlowMotion()), pipeline.GridSpec(tile=detector.size)))
-    everywhere = [r.index for r in out if len(r.regions) == 6]  # 1080p: the 2x3 grid
-    assert everywhere == [20]
+    if policy == "scopenet":
+        assert [r.index for r in out if len(r.regions) == 6] == [20]  # 1080p: the 2x3 grid
+    else:
+        assert [r.index for r in out if (0, 0, 1920, 1080) in r.regions] == [20]
     before = {int(i) for r in out[:20] for i in r.tracks.tracker_id}
     after = {int(i) for r in out[20:] for i in r.tracks.tracker_id}
     assert len(before) >= 10 and len(after) >= 10 and not before & after
