@@ -177,7 +177,8 @@ class Floor(Policy):
         n = len(self.grid)
         if self.budget is not None and everywhere and n == 1:
             # the one tile is the whole frame: the cut's free look is the tile's (4.)
-            self.account = min(round(self.account + self.budget, 9), BURST)
+            self._earn()
+            self.account = min(self.account, BURST)  # nothing spent: saved as any frame's
             plan, everywhere = (0,), False
         elif self.budget is not None:
             plan = self._paid(frame_index, plan, everywhere)
@@ -205,9 +206,7 @@ class Floor(Policy):
         """This frame's look under the budget (see 4. above): at most one, paid for."""
         if everywhere and math.isfinite(self.effective_gap):  # every tile overdue, tile 0 the oldest
             self.last_look = frame_index - self.effective_gap - len(self.grid) + np.arange(len(self.grid))
-        # never above BURST + budget: a full account is spent below; rounded, so that 0.2 a frame
-        # makes a whole call in exactly 5 frames, not 6
-        self.account = round(self.account + self.budget, 9)
+        self._earn()  # never above BURST + budget: a full account is spent below
         if self.account < 1.0:
             return ()
         stale = frame_index - self.last_look
@@ -223,3 +222,8 @@ class Floor(Policy):
             return ()
         self.account -= 1.0
         return (chosen,)
+
+    def _earn(self) -> None:
+        """A frame's budget into the account; rounded, so that 0.2 a frame makes a whole call in
+        exactly 5 frames, not 6."""
+        self.account = round(self.account + self.budget, 9)
