@@ -42,11 +42,16 @@ def _run(policy, grid, frames, cut_at=()):
     return plans
 
 
+def _tiles(plan):
+    """A plan's tile looks, without the whole-frame look."""
+    return [k for k in plan if k != FULL_FRAME]
+
+
 def _gaps(plans, tiles):
     """Per tile, the longest run of frames between its looks (from the start, to the end)."""
     last, worst = [-1] * tiles, [0] * tiles
     for i, p in enumerate(plans):
-        for k in p:
+        for k in _tiles(p):
             worst[k], last[k] = max(worst[k], i - last[k]), i
     return [max(w, len(plans) - at) for w, at in zip(worst, last)]
 
@@ -63,7 +68,8 @@ def test_a_budget_holds_any_policy_to_its_calls_a_frame_and_no_tile_waits_past_t
     plans = _run(Floor(inner, None, budget=budget), grid, frames)
     calls = sum(len(p) for p in plans) / frames
     assert abs(calls - budget) <= 0.1 * budget
-    assert all(len(p) <= 1 for p in plans)
+    assert all(len(_tiles(p)) <= 1 for p in plans)
+    assert [i for i, p in enumerate(plans) if FULL_FRAME in p] == [0]  # the first frame also seen whole
     gap = BUDGET_SLACK * n / budget
     assert max(_gaps(plans, n)) <= gap + n / budget + 1  # overdue tiles take the next paid looks, in turn
 
@@ -71,14 +77,15 @@ def test_a_budget_holds_any_policy_to_its_calls_a_frame_and_no_tile_waits_past_t
 def test_a_policy_that_asks_for_nothing_becomes_round_robin_at_the_budget():
     grid = TileGrid(1920, 1080, 2, 3)
     plans = _run(Floor(_Wants(0, lambda i: False), None, budget=0.1), grid, 120)
-    assert [(i, p) for i, p in enumerate(plans) if p] == [(10 * k, (k % 6,)) for k in range(12)]
+    assert [(i, _tiles(p)) for i, p in enumerate(plans) if p] == [(10 * k, [k % 6]) for k in range(12)]
     assert plans == _run(make_policy("round-robin", budget=0.1), grid, 120)
 
 
 @pytest.mark.parametrize("frames,budget", [(20, 0.05), (20, 0.25), (7, 0.1), (200, 0.05)])
 def test_a_short_run_spends_no_more_than_one_saved_call_over_the_budget(frames, budget):
     greedy = _run(Floor(_Wants(0), None, budget=budget), TileGrid(1920, 1080, 2, 3), frames)
-    assert greedy[0] and sum(map(len, greedy)) <= 2 + budget * (frames - 1) + 1e-9
+    assert greedy[0] == (FULL_FRAME, 0)  # the first frame: a tile and the whole frame
+    assert sum(len(_tiles(p)) for p in greedy) <= 2 + budget * (frames - 1) + 1e-9
 
 
 def test_a_policy_spends_its_budget_where_it_asks_and_when():
@@ -86,7 +93,7 @@ def test_a_policy_spends_its_budget_where_it_asks_and_when():
     # it asks for tile 4 from frame 35 on: the look comes at once (a saved call), not on the schedule
     plans = _run(Floor(_Wants(4, lambda i: i >= 35), None, budget=0.1), grid, 200)
     assert plans[35] == (4,)
-    looks = [p[0] for p in plans if p]
+    looks = [_tiles(p)[0] for p in plans if _tiles(p)]
     assert looks.count(4) > len(looks) / 2  # most of its calls where it asks ...
     assert set(looks) == set(range(6))  # ... and the floor still visits every tile
 
@@ -94,8 +101,8 @@ def test_a_policy_spends_its_budget_where_it_asks_and_when():
 def test_at_a_cut_the_frame_is_seen_whole_and_every_tile_in_turn_within_the_budget():
     grid = TileGrid(1920, 1080, 2, 3)
     plans = _run(Floor(_Wants(0), None, budget=0.25), grid, 400, cut_at={100})
-    assert [i for i, p in enumerate(plans) if FULL_FRAME in p] == [100]  # the whole look, outside the budget
-    tiles = [[k for k in p if k != FULL_FRAME] for p in plans]
+    assert [i for i, p in enumerate(plans) if FULL_FRAME in p] == [0, 100]  # whole looks, outside the budget
+    tiles = [_tiles(p) for p in plans]
     after = [p[0] for p in tiles[100:] if p][:6]
     assert sorted(after) == list(range(6))  # every tile first, the policy's wish after
     assert abs(sum(len(p) for p in tiles) / 400 - 0.25) <= 0.025
@@ -326,4 +333,4 @@ def test_the_python_api_takes_a_budget(clip):
     import scopecli
 
     looks = [len(r.regions) for r in scopecli.track(clip / "procedural-3.mp4", policy="round-robin", budget=0.2)]
-    assert len(looks) == 60 and sum(looks) == 12 and all(looks[::5])  # every 5th frame
+    assert len(looks) == 60 and sum(looks) == 12 + 1 and all(looks[::5])  # every 5th frame, the first seen whole too

@@ -89,15 +89,18 @@ class Floor(Policy):
        tile looked at least recently. Frames the policy was not made for (1.) get
        round-robin at the budget's interval. A policy that sees nothing thus
        becomes round-robin at the budget; one that looks where things are spends its calls
-       there, in its own time. The account starts full, so the first frame is looked at
-       (nothing is tracked yet) and N frames make at most 2 + budget x (N - 1) calls, plus
-       one a cut: the frame after a cut is also looked at whole, downsampled, outside the
-       budget. The new scene's tiles take n / budget frames to come round, and on footage
-       that is all cuts (a folder of unrelated stills) they never would; the whole look
-       shows each scene's larger vehicles at once, as `full-frame` does (HIT-UAV's
-       validation stills: README, "Budgets"). The learned policy is not told of it: at a third of the tile's
-       resolution or less, the ground is not seen as a tile look sees it. On a grid of one
-       tile that tile is the whole frame, so the free look is the tile's.
+       there, in its own time. The account starts full, so the first frame gets a tile look
+       and N frames make at most 2 + budget x (N - 1) tile calls. The first frame and the
+       frame after a cut, where nothing is tracked, are also looked at whole, downsampled:
+       one call each outside the budget. A scene's tiles take n / budget frames to come
+       round, and on footage that is all cuts (a folder of unrelated stills) they never
+       would; the whole look shows each scene's larger vehicles at once, as `full-frame`
+       does (HIT-UAV's validation stills: README, "Budgets"). On the validation sequences the
+       first frame's whole look moved AP@0.5 (pooled) by +0.076, +0.045 and -0.004 for scout
+       and by +0.068, +0.042 and +0.015 for round-robin at 0.05, 0.1 and 0.25 calls a frame. The
+       learned policy is not told of it: at a third of the tile's resolution or less, the
+       ground is not seen as a tile look sees it. On a grid of one tile that tile is the
+       whole frame, so the whole look is the tile's.
 
     The learned policy's own attributes (model path, grid, observation size) read through.
     """
@@ -145,6 +148,7 @@ class Floor(Policy):
     def reset(self, grid: TileGrid) -> None:
         super().reset(grid)
         self.scene_look = False
+        self.first_look = self.budget is not None  # the run's first frame is seen whole too (4.)
         self.needs_observation = self.fallback is None and self.inner.needs_observation
         self.reads_tracker = self.fallback is None and self.inner.reads_tracker
         if self.fallback is not None:
@@ -170,6 +174,7 @@ class Floor(Policy):
 
     def plan(self, frame_index: int, observation: np.ndarray | None) -> Plan:
         everywhere, self.scene_look = self.scene_look, False
+        first, self.first_look = self.first_look, False
         if self.fallback is not None:
             plan = self.fallback(frame_index, observation)
             return tuple(range(len(self.grid))) if everywhere else plan
@@ -199,8 +204,10 @@ class Floor(Policy):
         if everywhere and self.budget is None:
             self.last_look = frame_index + (np.arange(n) + 1) * self.effective_gap // n - self.effective_gap
         self.inner.looked(frame_index, plan)
-        # under a budget a cut's frame is also looked at whole, and the policy is not told (4.)
-        return (FULL_FRAME, *plan) if everywhere and self.budget is not None else plan
+        # under a budget the first frame and a cut's are also looked at whole, and the policy is
+        # not told (4.); on one tile that tile was the whole look
+        whole = self.budget is not None and (everywhere or first) and n > 1
+        return (FULL_FRAME, *plan) if whole else plan
 
     def _paid(self, frame_index: int, wanted: Plan, everywhere: bool) -> Plan:
         """This frame's look under the budget (see 4. above): at most one, paid for."""
