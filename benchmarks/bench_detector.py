@@ -19,10 +19,11 @@ Sweeps, on the RGB sets (MunichStreet02 and DJI-00760), tiles, AP@0.5:
 - light: grey, dark (a night-like gamma and gain) and dark under street light (orange).
 "worst / upright" is the worst rotation or scale cell against the 0 degree, 1x figure.
 
-Cost: median ms of a whole call (resize, network, decoding, NMS) on one core, and per frame at
-the default schedule's detector budget (`--calls-per-frame`, 0.27: the default `scope detect`
-on 1080p in benchmarks/bench_detect.py). Detectors: `--model` (the shipped one by default),
-each `--baseline` ONNX file, and COCO YOLOX-Nano (car, truck, bus merged into `vehicle`).
+Cost: median ms of a whole call (resize, network, decoding, NMS) on one core, the detectors
+interleaved tile by tile, and per frame at the default schedule's detector budget
+(`--calls-per-frame`, 0.27: the default `scope detect` on 1080p in benchmarks/bench_detect.py).
+Detectors: `--model` (the shipped one by default), each `--baseline` ONNX file, and COCO
+YOLOX-Nano (car, truck, bus merged into `vehicle`).
 Data: KIT AIS Data Set (CC-BY 3.0); DJI images by Yauhen Kharuzhy and the Minsk OSM
 community (CC-BY-SA); HIT-UAV (CC BY 4.0, Suo et al., Scientific Data 10, 227, 2023).
 
@@ -117,21 +118,24 @@ def tiles_ap(detector: OnnxDetector, frames: Frames) -> float:
     return ap50([t for _, t in frames], tiled_detections(detector, [i for i, _ in frames], detector.size))
 
 
-def ms_per_call(detector: OnnxDetector, frames: Frames) -> float:
-    """Median ms of a whole detector call on the auto grid's tiles: resize, network, decoding, NMS."""
+def ms_per_call(detectors: dict[str, OnnxDetector], frames: Frames, repeats: int = 3) -> dict[str, float]:
+    """Median ms of a whole detector call on the auto grid's tiles (resize, network, decoding,
+    NMS), every detector on each tile in turn, so that a machine slowing down weighs on all alike."""
     from scopecli.pipeline import GridSpec
 
-    seconds = []
-    for image, _ in frames:
-        for x0, y0, x1, y1 in GridSpec(tile=detector.size).build(image.shape[1], image.shape[0], "f", check=False).tiles:
-            start = time.perf_counter()
-            detector([image[y0:y1, x0:x1]])
-            seconds.append(time.perf_counter() - start)
-    return 1000 * float(np.median(seconds))
+    seconds: dict[str, list[float]] = {name: [] for name in detectors}
+    for _ in range(repeats):
+        for image, _ in frames:
+            for name, detector in detectors.items():
+                grid = GridSpec(tile=detector.size).build(image.shape[1], image.shape[0], "f", check=False)
+                for x0, y0, x1, y1 in grid.tiles:
+                    start = time.perf_counter()
+                    detector([image[y0:y1, x0:x1]])
+                    seconds[name].append(time.perf_counter() - start)
+    return {name: 1000 * float(np.median(s)) for name, s in seconds.items()}
 
 
-def evaluate(name: str, detector: OnnxDetector, timing: OnnxDetector, sets: dict[str, Frames],
-             calls_per_frame: float) -> dict:
+def evaluate(name: str, detector: OnnxDetector, sets: dict[str, Frames]) -> dict:
     row: dict = {"detector": name, "input": f"{detector.size[0]}x{detector.size[1]}", "sets": {}}
     for set_name, frames in sets.items():
         truth = [t for _, t in frames]
@@ -150,8 +154,6 @@ def evaluate(name: str, detector: OnnxDetector, timing: OnnxDetector, sets: dict
     base = row["rotation"][0]
     cells = [*row["rotation"].values(), *[v for s, v in row["scale"].items() if s >= 0.5]]
     row["worst_vs_upright"] = round(min(cells) / base, 3) if base else 0.0  # rotation and scale, the whole range
-    row["ms_per_call"] = round(ms_per_call(timing, sets["DJI-00760"]), 2)
-    row["ms_per_frame"] = round(row["ms_per_call"] * calls_per_frame, 2)
     return row
 
 
@@ -169,8 +171,11 @@ def main() -> None:
                  "COCO YOLOX-Nano (car+truck+bus)": dict(path=YOLOX, classes=["car", "truck", "bus"],
                                                           class_map={"car": "vehicle", "truck": "vehicle", "bus": "vehicle"})}
     print("held-out frames: " + ", ".join(f"{k} ({len(v)}, {sum(len(t.xyxy) for _, t in v)} vehicles)" for k, v in sets.items()))
-    rows = [evaluate(name, OnnxDetector(conf=args.conf, threads=1, **kw), OnnxDetector(threads=1, **kw), sets,
-                     args.calls_per_frame) for name, kw in detectors.items()]
+    rows = [evaluate(name, OnnxDetector(conf=args.conf, threads=1, **kw), sets) for name, kw in detectors.items()]
+    ms = ms_per_call({name: OnnxDetector(threads=1, **kw) for name, kw in detectors.items()}, sets["DJI-00760"])
+    for r in rows:
+        r["ms_per_call"] = round(ms[r["detector"]], 2)
+        r["ms_per_frame"] = round(r["ms_per_call"] * args.calls_per_frame, 2)
 
     print("\n| detector | input | set | AP@0.5 tiles | AP@0.5 full frame | AP@0.5 by true class (boxes) |")
     print("|---|---|---|---|---|---|")
