@@ -41,6 +41,47 @@ def test_the_torch_module_computes_what_the_coco_onnx_file_does_on_a_real_frame(
     np.testing.assert_allclose(ours[found, 2:4], xyxy[found, 2:] - xyxy[found, :2], atol=0.01)
 
 
+def test_a_detector_scope_exported_starts_a_run_as_it_is():
+    """The shipped detector read back into torch, as `--pretrained` reads it: the architecture its
+    metadata names, the same scores and boxes as onnxruntime on a real frame (its RGB / 255
+    input and its one class kept as they are)."""
+    import onnx
+    import onnxruntime as ort
+
+    from scopecli.core.shipped import shipped_model
+    from scopecli.training.detector_net import build_detector
+
+    path = shipped_model()
+    arch = next(p.value for p in onnx.load(str(path)).metadata_props if p.key == "scope.arch")
+    frame = cv2.imread(str(need(SHARED / "data" / "aerial-cars" / "dji" / "DJI-00760" / "DJI-00760-00001.jpg")))
+    rgb = np.ascontiguousarray(frame[380:1020, 640:1280, ::-1].transpose(2, 0, 1))[None].astype(np.float32) / 255
+    want = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).run(None, {"images": rgb})[0][0]
+    with torch.no_grad():
+        got = build_detector(arch, ("vehicle",), 0, path).eval().predict(torch.from_numpy(rgb)).numpy()[0]
+    assert (want[4] > 0.5).sum() >= 5  # it sees vehicles here
+    np.testing.assert_allclose(got[4], want[4], atol=1e-3)
+    hit = want[4] > 0.5
+    np.testing.assert_allclose(got[:4, hit], want[:4, hit], atol=0.05)
+
+
+def test_a_scope_detector_of_other_classes_is_refused_by_name():
+    from scopecli.core.shipped import shipped_model
+    from scopecli.training.yolox_net import from_onnx
+
+    with pytest.raises(ScopeError, match=r"classes \{0: 'vehicle'\}; --classes car,bus must name the same"):
+        from_onnx(shipped_model(), ("car", "bus"))
+
+
+def test_relu_yolox_has_no_silu_left_and_keeps_the_weights():
+    from scopecli.training.detector_net import build_detector
+
+    silu, relu = build_detector("yolox-nano", ("vehicle",), 0), build_detector("yolox-nano-relu", ("vehicle",), 0)
+    assert any(isinstance(m, torch.nn.SiLU) for m in silu.modules())
+    assert not any(isinstance(m, torch.nn.SiLU) for m in relu.modules())
+    assert sum(isinstance(m, torch.nn.ReLU) for m in relu.modules()) == sum(isinstance(m, torch.nn.SiLU) for m in silu.modules())
+    assert [tuple(p.shape) for p in silu.parameters()] == [tuple(p.shape) for p in relu.parameters()]
+
+
 def test_a_file_that_is_not_yolox_nano_is_refused_in_one_line(tmp_path):
     from scopecli.training.yolox_net import from_onnx
 

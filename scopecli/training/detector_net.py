@@ -114,6 +114,12 @@ def _yolox(classes: tuple[str, ...], width: int, pretrained: Path | None) -> nn.
     return from_onnx(pretrained, classes) if pretrained else YoloxNano(classes)
 
 
+def _yolox_relu(classes: tuple[str, ...], width: int, pretrained: Path | None) -> nn.Module:
+    from scopecli.training.yolox_net import with_relu
+
+    return with_relu(_yolox(classes, width, pretrained))
+
+
 def _vehicle_net(classes: tuple[str, ...], width: int, pretrained: Path | None) -> nn.Module:
     if pretrained:
         raise ScopeError("--pretrained starts a yolox-nano from its ONNX file; vehicle-net trains from scratch")
@@ -121,7 +127,7 @@ def _vehicle_net(classes: tuple[str, ...], width: int, pretrained: Path | None) 
 
 
 # `scope train --target detector --arch NAME`: name -> builder(classes, width, pretrained ONNX or None)
-ARCHITECTURES = {"vehicle-net": _vehicle_net, "yolox-nano": _yolox}
+ARCHITECTURES = {"vehicle-net": _vehicle_net, "yolox-nano": _yolox, "yolox-nano-relu": _yolox_relu}
 
 
 def build_detector(arch: str, classes: tuple[str, ...], width: int, pretrained: Path | None = None) -> nn.Module:

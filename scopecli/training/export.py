@@ -239,7 +239,10 @@ def check_detector_parity(model: torch.nn.Module, onnx_path: Path, size: int, sa
         worst = max(worst, float(np.abs(o[4:] - t[4:]).max()))
         t_hit, o_hit = t[4:].max(0) >= conf, o[4:].max(0) >= conf
         both = t_hit & o_hit
-        same_cells = (t_hit ^ o_hit).sum() <= 0.01 * max(both.sum(), 1)  # a rare cell exactly at the threshold may flip
+        # a cell within float rounding of the threshold may fall either side (one 6e-6 from it
+        # did, in a training run's validation export); others may flip in 1% of those above it
+        at_threshold = np.abs(t[4:].max(0) - conf) <= 1e-4
+        same_cells = ((t_hit ^ o_hit) & ~at_threshold).sum() <= 0.01 * max(both.sum(), 1)
         close = not both.any() or np.abs(o[:4, both] - t[:4, both]).max() <= 1.0
         agree += int(same_cells and close)
     return Parity(agree, samples, worst)

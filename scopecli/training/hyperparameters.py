@@ -83,10 +83,11 @@ class DetectorConfig:
 
     data: tuple[str, ...] = _h("annotated images or sequences: VisDrone, MOTChallenge or YOLO layout (repeatable)", ())
     output: str = _h("run folder: checkpoints, metrics.csv, training.png", "runs/detector")
-    arch: str = _h("architecture: vehicle-net (compact, from scratch) or yolox-nano (YOLOX-Nano, from --pretrained)",
-                   "vehicle-net", choices=("vehicle-net", "yolox-nano"))
-    pretrained: str = _h("yolox-nano: the COCO YOLOX-Nano ONNX file whose weights it starts from "
-                         "(../shared/models/yolox_nano/yolox_nano.onnx)", "", file=True)
+    arch: str = _h("architecture: vehicle-net (compact, from scratch), yolox-nano (YOLOX-Nano, from --pretrained) or "
+                   "yolox-nano-relu (the same with ReLU, which onnxruntime runs inside each convolution)",
+                   "vehicle-net", choices=("vehicle-net", "yolox-nano", "yolox-nano-relu"))
+    pretrained: str = _h("yolox-nano(-relu): the YOLOX-Nano ONNX file whose weights it starts from: COCO's "
+                         "(../shared/models/yolox_nano/yolox_nano.onnx) or one scope exported", "", file=True)
     classes: tuple[str, ...] = _h("class names the detector learns (repeatable): 'vehicle' alone merges every vehicle "
                                   "category; else of car, van, truck, bus", ("car", "van", "truck", "bus"))
     view: int = _h("side of the square training views, px (the model is fully convolutional)", 320, least=32)

@@ -11,7 +11,13 @@ detector that already finds vehicles seen from the side, where aerial data is sc
 
 Inputs follow the project's detector convention (RGB / 255, letterboxed at the centre):
 the file's BGR 0..255 is folded into the first convolution's weights. The exported graph
-has the ultralytics layout of `VehicleNet.predict`, so `scope detect` reads both alike.
+has the ultralytics layout of `VehicleNet.predict`, so `scope detect` reads both alike. A
+YOLOX-Nano that scope exported (metadata `scope.arch`) starts a run as it is: its input and
+classes are already ours.
+
+`with_relu` swaps every SiLU for a ReLU (the `yolox-nano-relu` architecture). On the CPU,
+onnxruntime runs a ReLU inside the convolution before it, where a SiLU is a pass of its own
+over every feature map: 22% of a 640x640 call on one core (11.4 of 51.6 ms, profiled).
 """
 
 from __future__ import annotations
@@ -164,6 +170,15 @@ class YoloxNano(nn.Module):
         return self.pyramid(x)[0]
 
 
+def with_relu(model: YoloxNano) -> YoloxNano:
+    """The same network with ReLU wherever it had SiLU (in place), the weights kept."""
+    for module in list(model.modules()):
+        for name, child in module.named_children():
+            if isinstance(child, nn.SiLU):
+                setattr(module, name, nn.ReLU())
+    return model
+
+
 def _convs_in_run_order(model: YoloxNano) -> list[nn.Conv2d]:
     order: list[nn.Conv2d] = []
     hooks = [m.register_forward_hook(lambda m, *_: order.append(m)) for m in model.modules() if isinstance(m, nn.Conv2d)]
@@ -175,8 +190,9 @@ def _convs_in_run_order(model: YoloxNano) -> list[nn.Conv2d]:
 
 
 def from_onnx(path: Path, classes: tuple[str, ...]) -> YoloxNano:
-    """A YoloxNano with the weights of a YOLOX-Nano ONNX export (80 COCO classes), its class
-    layers cut to `classes` (each from the COCO row of `COCO_START`, others from car's)."""
+    """A YoloxNano with the weights of a YOLOX-Nano ONNX export: Megvii's (80 COCO classes),
+    its class layers cut to `classes` (each from the COCO row of `COCO_START`, others from
+    car's), or one scope exported, with the same classes."""
     import onnx
     from onnx import numpy_helper
 
@@ -184,6 +200,11 @@ def from_onnx(path: Path, classes: tuple[str, ...]) -> YoloxNano:
         proto = onnx.load(str(path))
     except Exception as exc:  # onnx raises its own types for a damaged file
         raise ScopeError(f"{path}: not an ONNX model ({str(exc).strip().splitlines()[0][:120]})") from None
+    meta = {p.key: p.value for p in proto.metadata_props}
+    ours = meta.get("scope.arch", "").startswith("yolox-nano")
+    if ours and meta.get("names") != repr(dict(enumerate(classes))):
+        raise ScopeError(f"{path}: a scope detector of the classes {meta.get('names')}; "
+                         f"--classes {','.join(classes)} must name the same ones, in order")
     weights = {i.name: numpy_helper.to_array(i) for i in proto.graph.initializer}
     convs = [[weights[n] for n in node.input[1:3]] for node in proto.graph.node if node.op_type == "Conv"]
     model = YoloxNano(classes)
@@ -200,7 +221,7 @@ def from_onnx(path: Path, classes: tuple[str, ...]) -> YoloxNano:
                                  f"where YOLOX-Nano has {tuple(conv.weight.shape)})")
             conv.weight.copy_(torch.from_numpy(np.array(w)))
             conv.bias.copy_(torch.from_numpy(np.array(b)))
-        # the file reads BGR 0..255; ours reads RGB / 255: per slice of the Focus stack, channels reversed, x255
-        first = model.stem[0].weight
-        first.copy_(first.view(16, 4, 3, 3, 3).flip(2).reshape(16, 12, 3, 3) * 255.0)
+        if not ours:  # Megvii's reads BGR 0..255; ours RGB / 255: per slice of the Focus stack, channels reversed, x255
+            first = model.stem[0].weight
+            first.copy_(first.view(16, 4, 3, 3, 3).flip(2).reshape(16, 12, 3, 3) * 255.0)
     return model
