@@ -77,15 +77,18 @@ def test_a_budget_holds_any_policy_to_its_calls_a_frame_and_no_tile_waits_past_t
 def test_a_policy_that_asks_for_nothing_becomes_round_robin_at_the_budget():
     grid = TileGrid(1920, 1080, 2, 3)
     plans = _run(Floor(_Wants(0, lambda i: False), None, budget=0.1), grid, 120)
-    assert [(i, _tiles(p)) for i, p in enumerate(plans) if p] == [(10 * k, [k % 6]) for k in range(12)]
+    # the first frame: a tile and the whole frame, paid with the saved call; then a tile in turn
+    # every 10 frames once a call is saved again: 12 calls in 120 frames
+    assert plans[0] == (FULL_FRAME, 0)
+    assert [(i, _tiles(p)) for i, p in enumerate(plans) if p][1:] == [(10 * k, [(k - 1) % 6]) for k in range(2, 12)]
     assert plans == _run(make_policy("round-robin", budget=0.1), grid, 120)
 
 
 @pytest.mark.parametrize("frames,budget", [(20, 0.05), (20, 0.25), (7, 0.1), (200, 0.05)])
 def test_a_short_run_spends_no_more_than_one_saved_call_over_the_budget(frames, budget):
     greedy = _run(Floor(_Wants(0), None, budget=budget), TileGrid(1920, 1080, 2, 3), frames)
-    assert greedy[0] == (FULL_FRAME, 0)  # the first frame: a tile and the whole frame
-    assert sum(len(_tiles(p)) for p in greedy) <= 2 + budget * (frames - 1) + 1e-9
+    assert greedy[0] == (FULL_FRAME, 0)  # the first frame: a tile and the whole frame, both paid
+    assert sum(map(len, greedy)) <= 2 + budget * (frames - 1) + 1e-9
 
 
 def test_a_policy_spends_its_budget_where_it_asks_and_when():
@@ -101,7 +104,7 @@ def test_a_policy_spends_its_budget_where_it_asks_and_when():
 def test_at_a_cut_the_frame_is_seen_whole_and_every_tile_in_turn_within_the_budget():
     grid = TileGrid(1920, 1080, 2, 3)
     plans = _run(Floor(_Wants(0), None, budget=0.25), grid, 400, cut_at={100})
-    assert [i for i, p in enumerate(plans) if FULL_FRAME in p] == [0, 100]  # whole looks, outside the budget
+    assert [i for i, p in enumerate(plans) if FULL_FRAME in p] == [0, 100]  # the cut's outside the budget
     tiles = [_tiles(p) for p in plans]
     after = [p[0] for p in tiles[100:] if p][:6]
     assert sorted(after) == list(range(6))  # every tile first, the policy's wish after
@@ -333,4 +336,4 @@ def test_the_python_api_takes_a_budget(clip):
     import scopecli
 
     looks = [len(r.regions) for r in scopecli.track(clip / "procedural-3.mp4", policy="round-robin", budget=0.2)]
-    assert len(looks) == 60 and sum(looks) == 12 + 1 and all(looks[::5])  # every 5th frame, the first seen whole too
+    assert len(looks) == 60 and sum(looks) == 12 and looks[0] == 2  # the first frame: a tile and the whole frame

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from scopecli.core.grid import TileGrid
+from scopecli.core.grid import FULL_FRAME, TileGrid
 from scopecli.core.truth import FrameTruth
 from scopecli.data.ideal import IdealTracker
 from scopecli.detectors.ideal import IdealDetector
@@ -92,6 +92,19 @@ def test_the_ideal_detector_answers_ignore_regions_and_crops_keep_them():
         policy(i, None)
     found = IdealDetector([frame] * 3, policy)([np.zeros((100, 100, 3), np.uint8)])
     assert found[0].xyxy.tolist() == [[5, 40, 90, 95]]  # round-robin's third zoom: tile 2
+
+
+def test_the_ideal_detector_finds_nothing_in_a_whole_frame_look():
+    """A budget's first frame: the whole frame and a tile. Only the tile's look finds the car."""
+    from scopecli.policies.floor import Floor
+
+    frame = truth([CAR], [1])
+    policy = Recording(Floor(RoundRobin(), None, budget=0.25))
+    policy.reset(TILES)
+    plan = policy(0, None)
+    assert plan == (FULL_FRAME, 0)
+    whole, tile = IdealDetector([frame], policy)([np.zeros((100, 300, 3), np.uint8), np.zeros((100, 100, 3), np.uint8)])
+    assert len(whole) == 0 and tile.xyxy.tolist() == [CAR]
 
 
 def test_size_recall_reads_a_measured_table_and_scales_boxes_to_the_detector_input():

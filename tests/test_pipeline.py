@@ -68,6 +68,7 @@ def test_each_frame_comes_with_the_next_and_a_source_error_after_the_frame_befor
 def test_at_a_cut_every_track_ends_and_the_policy_looks_at_every_tile_or_the_whole_frame(tmp_path, policy):
     # two scenes in one real video: the shipped policies under their floor, the real tracker;
     # scopenet's floor looks at every tile of the cut's frame, scout's budget at the whole frame
+    # (and at the first frame's)
     clip = tmp_path / "edited.mp4"
     encoder = Mp4Encoder(clip, 30, 1920, 1080)
     for seed in (3, 4):
@@ -81,7 +82,7 @@ def test_at_a_cut_every_track_ends_and_the_policy_looks_at_every_tile_or_the_who
     if policy == "scopenet":
         assert [r.index for r in out if len(r.regions) == 6] == [20]  # 1080p: the 2x3 grid
     else:
-        assert [r.index for r in out if (0, 0, 1920, 1080) in r.regions] == [20]
+        assert [r.index for r in out if (0, 0, 1920, 1080) in r.regions] == [0, 20]
     before = {int(i) for r in out[:20] for i in r.tracks.tracker_id}
     after = {int(i) for r in out[20:] for i in r.tracks.tracker_id}
     assert len(before) >= 10 and len(after) >= 10 and not before & after

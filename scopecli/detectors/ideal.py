@@ -8,7 +8,7 @@ from typing import Protocol
 import numpy as np
 
 from scopecli.core.detections import Detections
-from scopecli.core.grid import TileGrid, region
+from scopecli.core.grid import FULL_FRAME, TileGrid, region
 from scopecli.core.truth import FrameTruth
 
 
@@ -30,6 +30,12 @@ class IdealDetector:
     that detector with a perfect answer, for speed measurements at a known object count. With
     `recall` (a `data.ideal.SizeRecall`), each true box is found only with a real detector's
     recall at its size: zooms fail as they would with that detector.
+
+    A whole-frame look (`FULL_FRAME`: the floor's at a budget's first frame and at cuts, the
+    same for every policy) finds nothing here. The frame shrunk to the detector's input shows
+    vehicles at a third of their tile size or less, below the sizes any measured recall
+    covers; answered with every true box, it would track the whole scene at the first frame
+    for every policy alike and hide what the policy's own looks do.
     """
 
     def __init__(self, truth: list[FrameTruth], policy: LastPlan, cost: Callable | None = None,
@@ -41,9 +47,15 @@ class IdealDetector:
         if self.cost is not None:
             self.cost(crops)
         t = self.truth[self.policy.index]
-        rects = [region(self.policy.grid, k) for k in self.policy.last]
-        found = [t.crop(rect) for rect in rects]
-        if self.recall is not None:
-            found = [f[self.recall.finds(rect, self.rng)(f.xyxy)] for f, rect in zip(found, rects)]
-        return [Detections(np.concatenate([f.xyxy, f.ignore]), np.ones(len(f.xyxy) + len(f.ignore)),
-                           np.zeros(len(f.xyxy) + len(f.ignore))) for f in found]
+        out = []
+        for k in self.policy.last:
+            if k == FULL_FRAME:
+                out.append(Detections.empty())
+                continue
+            rect = region(self.policy.grid, k)
+            f = t.crop(rect)
+            if self.recall is not None:
+                f = f[self.recall.finds(rect, self.rng)(f.xyxy)]
+            out.append(Detections(np.concatenate([f.xyxy, f.ignore]), np.ones(len(f.xyxy) + len(f.ignore)),
+                                  np.zeros(len(f.xyxy) + len(f.ignore))))
+        return out

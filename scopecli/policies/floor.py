@@ -89,16 +89,17 @@ class Floor(Policy):
        tile looked at least recently. Frames the policy was not made for (1.) get
        round-robin at the budget's interval. A policy that sees nothing thus
        becomes round-robin at the budget; one that looks where things are spends its calls
-       there, in its own time. The account starts full, so the first frame gets a tile look
-       and N frames make at most 2 + budget x (N - 1) tile calls. The first frame and the
-       frame after a cut, where nothing is tracked, are also looked at whole, downsampled:
-       one call each outside the budget. A scene's tiles take n / budget frames to come
-       round, and on footage that is all cuts (a folder of unrelated stills) they never
-       would; the whole look shows each scene's larger vehicles at once, as `full-frame`
-       does (HIT-UAV's validation stills: README, "Budgets"). On the validation sequences the
-       first frame's whole look moved AP@0.5 (pooled) by +0.076, +0.045 and -0.004 for scout
-       and by +0.068, +0.042 and +0.015 for round-robin at 0.05, 0.1 and 0.25 calls a frame. The
-       learned policy is not told of it: at a third of the tile's resolution or less, the
+       there, in its own time. The account starts full: the first frame, where nothing is
+       tracked yet, gets a tile look and a look at the whole frame, downsampled, paid with
+       the call saved at the start; N frames make at most 2 + budget x (N - 1) calls. On the
+       validation sequences that whole look raised AP@0.5 (pooled) by 0.034, 0.041 and 0.001
+       for scout and by 0.050, 0.019 and 0.015 for round-robin at 0.05, 0.1 and 0.25 calls
+       a frame, against spending the saved call on a tile. The frame after a cut is also
+       looked at whole, one call outside the budget: a scene's tiles take n / budget frames
+       to come round, and on footage that is all cuts (a folder of unrelated stills) they
+       never would; the whole look shows each scene's larger vehicles at once, as
+       `full-frame` does (HIT-UAV's validation stills: README, "Budgets"). The learned
+       policy is not told of either: at a third of the tile's resolution or less, the
        ground is not seen as a tile look sees it. On a grid of one tile that tile is the
        whole frame, so the whole look is the tile's.
 
@@ -187,6 +188,8 @@ class Floor(Policy):
             plan, everywhere = (0,), False
         elif self.budget is not None:
             plan = self._paid(frame_index, plan, everywhere)
+            if first and n > 1:  # the first frame's whole look, paid with the call saved at the start (4.)
+                self.account -= 1.0
         elif everywhere:
             # every tile seen; their clocks staggered again, tile k due (k + 1) * gap / n frames
             # on, so that a policy that never zooms goes on as round-robin, each tile within the
@@ -205,7 +208,7 @@ class Floor(Policy):
             self.last_look = frame_index + (np.arange(n) + 1) * self.effective_gap // n - self.effective_gap
         self.inner.looked(frame_index, plan)
         # under a budget the first frame and a cut's are also looked at whole, and the policy is
-        # not told (4.); on one tile that tile was the whole look
+        # not told (4.); on one tile that tile is the whole look
         whole = self.budget is not None and (everywhere or first) and n > 1
         return (FULL_FRAME, *plan) if whole else plan
 
