@@ -94,8 +94,9 @@ def test_the_ideal_detector_answers_ignore_regions_and_crops_keep_them():
     assert found[0].xyxy.tolist() == [[5, 40, 90, 95]]  # round-robin's third zoom: tile 2
 
 
-def test_the_ideal_detector_finds_nothing_in_a_whole_frame_look():
-    """A budget's first frame: the whole frame and a tile. Only the tile's look finds the car."""
+def test_the_ideal_detector_of_a_budget_comparison_finds_nothing_in_a_whole_frame_look():
+    """A budget's first frame: the whole frame and a tile. Where whole looks are left out, only
+    the tile's look finds the car."""
     from scopecli.policies.floor import Floor
 
     frame = truth([CAR], [1])
@@ -103,8 +104,11 @@ def test_the_ideal_detector_finds_nothing_in_a_whole_frame_look():
     policy.reset(TILES)
     plan = policy(0, None)
     assert plan == (FULL_FRAME, 0)
-    whole, tile = IdealDetector([frame], policy)([np.zeros((100, 300, 3), np.uint8), np.zeros((100, 100, 3), np.uint8)])
+    crops = [np.zeros((100, 300, 3), np.uint8), np.zeros((100, 100, 3), np.uint8)]
+    whole, tile = IdealDetector([frame], policy, whole_frame=False)(crops)
     assert len(whole) == 0 and tile.xyxy.tolist() == [CAR]
+    whole, tile = IdealDetector([frame], policy)(crops)  # as full-frame's looks are answered
+    assert whole.xyxy.tolist() == [CAR] and tile.xyxy.tolist() == [CAR]
 
 
 def test_size_recall_reads_a_measured_table_and_scales_boxes_to_the_detector_input():

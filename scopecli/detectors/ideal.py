@@ -31,16 +31,18 @@ class IdealDetector:
     `recall` (a `data.ideal.SizeRecall`), each true box is found only with a real detector's
     recall at its size: zooms fail as they would with that detector.
 
-    A whole-frame look (`FULL_FRAME`: the floor's at a budget's first frame and at cuts, the
-    same for every policy) finds nothing here. The frame shrunk to the detector's input shows
-    vehicles at a third of their tile size or less, below the sizes any measured recall
+    With `whole_frame=False` a whole-frame look (`FULL_FRAME`) finds nothing: what a budget
+    comparison and scout's training measure, where the whole looks are the floor's (a budget's
+    first frame, cuts), the same for every policy. The frame shrunk to the detector's input
+    shows vehicles at a third of their tile size or less, below the sizes any measured recall
     covers; answered with every true box, it would track the whole scene at the first frame
     for every policy alike and hide what the policy's own looks do.
     """
 
     def __init__(self, truth: list[FrameTruth], policy: LastPlan, cost: Callable | None = None,
-                 recall=None, seed: int = 0) -> None:
+                 recall=None, seed: int = 0, whole_frame: bool = True) -> None:
         self.truth, self.policy, self.cost, self.recall = truth, policy, cost, recall
+        self.whole_frame = whole_frame
         self.rng = np.random.default_rng(seed)
 
     def __call__(self, crops: list[np.ndarray]) -> list[Detections]:
@@ -49,7 +51,7 @@ class IdealDetector:
         t = self.truth[self.policy.index]
         out = []
         for k in self.policy.last:
-            if k == FULL_FRAME:
+            if k == FULL_FRAME and not self.whole_frame:
                 out.append(Detections.empty())
                 continue
             rect = region(self.policy.grid, k)

@@ -109,9 +109,11 @@ class PolicyRun:
 
 
 def run_policy(seqs: list[Sequence], spec: str, detector, make_tracker: Callable, grid_spec, obs_size,
-               reference_ratio: float = 0.25, policy_options: dict | None = None) -> PolicyRun:
+               reference_ratio: float = 0.25, policy_options: dict | None = None,
+               whole_frame: bool = True) -> PolicyRun:
     """One policy through the real pipeline on every sequence. `detector` is a detector
-    callable, or None for the ideal detector (ground truth inside each crop)."""
+    callable, or None for the ideal detector (ground truth inside each crop; with
+    `whole_frame=False`, none in a whole-frame look: `IdealDetector`)."""
     from scopecli import pipeline
 
     total = pipeline.RunStats()
@@ -122,7 +124,7 @@ def run_policy(seqs: list[Sequence], spec: str, detector, make_tracker: Callable
         inner = make_eval_policy(spec, tracked, reference_ratio, policy_options)
         name = inner.name
         policy = Recording(inner)
-        det = detector if detector is not None else IdealDetector(seq.truth, policy)
+        det = detector if detector is not None else IdealDetector(seq.truth, policy, whole_frame=whole_frame)
         collect = _Collect()
         stats = pipeline.run(seq.frames, seq.name, policy, det, tracker, collect, grid_spec, obs_size)
         all_tracks.append(collect.tracks)
@@ -226,7 +228,8 @@ def budget_rows(seqs: list[Sequence], specs: list[str], budgets: list[float], de
             for k, seq in enumerate(seqs):
                 real = None if spec == "oracle" else run_policy([seq], spec, detector, make_tracker, grid_of(spec),
                                                                 obs_size, policy_options=options)
-                ideal = run_policy([seq], spec, None, make_tracker, grid_of(spec), obs_size, policy_options=options)
+                ideal = run_policy([seq], spec, None, make_tracker, grid_of(spec), obs_size, policy_options=options,
+                                   whole_frame=False)
                 runs[spec, k] = real, ideal
         for group, members in groups:
             truth = [seqs[k].truth for k in members]

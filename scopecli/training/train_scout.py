@@ -87,7 +87,7 @@ def run(seq, policy: Policy, recall, seed: int) -> list:
     """One sequence through the real pipeline and tracker, zooms answered by the truth; the
     tracks of each frame."""
     recording = Recording(policy)
-    detector = IdealDetector(seq.truth, recording, recall=recall, seed=seed)
+    detector = IdealDetector(seq.truth, recording, recall=recall, seed=seed, whole_frame=False)
     return [r.tracks for r in pipeline.results(seq.frames, seq.name, recording, detector, Tracker(FlowMotion()),
                                                pipeline.GridSpec())]
 
