@@ -181,6 +181,7 @@ class Floor(Policy):
             return tuple(range(len(self.grid))) if everywhere else plan
         plan = self.inner(frame_index, observation)  # it sees the new scene's first frame too
         n = len(self.grid)
+        first = first and n > 1  # on one tile that tile is the whole look
         if self.budget is not None and everywhere and n == 1:
             # the one tile is the whole frame: the cut's free look is the tile's (4.)
             self._earn()
@@ -188,7 +189,7 @@ class Floor(Policy):
             plan, everywhere = (0,), False
         elif self.budget is not None:
             plan = self._paid(frame_index, plan, everywhere)
-            if first and n > 1:  # the first frame's whole look, paid with the call saved at the start (4.)
+            if first:  # the first frame's whole look, paid with the call saved at the start (4.)
                 self.account -= 1.0
         elif everywhere:
             # every tile seen; their clocks staggered again, tile k due (k + 1) * gap / n frames
@@ -208,8 +209,8 @@ class Floor(Policy):
             self.last_look = frame_index + (np.arange(n) + 1) * self.effective_gap // n - self.effective_gap
         self.inner.looked(frame_index, plan)
         # under a budget the first frame and a cut's are also looked at whole, and the policy is
-        # not told (4.); on one tile that tile is the whole look
-        whole = self.budget is not None and (everywhere or first) and n > 1
+        # not told (4.); on one tile (no `first`, no `everywhere` left) that tile was the whole look
+        whole = self.budget is not None and (everywhere or first)
         return (FULL_FRAME, *plan) if whole else plan
 
     def _paid(self, frame_index: int, wanted: Plan, everywhere: bool) -> Plan:
