@@ -181,10 +181,10 @@ def stages_alone(clip: Path, tmp: Path, frames: int = 30) -> dict[str, float | i
     images = list(itertools.islice(source, frames))
     truth = read_visdrone(clip.parent, clip.stem).truth
     detector = OnnxDetector(shipped_model())
-    policy = make_policy("scopenet", detector_input=detector.size)
-    grid = policy.fit(pipeline.GridSpec(tile=detector.size).build(source.width, source.height, clip.stem))
+    policy = make_policy("scopenet", tile=detector.tile)
+    grid = policy.fit(pipeline.GridSpec(tile=detector.tile).build(source.width, source.height, clip.stem))
     policy.reset(grid)
-    scout = make_policy("scout", detector_input=detector.size)
+    scout = make_policy("scout", tile=detector.tile)
     scout.reset(grid)
     x0, y0, x1, y1 = region(grid, 0)
     views = [observation.render(image, t.xyxy) for image, t in zip(images, truth)]
@@ -231,8 +231,8 @@ def ahead(label: str, clip: Path, tmp: Path, repeats: int) -> None:
         for depth in fps:
             out = tmp / f"ahead-{label}-{depth}-{r}"
             out.mkdir()
-            stats = in_process(clip, out, "clip", make_policy(DEFAULT_POLICY, detector_input=detector.size), detector,
-                               Tracker(make_motion("flow")), pipeline.GridSpec(tile=detector.size), detector.names,
+            stats = in_process(clip, out, "clip", make_policy(DEFAULT_POLICY, tile=detector.tile), detector,
+                               Tracker(make_motion("flow")), pipeline.GridSpec(tile=detector.tile), detector.names,
                                ahead=depth, video_width=1920)
             fps[depth].append(stats.summary()["fps"])
     print(f"In-process, {label}: frame-only work (grey image, policy view) on the decode thread {np.median(fps[3]):.1f} "

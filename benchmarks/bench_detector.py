@@ -5,8 +5,8 @@ Held out from the detector's training (split by source and sequence, `weights_ex
 KIT AIS MunichStreet02 (20 consecutive frames, 1284x377), DJI-00760 (11 frames of a 1080p drone
 video), the drone stills DJI_0019 and DJI_0020 (4000x2250; some parked cars unlabelled) and
 HIT-UAV val (139 thermal frames, 640x512). Frames are scored as `tiles` runs them (the auto
-grid's native tiles for the detector's input, boxes merged back) and whole (letterboxed into
-the input). AP@0.5 is class-agnostic over all labelled vehicles; "by true class" scores all
+grid's native tiles for the detector's tile, its input unless it was exported for another,
+boxes merged back) and whole (letterboxed into the input). AP@0.5 is class-agnostic over all labelled vehicles; "by true class" scores all
 detections against the boxes of one labelled class, the other vehicles ignored (a detector
 with one `vehicle` class is scored on how it finds each kind).
 
@@ -115,7 +115,7 @@ def ap50(truth: list[FrameTruth], found: list[Detections]) -> float:
 
 
 def tiles_ap(detector: OnnxDetector, frames: Frames) -> float:
-    return ap50([t for _, t in frames], tiled_detections(detector, [i for i, _ in frames], detector.size))
+    return ap50([t for _, t in frames], tiled_detections(detector, [i for i, _ in frames], detector.tile))
 
 
 def ms_per_call(detectors: dict[str, OnnxDetector], frames: Frames, repeats: int = 3) -> dict[str, float]:
@@ -127,7 +127,7 @@ def ms_per_call(detectors: dict[str, OnnxDetector], frames: Frames, repeats: int
     for _ in range(repeats):
         for image, _ in frames:
             for name, detector in detectors.items():
-                grid = GridSpec(tile=detector.size).build(image.shape[1], image.shape[0], "f", check=False)
+                grid = GridSpec(tile=detector.tile).build(image.shape[1], image.shape[0], "f", check=False)
                 for x0, y0, x1, y1 in grid.tiles:
                     start = time.perf_counter()
                     detector([image[y0:y1, x0:x1]])
@@ -136,10 +136,11 @@ def ms_per_call(detectors: dict[str, OnnxDetector], frames: Frames, repeats: int
 
 
 def evaluate(name: str, detector: OnnxDetector, sets: dict[str, Frames]) -> dict:
-    row: dict = {"detector": name, "input": f"{detector.size[0]}x{detector.size[1]}", "sets": {}}
+    tiles = "" if detector.tile == detector.size else f", tiles {detector.tile[0]}x{detector.tile[1]}"
+    row: dict = {"detector": name, "input": f"{detector.size[0]}x{detector.size[1]}{tiles}", "sets": {}}
     for set_name, frames in sets.items():
         truth = [t for _, t in frames]
-        found = tiled_detections(detector, [i for i, _ in frames], detector.size)
+        found = tiled_detections(detector, [i for i, _ in frames], detector.tile)
         whole = [detector([i])[0] for i, _ in frames]
         present = [c for c in CLASSES if any(str(x).lower() == c for t in truth for x in t.category)]
         row["sets"][set_name] = {

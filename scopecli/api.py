@@ -66,11 +66,11 @@ def detector_of(o: DetectorOptions) -> OnnxDetector:
                           provider_names=split_list(o.providers), threads=o.threads)
 
 
-def policy_options(d: DetectorOptions, v: ViewOptions, detector_input: tuple[int, int], video: bool) -> dict[str, object]:
+def policy_options(d: DetectorOptions, v: ViewOptions, tile: tuple[int, int], video: bool) -> dict[str, object]:
     """The keyword arguments of `make_policy` that come from options and the detector; the
     policy's threads follow whether a video is encoded beside it."""
     return {"model": v.policy_model, "providers": providers(d.device, split_list(d.providers)), "max_look_gap": v.max_look_gap,
-            "detector_input": detector_input, "threads": d.threads or policy_threads(video), "budget": v.budget}
+            "tile": tile, "threads": d.threads or policy_threads(video), "budget": v.budget}
 
 
 def tracker_of(o: TrackerOptions) -> Tracker:
@@ -85,7 +85,7 @@ def view(policy: Policy, grid: tuple[int, int] = AUTO, overlap: float = 0.0, til
     grid unless it pools its cell map over any grid; a `given` one ("grid", "obs_size": set by
     the user) must be what it was trained for (its tiles are fixed regions of its fixed-size
     input; with `strict_grid` off, a given grid is for the other policies of an eval). Other
-    policies get `grid`, by default sized per input to the detector's input (`tile`)."""
+    policies get `grid`, by default sized per input to the detector's tile (`tile`)."""
     (rows, cols), obs = grid, obs_size
     spec = pipeline.GridSpec(rows, cols, overlap, tile)
     if hasattr(policy, "obs_size"):
@@ -132,9 +132,9 @@ def track(source: str | Path | Iterable[np.ndarray], *, detector: str | Path | O
             "fps": fps, "start": start, "end": end, "max_frames": max_frames, "reconnect": reconnect, "outputs": ()})
     d, v, src = options.detection, options.view, options.source
     det = detector if isinstance(detector, OnnxDetector) else detector_of(d)
-    chosen = policy if isinstance(policy, Policy) else make_policy(v.policy, **policy_options(d, v, det.size, False))
+    chosen = policy if isinstance(policy, Policy) else make_policy(v.policy, **policy_options(d, v, det.tile, False))
     given = frozenset({"grid"} if v.grid != AUTO else ())
-    spec, obs_size = view(chosen, v.grid, v.overlap, det.size, v.obs_size, given)
+    spec, obs_size = view(chosen, v.grid, v.overlap, det.tile, v.obs_size, given)
     frames = open_source(source, src.fps, src.reconnect) if isinstance(source, (str, Path)) else ArraySource(source, src.fps)
     frames.part(*frame_span(frames.fps, src.start, src.end, src.max_frames))
     tracking = tracker if isinstance(tracker, Tracker) else tracker_of(options.tracking)

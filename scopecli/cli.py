@@ -367,9 +367,9 @@ class DetectJob:
         and options are checked here, each failure one line."""
         d, v, src, out = self.options.detection, self.options.view, self.options.source, self.options.output
         detector = api.detector_of(d)
-        policy_options = api.policy_options(d, v, detector.size, out.video)
+        policy_options = api.policy_options(d, v, detector.tile, out.video)
         policy = make_policy(v.policy, **policy_options)
-        grid, obs_size = api.view(policy, v.grid, v.overlap, detector.size, v.obs_size, self.given)
+        grid, obs_size = api.view(policy, v.grid, v.overlap, detector.tile, v.obs_size, self.given)
         _unused_policy_model(v, getattr(policy, "path", None) is not None)
         models = {"detector": detector.path, "policy_model": getattr(policy, "path", None),
                   "labels": Path(d.labels) if d.labels else None}
@@ -542,7 +542,7 @@ def evaluate(ctx: click.Context, data: tuple[Path, ...], detector: str, policies
     options = DetectOptions.from_flat({**o, "detector": Path(detector) if detector and detector != "ideal" else None})
     d, v = options.detection, options.view
     det = None if detector == "ideal" else api.detector_of(d)
-    tile = det.size if det is not None else IDEAL_TILE
+    tile = det.tile if det is not None else IDEAL_TILE
     policy_options = api.policy_options(d, v, tile, video=False)
     # the learned policy whose view (grid, observation size) the learned ones share: ScopeNet's,
     # which has one, before scout, which reads the tracker
@@ -698,6 +698,7 @@ Examples:
   scope export-onnx runs/d/checkpoints/best.pt -o policy.onnx
   scope export-onnx runs/det/checkpoints/best.pt -o vehicles.onnx --weights trunk.pt
   scope export-onnx old-policy.onnx -o policy.onnx
+  scope export-onnx weights_export/vehicles.onnx -o vehicles-512.onnx --input-size 512
 """
 
 
@@ -708,18 +709,24 @@ Examples:
 @click.option("--weights", type=click.Path(dir_okay=False, path_type=Path),
               help="Detector checkpoints: also write its weights alone (no optimiser state) here, the trunk "
                    "`scope train --model D --trunk` starts from.")
+@click.option("--input-size", type=int, help="Detectors: export for this input side (px, a multiple of 32). The grid "
+                                             "keeps the tiles it was trained for and resizes each into this input: "
+                                             "512 in place of 640 costs about 0.65x a call and sees vehicles 0.8x "
+                                             "as large.")
 @click.pass_context
-def export_onnx(ctx: click.Context, checkpoint: Path, output: Path, fp16: bool, weights: Path | None) -> None:
+def export_onnx(ctx: click.Context, checkpoint: Path, output: Path, fp16: bool, weights: Path | None,
+                input_size: int | None) -> None:
     """Export a `scope train` checkpoint (policy or detector) to the ONNX model `scope detect` runs.
 
     Checks that onnxruntime and torch agree; prints the parity as JSON. Given an exported model
     (.onnx, e.g. from an earlier version), writes it again with this version's graph rewrites
-    (the same function, faster), after checking that both give the same outputs.
+    (the same function, faster), after checking that both give the same outputs; with
+    --input-size, a detector of this tool's YOLOX-Nano is exported again for that input.
     """
     _need("torch", "onnx", extra="train")
     from scopecli.training.export import export, write_weights
 
-    parity = export(checkpoint, output, fp16)
+    parity = export(checkpoint, output, fp16, input_size=input_size)
     if weights is not None:
         write_weights(checkpoint, weights)
     click.echo(json.dumps({"model": str(output), "agree": parity.agree, "checked": parity.total,

@@ -41,7 +41,7 @@ class GridSpec:
     rows: int = 0
     cols: int = 0
     overlap: float = 0.0
-    tile: tuple[int, int] = DETECTOR_INPUT  # the detector's input, width x height
+    tile: tuple[int, int] = DETECTOR_INPUT  # the detector's tile, width x height (`OnnxDetector.tile`)
     min_tile: int = 32  # tiles smaller than this (px) are refused: nothing to zoom into
 
     @property

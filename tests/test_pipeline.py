@@ -24,8 +24,8 @@ def _run(clip: Path, out: Path, ahead: int, policy: str) -> tuple[pipeline.RunSt
     detector = OnnxDetector(shipped_model())
     targets = {k: out / f"clip{w.suffix}" for k, w in WRITERS.items()}
     writers = open_writers(targets, Clip("clip", detector.names, source.width, source.height, source.fps))
-    stats = pipeline.run(source, "clip", make_policy(policy, detector_input=detector.size), detector,
-                         Tracker(FlowMotion()), writers, pipeline.GridSpec(tile=detector.size), ahead=ahead)
+    stats = pipeline.run(source, "clip", make_policy(policy, tile=detector.tile), detector,
+                         Tracker(FlowMotion()), writers, pipeline.GridSpec(tile=detector.tile), ahead=ahead)
     writers.commit()
     return stats, targets
 
@@ -77,8 +77,8 @@ def test_at_a_cut_every_track_ends_and_the_policy_looks_at_every_tile_or_the_who
             encoder.write(scene.step().image)
     encoder.close()
     detector = OnnxDetector(shipped_model())
-    out = list(pipeline.results(VideoSource(clip), "edited", make_policy(policy, detector_input=detector.size),
-                                detector, Tracker(FlowMotion()), pipeline.GridSpec(tile=detector.size)))
+    out = list(pipeline.results(VideoSource(clip), "edited", make_policy(policy, tile=detector.tile),
+                                detector, Tracker(FlowMotion()), pipeline.GridSpec(tile=detector.tile)))
     if policy == "scopenet":
         assert [r.index for r in out if len(r.regions) == 6] == [20]  # 1080p: the 2x3 grid
     else:

@@ -201,8 +201,8 @@ def test_scopenet_stands_on_the_floor_and_gap_0_runs_it_alone(tmp_path):
     assert isinstance(floored, Floor) and isinstance(bare, ScopeNetPolicy)
     assert floored.obs_size == (64, 36) and floored.path == path  # metadata reads through
     obs = np.zeros((36, 64, 3), np.uint8)
-    every12 = make_policy("scopenet", path, max_look_gap=12, detector_input=(416, 416))
-    assert every12.detector_input == (416, 416)  # the misfit test measures tiles against this detector
+    every12 = make_policy("scopenet", path, max_look_gap=12, tile=(416, 416))
+    assert every12.tile == (416, 416)  # the misfit test measures tiles against this detector
     for policy, looks in ((floored, 96 // LOOK_EVERY), (bare, 0), (every12, 96 // 2)):  # an always-skip model
         grid = policy.fit(TileGrid(1920, 1080))
         policy.reset(grid)

@@ -130,9 +130,60 @@ def test_fine_tuning_from_coco_through_the_cli_exports_a_one_class_detector(tmp_
     det = OnnxDetector(model, conf=0.0)
     assert det.format == "ultralytics" and det.names == ["vehicle"] and det.size == (160, 160)
     assert len(det([np.zeros((160, 160, 3), np.uint8)])[0]) > 0  # boxes decoded, one class
+    smaller = tmp_path / "det-128.onnx"
+    exported = CliRunner().invoke(main, ["export-onnx", checkpoint, "-o", str(smaller), "--input-size", "128"])
+    assert exported.exit_code == 0, exported.output
+    assert OnnxDetector(smaller).size == (128, 128) and OnnxDetector(smaller).tile == (160, 160)  # its training's tile
+    for bad, why in (("100", "multiple of 32"), ("0", "multiple of 32")):
+        refused = CliRunner().invoke(main, ["export-onnx", checkpoint, "-o", str(tmp_path / "bad.onnx"), "--input-size", bad])
+        assert refused.exit_code == 2 and why in refused.output and not (tmp_path / "bad.onnx").exists()
 
 
 def test_pretrained_weights_are_for_yolox_nano_only(tmp_path):
     result = CliRunner().invoke(main, ["train", "--target", "detector", "--arch", "vehicle-net", "--pretrained",
                                        str(need(YOLOX)), "--data", str(tmp_path), "--output", str(tmp_path / "run"), "-q"])
     assert result.exit_code == 2 and "--pretrained starts a yolox-nano" in result.output
+
+
+def test_the_shipped_detector_exported_for_a_smaller_input_cuts_the_same_tiles(tmp_path):
+    """`export-onnx --input-size 512`: the same weights at a 512 input, its 640 px tile kept
+    (`scope.tile`). `scope detect` on real 1080p frames still cuts 2x3 tiles, each resized
+    into 512, and finds nearly the labelled vehicles the 640 input finds there."""
+    from scopecli.core import boxes
+    from scopecli.core.shipped import shipped_model
+    from scopecli.data.datasets import open_dataset
+    from scopecli.evaluate.metrics import tiled_detections
+
+    small = tmp_path / "vehicles-512.onnx"
+    result = CliRunner().invoke(main, ["export-onnx", str(shipped_model()), "-o", str(small), "--input-size", "512"])
+    assert result.exit_code == 0, result.output
+    full, fast = OnnxDetector(shipped_model()), OnnxDetector(small)
+    assert fast.size == (512, 512) and fast.tile == full.tile == full.size == (640, 640)
+    assert fast.names == full.names and fast.conf == full.conf
+    seq = open_dataset(need(SHARED / "data" / "aerial-cars" / "dji" / "DJI-00760"))[0]
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    for file in seq.frames.files[:2]:
+        (frames / file.name).write_bytes(file.read_bytes())
+    run = CliRunner().invoke(main, ["detect", str(frames), "-o", str(tmp_path / "out"), "--detector", str(small),
+                                    "--policy", "tiles", "--no-video", "-q"])
+    assert run.exit_code == 0, run.output
+    record = json.loads(run.stdout)
+    assert record["grid"] == "2x3" and record["detector_calls_per_frame"] == 6  # 1920x1080: the 640 model's tiles
+    images = [cv2.imread(str(f)) for f in seq.frames.files[:2]]
+    found = {name: sum(len(boxes.match(t.xyxy, d.xyxy, 0.5)[0]) for t, d in
+                       zip(seq.truth, tiled_detections(det, images, det.tile))) for name, det in (("640", full), ("512", fast))}
+    assert found["640"] >= 30 and found["512"] >= 0.9 * found["640"], found
+
+
+def test_only_a_yolox_nano_detector_is_exported_for_another_input(tmp_path):
+    """A policy, or a detector this tool cannot rebuild in torch, is refused in one line and
+    nothing is written."""
+    from scopecli.core.shipped import shipped_model
+
+    scopenet = shipped_model("scopenet.onnx")
+    for source, why in ((scopenet, "scopenet.onnx: not an image detector"),
+                        (need(FASTESTDET), "FastestDet.onnx: --input-size exports again a YOLOX-Nano scope exported")):
+        out = tmp_path / "out.onnx"
+        result = CliRunner().invoke(main, ["export-onnx", str(source), "-o", str(out), "--input-size", "320"])
+        assert result.exit_code == 2 and why in result.output and not out.exists(), result.output

@@ -143,6 +143,10 @@ class OnnxDetector:
         self.input_name = inp.name
         self.batched = _static(inp.shape[0]) is None
         self.size = _input_size(inp.shape, meta, path)
+        # the native px a side the grid cuts for it (`core.grid.grid_for`): its input, unless it
+        # was exported for a smaller (or larger) input than it was trained on (scope.tile), which
+        # each tile is then resized into
+        self.tile = _metadata(meta, "scope.tile", path, _imgsz, self.size)
         probe = self.session.run(None, {inp.name: np.zeros((1, 3, self.size[1], self.size[0]), np.float32)})
         outputs = [o[0] for o in probe]
         model_names = _metadata(meta, "names", path, _names, None)

@@ -104,7 +104,7 @@ def _coco_eval(truth, predictions, truth_ids: Callable, prediction_ids: Callable
 def tiled_detections(detector: Callable[[list[np.ndarray]], list[Detections]], images: list[np.ndarray],
                      tile: tuple[int, int]) -> list[Detections]:
     """A detector run as `tiles` runs it: each image cut into the auto grid's native-resolution
-    tiles for a `tile`-sized input (`core.grid.grid_for`), the boxes of the tiles merged back."""
+    tiles for a detector of that `tile` (`core.grid.grid_for`), the boxes of the tiles merged back."""
     from scopecli.pipeline import GridSpec, detect_regions
 
     return [detect_regions(image, GridSpec(tile=tile).build(image.shape[1], image.shape[0], "image", check=False).tiles,

@@ -106,9 +106,9 @@ class Floor(Policy):
     The learned policy's own attributes (model path, grid, observation size) read through.
     """
 
-    def __init__(self, inner: Policy, gap: int | None, detector_input: tuple[int, int] = DETECTOR_INPUT,
+    def __init__(self, inner: Policy, gap: int | None, tile: tuple[int, int] = DETECTOR_INPUT,
                  budget: float | None = None) -> None:
-        self.inner, self.gap, self.name, self.detector_input = inner, gap, inner.name, detector_input
+        self.inner, self.gap, self.name, self.tile = inner, gap, inner.name, tile
         self.budget = budget
         self.needs_observation, self.uses_tiles = inner.needs_observation, inner.uses_tiles
         self.reads_tracker = inner.reads_tracker
@@ -124,7 +124,7 @@ class Floor(Policy):
         if getattr(self.inner, "any_grid", False):
             return None
         tw, th = grid.tile_size
-        side = max(self.detector_input)
+        side = max(self.tile)
         if max(tw, th) < 0.8 * side:
             return f"its {grid.rows}x{grid.cols} tiles would be {tw}x{th}, upscaled {side / max(tw, th):.1f}x into the detector"
         ow, oh = getattr(self.inner, "obs_size", (grid.width, grid.height))
@@ -139,7 +139,7 @@ class Floor(Policy):
         self.fallback = None
         if reason is None:
             return grid
-        rows, cols = grid_for(grid.width, grid.height, self.detector_input)
+        rows, cols = grid_for(grid.width, grid.height, self.tile)
         auto = TileGrid(grid.width, grid.height, rows, cols)
         self.fallback = RoundRobin(4 if self.budget is None else max(1, round(1 / self.budget)))
         log.warning(f"the {self.name} policy does not suit these frames ({reason}): "

@@ -74,7 +74,7 @@ class Options:
     model: str | Path | None = None  # a ScopeNet ONNX model (None: the shipped one)
     providers: list[str] | None = None  # onnxruntime execution providers
     max_look_gap: int | None = None  # the floor's look gap in frames (None: LOOK_EVERY per tile; 0: no floor)
-    detector_input: tuple[int, int] = DETECTOR_INPUT
+    tile: tuple[int, int] = DETECTOR_INPUT  # the detector's tile (`OnnxDetector.tile`): what the grid is sized by
     threads: int = 0  # the policy's onnxruntime threads (0: scopenet.POLICY_THREADS)
     budget: float | None = None  # detector calls a frame (None: scout's default, the others none)
     view: object = None  # eval only: the ground truth's view of what is tracked (the oracle's)
@@ -86,7 +86,7 @@ def _floored(learned: Policy, o: Options) -> Policy:
     the policy alone."""
     if o.max_look_gap == 0 and o.budget is None:
         return learned
-    return Floor(learned, o.max_look_gap, o.detector_input, o.budget)
+    return Floor(learned, o.max_look_gap, o.tile, o.budget)
 
 
 def _scopenet(spec: Spec, o: Options) -> Policy:
@@ -114,7 +114,7 @@ def _round_robin(spec: Spec, o: Options) -> Policy:
     """`round-robin:N` a key-frame every N frames; `round-robin` under a budget, as often as it
     allows (the floor's order, with a policy that asks for nothing); else every frame."""
     if o.budget is not None and spec.arg is None:
-        return Floor(_Nothing(), 0, o.detector_input, o.budget)
+        return Floor(_Nothing(), 0, o.tile, o.budget)
     return RoundRobin(every=spec.every(1))
 
 
@@ -149,7 +149,7 @@ POLICIES: dict[str, Entry] = {
     "interval": Entry("interval:N", lambda spec, o: Tiles(every=spec.every(None))),
     "round-robin": Entry("round-robin[:N]", _round_robin, budgeted=True),
     "oracle": Entry("oracle", lambda spec, o: OraclePolicy(o.view) if o.budget is None else
-                    Floor(OraclePolicy(o.view), 0, o.detector_input, o.budget), eval_only=True, budgeted=True),
+                    Floor(OraclePolicy(o.view), 0, o.tile, o.budget), eval_only=True, budgeted=True),
     "random": Entry("random[:RATIO]", lambda spec, o: RandomPolicy(
         spec.probability("the key-frame ratio", "random:0.25") if spec.arg else o.reference_ratio), eval_only=True),
 }
@@ -158,7 +158,7 @@ POLICY_NAMES = tuple(e.usage for e in POLICIES.values() if not e.eval_only)
 
 
 def make_policy(spec: str, model: str | Path | None = None, providers: list[str] | None = None,
-                max_look_gap: int | None = None, detector_input: tuple[int, int] = DETECTOR_INPUT, threads: int = 0,
+                max_look_gap: int | None = None, tile: tuple[int, int] = DETECTOR_INPUT, threads: int = 0,
                 budget: float | None = None, **eval_only: object) -> Policy:
     """Build a policy from its command-line name (see POLICY_NAMES); a learned one stands on
     a `Floor` with this look gap in frames (None: the default; 0: no forced looks, and without
@@ -178,4 +178,4 @@ def make_policy(spec: str, model: str | Path | None = None, providers: list[str]
             raise ScopeError(f"--budget: policy {spec!r} has a fixed cost; a budget holds "
                              f"{', '.join(k for k, e in POLICIES.items() if e.budgeted and not e.eval_only)} "
                              "(round-robin without an interval)")
-    return entry.build(parsed, Options(model, providers, max_look_gap, detector_input, threads, budget, **eval_only))
+    return entry.build(parsed, Options(model, providers, max_look_gap, tile, threads, budget, **eval_only))

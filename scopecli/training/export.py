@@ -9,6 +9,8 @@ difference is reported. `--fp16` halves the file (weights stored in half precisi
 in float32) if parity still holds. Every export goes through the function-preserving graph
 rewrites of `graph.py`; given an exported model (.onnx) instead of a checkpoint, `export`
 applies them to it, so a model exported by an earlier version runs as fast as a new one.
+A detector can be exported for another input side than it was trained at (`input_size`),
+from its checkpoint or from its own ONNX export.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ import torch
 from scopecli.core.errors import ScopeError
 from scopecli.core.files import replacing
 from scopecli.core.grid import parse_grid
+from scopecli.detectors.onnx import OnnxDetector
 from scopecli.policies.scopenet import INTERFACE
 from scopecli.training import graph
 from scopecli.training.checkpoints import load_checkpoint
@@ -66,31 +69,77 @@ def build_model(ckpt: dict, path: Path) -> torch.nn.Module:
     return model.eval()
 
 
-def export(checkpoint: Path, target: Path, fp16: bool = False, samples: int = 32) -> Parity:
+def export(checkpoint: Path, target: Path, fp16: bool = False, samples: int = 32,
+           input_size: int | None = None) -> Parity:
     """Write `target` from `checkpoint` (policy or detector, told by the checkpoint), or nothing
-    if onnxruntime and torch disagree. An exported model (.onnx) is rewritten instead (`rewrite`)."""
+    if onnxruntime and torch disagree. An exported model (.onnx) is rewritten instead (`rewrite`),
+    or, given `input_size`, exported again for that input (`_reexport`).
+
+    A detector exported for an `input_size` other than the one it was trained for keeps its
+    tile (`scope.tile`, the native px a side the grid cuts): `scope detect` cuts the same tiles
+    and resizes each into the smaller (or larger) input, so a call costs about
+    (input_size / tile)^2 as much and sees every vehicle that much smaller."""
+    if checkpoint.resolve() == target.resolve():
+        raise ScopeError(f"{target}: the export would replace its own source; write it elsewhere")
     if checkpoint.suffix.lower() == ".onnx":
+        if input_size is not None:
+            return _reexport(checkpoint, target, input_size, fp16, samples)
         return rewrite(checkpoint, target, fp16, samples)
     ckpt = load_checkpoint(checkpoint, "checkpoint", ("policy", "detector"))
     model = build_model(ckpt, checkpoint)
-    is_detector = ckpt.get("kind") == "detector"
+    if ckpt.get("kind") != "detector":
+        if input_size is not None:
+            raise ScopeError(f"{checkpoint}: --input-size is for detectors; a policy takes the observation it was trained on")
+        return _write(checkpoint, target, lambda tmp: _export_policy(model, ckpt, tmp), _policy_metadata(ckpt), fp16,
+                      lambda tmp: check_parity(model, tmp, tuple(ckpt["obs_size"]), samples))
+    if input_size is not None:
+        ckpt = {**ckpt, "input_size": _input_side(input_size, checkpoint), "tile": ckpt["input_size"]}
+    return _write_detector(checkpoint, target, model, ckpt["input_size"], _detector_metadata(ckpt), fp16, samples)
+
+
+def _reexport(source: Path, target: Path, input_size: int, fp16: bool, samples: int) -> Parity:
+    """A YOLOX-Nano detector scope exported, exported again for another input side: its own
+    metadata, the input side changed and its tile kept."""
+    side = _input_side(input_size, source)
+    detector = OnnxDetector(source)
+    meta = dict(detector.session.get_modelmeta().custom_metadata_map)
+    arch = meta.get("scope.arch", "")
+    if not arch.startswith("yolox-nano"):
+        raise ScopeError(f"{source}: --input-size exports again a YOLOX-Nano scope exported (this model's scope.arch is "
+                         f"{arch or 'not set'}); give its training checkpoint instead")
+    model = build_detector(arch, tuple(detector.model_names), 0, source).eval()
+    meta = {**meta, "imgsz": repr([side, side]), "scope.tile": str(detector.tile[0])}
+    return _write_detector(source, target, model, side, meta, fp16, samples)
+
+
+def _input_side(size: int, source: Path) -> int:
+    if size < 32 or size % 32:
+        raise ScopeError(f"{source}: --input-size {size}: a detector's input side is a multiple of 32 (its coarsest stride)")
+    return size
+
+
+def _write_detector(source: Path, target: Path, model: torch.nn.Module, side: int, meta: dict[str, str], fp16: bool,
+                    samples: int) -> Parity:
+    return _write(source, target, lambda tmp: _export_detector(model, side, tmp), meta, fp16,
+                  lambda tmp: check_detector_parity(model, tmp, side, max(4, samples // 4)))
+
+
+def _write(source: Path, target: Path, emit, meta: dict[str, str], fp16: bool, check) -> Parity:
+    """`emit` the graph, apply the graph rewrites (and `fp16`), add `meta`, and keep the file
+    only if `check` finds onnxruntime agreeing with torch on every input."""
     with replacing(target) as tmp:  # nothing is written unless parity holds
-        (_export_detector if is_detector else _export_policy)(model, ckpt, tmp)
+        emit(tmp)
         proto = onnx.load(str(tmp))
         graph.optimise(proto)
         if fp16:
             graph.fp16_weights(proto)
-        meta = _detector_metadata(ckpt) if is_detector else _policy_metadata(ckpt)
         for key, value in meta.items():
             entry = proto.metadata_props.add()
             entry.key, entry.value = key, value
         onnx.save(proto, str(tmp))
-        if is_detector:
-            parity = check_detector_parity(model, tmp, ckpt["input_size"], max(4, samples // 4))
-        else:
-            parity = check_parity(model, tmp, tuple(ckpt["obs_size"]), samples)
+        parity = check(tmp)
         if parity.agree != parity.total:
-            raise ScopeError(f"{checkpoint}: exported model disagrees with torch on {parity.total - parity.agree} "
+            raise ScopeError(f"{source}: exported model disagrees with torch on {parity.total - parity.agree} "
                              f"of {parity.total} inputs (max output diff {parity.max_abs_diff:.2e}); nothing written")
     return parity
 
@@ -99,8 +148,6 @@ def rewrite(source: Path, target: Path, fp16: bool = False, samples: int = 32) -
     """An exported model (policy or detector, from this or an earlier version) with this
     version's graph rewrites (`graph.py`): the same metadata, and the same outputs as
     `source` on random inputs, or nothing is written."""
-    if source.resolve() == target.resolve():
-        raise ScopeError(f"{target}: the rewrite would replace its own source; write it elsewhere")
     try:
         proto = onnx.load(str(source))
         inputs = ort.InferenceSession(str(source), providers=["CPUExecutionProvider"]).get_inputs()
@@ -178,8 +225,7 @@ class _Predict(torch.nn.Module):
         return self.model.predict(images)
 
 
-def _export_detector(model: torch.nn.Module, ckpt: dict, tmp: Path) -> None:
-    size = ckpt["input_size"]
+def _export_detector(model: torch.nn.Module, size: int, tmp: Path) -> None:
     torch.onnx.export(_Predict(model).eval(), (torch.rand(1, 3, size, size),), str(tmp), dynamo=False, opset_version=17,
                       input_names=["images"], output_names=["output0"],
                       dynamic_axes={"images": {0: "batch"}, "output0": {0: "batch"}})
@@ -196,7 +242,7 @@ def _detector_metadata(ckpt: dict) -> dict[str, str]:
             "scope.conf": str(ckpt.get("validation", {}).get("conf", 0.5)),
             "scope.training_data": json.dumps(list(cfg["data"])), "scope.epochs": str(ckpt["epoch"]),
             "scope.views": str(ckpt.get("views", ckpt["epoch"] * cfg["steps_per_epoch"] * cfg["batch"])),
-            "scope.date": ckpt["date"]}
+            "scope.date": ckpt["date"], **({"scope.tile": str(ckpt["tile"])} if ckpt.get("tile", size) != size else {})}
 
 
 def check_parity(model: ScopeNet, onnx_path: Path, obs_size: tuple[int, int], samples: int = 32) -> Parity:

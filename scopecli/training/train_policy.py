@@ -73,9 +73,9 @@ def zoom_recall(choice: str, seqs: list) -> SizeRecall | None:
     for seq in seqs:
         for i in np.unique(np.linspace(0, len(seq.truth) - 1, ZOOM_RECALL_FRAMES).round().astype(int)):
             image = cv2.imread(str(seq.frames.files[i]), cv2.IMREAD_COLOR)
-            grid = GridSpec(tile=detector.size).build(image.shape[1], image.shape[0], seq.name, check=False)
+            grid = GridSpec(tile=detector.tile).build(image.shape[1], image.shape[0], seq.name, check=False)
             truth.append(seq.truth[i])
-            found += tiled_detections(detector, [image], detector.size)
+            found += tiled_detections(detector, [image], detector.tile)
             scales.append(input_scale(*grid.tile_size, detector.size))
     table = recall_by_size(truth, found, scales, detector.conf)
     try:
