@@ -6,7 +6,8 @@ detect` in a subprocess on `scope synth` clips, 1080p with 100 vehicles and 4K w
 each row `--repeats` times, interleaved, medians. fps and ms per stage come from the
 summary, CPU ms per frame from the process (start-up included). With `--baseline DIR` (a
 checkout of another version, e.g. `git worktree add /tmp/base v0.9`; repeat it for several),
-its `scope detect` runs beside, in the same run. Ceiling rows run the 1080p clip with no
+its `scope detect` runs beside, in the same run; with `--detector FILE`, the default with that
+detector (e.g. one `scope export-onnx --input-size` made) runs beside. Ceiling rows run the 1080p clip with no
 policy network (round-robin:4) and without the video, to show what the other stages allow.
 A GPU row runs when onnxruntime has the CUDA provider. In-process, the same clips with and
 without the work done ahead on the decode thread, and each stage alone (`--stages`): CPU ms per
@@ -26,7 +27,8 @@ the "+obs" row renders it anyway, to count it.
 The subprocess rows run this checkout's CLI; the in-process rows run the `scopecli` Python
 imports (`pip install -e .` makes it this checkout).
 
-    python benchmarks/bench_detect.py [--frames 300] [--repeats 3] [--baseline DIR ...] [--stages] [--memory]
+    python benchmarks/bench_detect.py [--frames 300] [--repeats 3] [--baseline DIR ...] [--detector FILE ...]
+                                      [--stages] [--memory]
 """
 
 from __future__ import annotations
@@ -118,7 +120,8 @@ def cli_row(clip: Path, out: Path, args: list[str], checkout: Path | None = None
             "tracks": len(mot) / summary["frames"], **summary["ms_per_frame"]}
 
 
-def default_pipeline(tmp: Path, frames: int, repeats: int, baselines: list[Path], stages: bool) -> None:
+def default_pipeline(tmp: Path, frames: int, repeats: int, baselines: list[Path], detectors: list[Path],
+                     stages: bool) -> None:
     clips = {}
     for label, size, objects in (("1080p", "1920x1080", 100), ("4K", "3840x2160", 200)):
         subprocess.run([sys.executable, "-m", "scopecli.cli", "synth", str(tmp / label), "--seed", "11", "--size", size,
@@ -134,6 +137,8 @@ def default_pipeline(tmp: Path, frames: int, repeats: int, baselines: list[Path]
         ("default, --no-video", ["--no-video"]),
         ("ceiling: round-robin:4, --no-video", ["--policy", "round-robin:4", "--no-video"]))]
     rows += [(label, f"baseline ({base.name})", [], base) for base in baselines for label in clips]
+    rows += [(label, f"default, --detector {d.name}", ["--detector", str(d.resolve())], None) for d in detectors
+             for label in clips]
     if "CUDAExecutionProvider" in ort.get_available_providers():
         rows += [(label, "default, GPU (CUDA provider)", ["--providers", "CUDAExecutionProvider,CPUExecutionProvider"],
                   None) for label in clips]
@@ -254,6 +259,8 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3, help="runs of each default-pipeline row (medians)")
     parser.add_argument("--baseline", type=Path, action="append", default=[],
                         help="a checkout of another version, run beside the default (repeatable)")
+    parser.add_argument("--detector", type=Path, action="append", default=[],
+                        help="another detector ONNX, the default pipeline with it run beside (repeatable)")
     parser.add_argument("--skip-policies", action="store_true", help="only the default pipeline (part 1)")
     parser.add_argument("--stages", action="store_true", help="also time each stage alone")
     parser.add_argument("--memory", action="store_true", help="also compare peak RSS on a 30 s and a 5 min clip")
@@ -262,7 +269,7 @@ def main() -> None:
         sys.exit(f"needs {YOLOX} (../shared beside the checkout), or --skip-policies")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        default_pipeline(tmp, args.frames, args.repeats, args.baseline, args.stages)
+        default_pipeline(tmp, args.frames, args.repeats, args.baseline, args.detector, args.stages)
         if not args.skip_policies:
             policies(tmp, args.frames)
         if args.memory:
