@@ -6,9 +6,10 @@ KIT AIS MunichStreet02 (20 consecutive frames, 1284x377), DJI-00760 (11 frames o
 video), the drone stills DJI_0019 and DJI_0020 (4000x2250; some parked cars unlabelled) and
 HIT-UAV val (139 thermal frames, 640x512). Frames are scored as `tiles` runs them (the auto
 grid's native tiles for the detector's tile, its input unless it was exported for another,
-boxes merged back) and whole (letterboxed into the input). AP@0.5 is class-agnostic over all labelled vehicles; "by true class" scores all
-detections against the boxes of one labelled class, the other vehicles ignored (a detector
-with one `vehicle` class is scored on how it finds each kind).
+boxes merged back) and whole (letterboxed into the input). AP@0.5 is class-agnostic over all
+labelled vehicles; "by true class" scores all detections against the boxes of one labelled
+class, the other vehicles ignored (a detector with one `vehicle` class is scored on how it
+finds each kind).
 
 Sweeps, on the RGB sets (MunichStreet02 and DJI-00760), tiles, AP@0.5:
 - rotation: each frame turned about its centre by 0, 30, 45, 60 and 90 degrees on a canvas
