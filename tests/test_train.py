@@ -76,6 +76,10 @@ def test_export_parity_and_detect_runs_the_exported_policy(run, tmp_path):
     assert result.exit_code == 0, result.output
     parity = json.loads(result.stdout)
     assert parity["agree"] == parity["checked"] and parity["max_abs_diff"] < 1e-2
+    resized = CliRunner().invoke(main, ["export-onnx", record["checkpoint"], "-o", str(tmp_path / "p2.onnx"),
+                                        "--input-size", "320"])
+    assert resized.exit_code == 2 and "--input-size is for detectors" in resized.output
+    assert not (tmp_path / "p2.onnx").exists()
     # and by hand, apart from the exporter: torch on the checkpoint against onnxruntime on the file
     from pathlib import Path
 
