@@ -16,6 +16,7 @@ from its checkpoint or from its own ONNX export.
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -124,7 +125,8 @@ def _write_detector(source: Path, target: Path, model: torch.nn.Module, side: in
                   lambda tmp: check_detector_parity(model, tmp, side, max(4, samples // 4)))
 
 
-def _write(source: Path, target: Path, emit, meta: dict[str, str], fp16: bool, check) -> Parity:
+def _write(source: Path, target: Path, emit: Callable[[Path], None], meta: dict[str, str], fp16: bool,
+           check: Callable[[Path], Parity]) -> Parity:
     """`emit` the graph, apply the graph rewrites (and `fp16`), add `meta`, and keep the file
     only if `check` finds onnxruntime agreeing with torch on every input."""
     with replacing(target) as tmp:  # nothing is written unless parity holds
