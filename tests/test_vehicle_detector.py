@@ -207,6 +207,42 @@ def test_training_smoke_run_writes_a_model_that_loads(tmp_path):
     assert (last["steps"], last["views"]) == (9, 2 * 3 * 4 + 3 * 2)
 
 
+def test_a_smaller_input_on_the_same_tile_trains_on_views_zoomed_by_input_over_tile():
+    pytest.importorskip("torch")
+    from scopecli.training.hyperparameters import DetectorConfig
+    from scopecli.training.train_detector import draw
+
+    image = np.full((600, 800, 3), 90, np.uint8)
+    frame = Labelled(image, FrameTruth(np.array([[380, 290, 420, 310]], np.float32), [1], ["car"], class_id=[0]))
+    sides = {}
+    for tile in (0, 640):  # a tile 640 px a side into a 320 px input: every box half as large
+        cfg = DetectorConfig(batch=8, view=160, input_size=320, tile=tile, scale_min=1.0, scale_max=1.0, focus=1.0)
+        views = [v for v in draw([[frame]], cfg, np.random.default_rng(0)) if len(v.truth)]
+        sides[tile] = np.median([(v.truth.xyxy[0, 2:] - v.truth.xyxy[0, :2]).max() for v in views])
+    assert sides[0] == pytest.approx(40, abs=1) and sides[640] == pytest.approx(20, abs=1)
+
+
+@pytest.mark.slow
+def test_a_detector_trained_for_a_larger_tile_keeps_it_through_export(tmp_path):
+    """`--tile` is what `scope detect` cuts: validation tiles at it and the exported model says so."""
+    pytest.importorskip("torch")
+    from scopecli.data.synth import write_visdrone
+
+    data = tmp_path / "data"
+    write_visdrone(data, "a", ProceduralScene(480, 360, 12, seed=3, size_range=(16, 30), roads=True, frames_hint=2), 2,
+                   video=False)
+    out = tmp_path / "run"
+    result = CliRunner().invoke(main, ["train", "--target", "detector", "--data", str(data), "--val", str(data),
+                                       "--output", str(out), "--epochs", "1", "--steps-per-epoch", "2", "--batch", "2",
+                                       "--view", "128", "--input-size", "192", "--tile", "320", "-q"])
+    assert result.exit_code == 0, result.output
+    model = tmp_path / "det.onnx"
+    exported = CliRunner().invoke(main, ["export-onnx", str(out / "checkpoints" / "best.pt"), "-o", str(model)])
+    assert exported.exit_code == 0, exported.output
+    det = OnnxDetector(model)
+    assert det.size == (192, 192) and det.tile == (320, 320)
+
+
 def test_policy_only_options_are_refused_for_the_detector(tmp_path):
     result = CliRunner().invoke(main, ["train", "--target", "detector", "--data", str(tmp_path), "--updates", "5"])
     assert result.exit_code == 2 and "--updates: not a hyperparameter of --target detector" in result.stderr

@@ -92,6 +92,9 @@ class DetectorConfig:
                                   "category; else of car, van, truck, bus", ("car", "van", "truck", "bus"))
     view: int = _h("side of the square training views, px (the model is fully convolutional)", 320, least=32)
     input_size: int = _h("side of the exported model's input, px: the pipeline's tile on 1080p is 640", 640, least=32)
+    tile: int = _h("side of the tile `scope detect` cuts, native px, resized into the input (0: the input size). A "
+                   "smaller input on the same tile costs less a call and sees vehicles input/tile as large: views are "
+                   "zoomed by that, and validation cuts these tiles", 0, least=0)
     width: int = _h("channels of the stride-8 features (the model's size knob)", 48, least=8)
     batch: int = _h("views per optimiser step", 32, least=1)
     epochs: int = _h("number of epochs", 30, least=1)

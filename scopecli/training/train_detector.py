@@ -78,7 +78,7 @@ def load(data: tuple[str, ...], megapixels: float, classes: tuple[str, ...]) -> 
     return sequences
 
 
-def validate(checkpoint: Path, frames: list[tuple[np.ndarray, FrameTruth]], input_size: int) -> dict[str, float]:
+def validate(checkpoint: Path, frames: list[tuple[np.ndarray, FrameTruth]], tile: int) -> dict[str, float]:
     """AP@0.5 of a checkpoint on the validation frames, through the exported ONNX model and
     `scope detect`'s own detector and tiling (what is chosen is what ships), and the score
     threshold of best F1 there: `scope export-onnx` writes it as the model's `scope.conf`."""
@@ -89,20 +89,24 @@ def validate(checkpoint: Path, frames: list[tuple[np.ndarray, FrameTruth]], inpu
     with tempfile.TemporaryDirectory() as tmp:
         model = Path(tmp) / "val.onnx"
         export(checkpoint, model, samples=4)
-        found = tiled_detections(OnnxDetector(model, conf=0.01), [image for image, _ in frames], (input_size, input_size))
+        found = tiled_detections(OnnxDetector(model, conf=0.01), [image for image, _ in frames], (tile, tile))
     truth = [t for _, t in frames]
     conf, f1 = best_f1_threshold(truth, found)
     return {"val_ap50": round(coco_ap(truth, found)["AP50"], 4), "conf": conf, "val_f1": round(f1, 4)}
 
 
+def tile_of(cfg: DetectorConfig) -> int:
+    return cfg.tile or cfg.input_size
+
+
 def draw(sequences: list[list[Labelled]], cfg: DetectorConfig, rng: np.random.Generator) -> list[Labelled]:
     """A batch of views: a sequence at random (each weighs the same), a frame of it, a view."""
-    out = []
+    out, shrink = [], cfg.input_size / tile_of(cfg)  # scale 1 stays "as on a tile"
     for _ in range(cfg.batch):
         seq = sequences[rng.integers(len(sequences))]
         f = seq[rng.integers(len(seq))]
-        out.append(random_view(f, cfg.view, rng, (cfg.scale_min, cfg.scale_max), cfg.focus, rotate=cfg.rotate,
-                               oblique=cfg.oblique))
+        out.append(random_view(f, cfg.view, rng, (cfg.scale_min * shrink, cfg.scale_max * shrink), cfg.focus,
+                               rotate=cfg.rotate, oblique=cfg.oblique))
     return out
 
 
@@ -254,7 +258,7 @@ def train(cfg: DetectorConfig, quiet: bool = False) -> Path:
                    "lr": f"{schedule.get_last_lr()[0]:.2e}", "views_per_s": round(cfg.batch * cfg.steps_per_epoch / seconds, 1)}
             path = _save(out, model, optimizer, schedule, cfg, epoch + 1, wall, seen, best)
             if val:
-                measured = validate(path, val, cfg.input_size)
+                measured = validate(path, val, tile_of(cfg))
                 row["val_ap50"] = measured["val_ap50"]
                 path = _save(out, model, optimizer, schedule, cfg, epoch + 1, wall, seen, max(best, row["val_ap50"]),
                              measured)
@@ -276,7 +280,7 @@ def _save(out: Path, model: torch.nn.Module, optimizer, schedule, cfg: DetectorC
             "schedule": schedule.state_dict(), "epoch": epoch, "wall": wall, **seen, "config": dataclasses.asdict(cfg),
             "best_val_ap50": best, "validation": validation or {},
             "arch": cfg.arch, "classes": list(model.classes), "width": cfg.width, "input_size": cfg.input_size,
-            "date": time.strftime("%Y-%m-%d")}
+            "tile": tile_of(cfg), "date": time.strftime("%Y-%m-%d")}
     return save_checkpoint(out, f"epoch-{epoch:04d}", ckpt, {"epoch": epoch})
 
 
