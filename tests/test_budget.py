@@ -206,6 +206,31 @@ def test_a_scout_model_survives_its_file_and_a_bad_file_is_one_line(tmp_path):
         ScoutPolicy(bad)
 
 
+@pytest.mark.parametrize("hidden", [(), (5,), (5, 3)])
+def test_averaged_scout_members_are_one_network_giving_the_mean_of_their_outputs(hidden):
+    pytest.importorskip("torch")
+    from scopecli.training.train_scout import average
+
+    rng = np.random.default_rng(2)
+    n = len(FEATURES)
+    sizes = [n, *hidden, 1]
+
+    def member():
+        return [(rng.normal(scale=0.3, size=(a, b)).astype(np.float32), rng.normal(scale=0.3, size=b).astype(np.float32)
+                 + (2.0 if b == 1 else 0.0)) for a, b in zip(sizes[:-1], sizes[1:])]
+
+    members = [member() for _ in range(3)]
+    mean, std = rng.normal(size=n).astype(np.float32), np.full(n, 2.0, np.float32)
+    x = rng.normal(size=(50, n)).astype(np.float32)
+    logs = [np.log1p(ScoutModel(mean, std, m, 1.0).predict(x)) for m in members]
+    assert min(v.min() for v in logs) > 0  # no member's output clipped: the mean is of what they give
+    together = ScoutModel(mean, std, average(members), 1.0)
+    assert [w.shape for w, _ in together.layers] == [(a * (3 if i else 1), b * (3 if i < len(hidden) else 1))
+                                                     for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:]))]
+    assert np.allclose(np.log1p(together.predict(x)), np.mean(logs, 0), atol=1e-5)
+    assert not np.allclose(np.log1p(together.predict(x)), logs[0], atol=1e-3)
+
+
 def test_discovery_latency_counts_frames_from_first_label_to_first_tracked():
     box = np.array([[10, 10, 50, 50]], np.float32)
     truth = [FrameTruth(box, np.array([7]), np.array(["car"], dtype=object)) for _ in range(10)]

@@ -26,7 +26,8 @@ for seed in 7 8; do
 done
 scope synth $W/held/procedural-17 --seed 17 --frames 200 --size 3840x2160 --objects 300 --no-video
 scope synth $W/held/flyover-DJI-00760-00021-1 --background $S/dji/DJI-00760/DJI-00760-00021.jpg --labels $S/dji/DJI-00760/DJI-00760-00021.txt --names $S/aerial.names --frames 300 --seed 1 --no-video
-scope train --target scout --data $W/train --val $W/val --output $W/run --threads 1
+# the shipped network is one fit (--members 1); the default averages five (README, Train a policy)
+scope train --target scout --data $W/train --val $W/val --output $W/run --threads 1 --members 1
 cp $W/run/scout.json weights_export/scout.json
 # the budgets, per sequence (with the real KIT AIS sequence); then the default against the
 # fixed schedules and ScopeNet on every held-out set, the real ones among them
