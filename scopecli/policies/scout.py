@@ -201,7 +201,10 @@ class ScoutPolicy(Policy):
         self.ranking = np.zeros(len(grid), np.float32)
 
     def plan(self, frame_index: int, observation: Glance) -> Plan:
-        x = self.features(observation)
+        return self.choose(self.features(observation))
+
+    def choose(self, x: np.ndarray) -> Plan:
+        """This frame's wish from its features: the tile worth most, if worth a look."""
         self.worth = self.model.predict(x)
         # ties (a scene with nothing worth a look) go to the tile unseen longest: round-robin
         self.ranking = self.worth + 1e-3 * x[:, FEATURES.index("age")]

@@ -49,22 +49,18 @@ from scopecli.training.train_policy import zoom_recall
 THRESHOLDS = (0.5, 1.0, 2.0, float("inf"))  # look thresholds tried on --val (inf: only the floor's looks)
 
 
-class Recorder(Policy):
-    """Acts as a scout (at random without a model) and records each frame's features and
-    targets."""
-
-    name = "scout"
-    reads_tracker = True
+class Recorder(ScoutPolicy):
+    """Acts as the scout acts (`ScoutPolicy.choose`, so that the states it records are the
+    states the shipped policy meets), at random without a model or on `explore` of its
+    frames, and records each frame's features and targets."""
 
     def __init__(self, truth: list, model: ScoutModel | None, rng: np.random.Generator, explore: float) -> None:
-        self.truth, self.model, self.rng, self.explore = truth, model, rng, explore
+        self.truth, self.rng, self.explore = truth, rng, explore
+        self.path, self.model = None, model
+        self.threshold = model.threshold if model is not None else np.inf
         self.features = TileFeatures()
         self.x: list[np.ndarray] = []
         self.y: list[np.ndarray] = []
-
-    def reset(self, grid) -> None:
-        super().reset(grid)
-        self.features.reset(grid)
 
     def plan(self, frame_index: int, glance: Glance) -> tuple[int, ...]:
         x = self.features(glance)
@@ -72,16 +68,10 @@ class Recorder(Policy):
         untracked = t.xyxy[~covered(t, glance.tracker.tracks)]
         self.x.append(x)
         self.y.append(tile_counts(untracked, self.grid.tiles, 0.5).astype(np.float32))
-        explore = self.model is None or self.rng.random() < self.explore
-        worth = self.rng.random(len(x)) if explore else self.model.predict(x)
-        self.choice = int(np.argmax(worth))
-        return (self.choice,) if not explore and worth[self.choice] >= self.model.threshold else ()
-
-    def best(self) -> int:
-        return self.choice
-
-    def looked(self, frame_index: int, plan: tuple[int, ...]) -> None:
-        self.features.looked(plan)
+        if self.model is None or self.rng.random() < self.explore:
+            self.ranking = self.rng.random(len(x)).astype(np.float32)  # the floor's looks go anywhere
+            return ()
+        return self.choose(x)
 
 
 def run(seq, policy: Policy, recall, seed: int) -> list:
