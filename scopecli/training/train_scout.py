@@ -87,8 +87,8 @@ def fit(x: np.ndarray, y: np.ndarray, cfg: ScoutConfig, model_seed: int) -> Scou
     """`cfg.members` MLPs on standardised features, squared error on log(1 + untracked), each
     from its own seed, as one network that averages them (`average`). Measured on the
     validation sequences, five fits of the same records from seeds 0-4 gained 0.016 to 0.039
-    over round-robin, their average 0.040: the average keeps the good fits' looks without
-    choosing a seed on the validation set."""
+    over round-robin, their average 0.040 (of ten: 0.030; the figure moves by about 0.01 with
+    any change of the network): averaging spares choosing a seed on the validation set."""
     mean, std = x.mean(0), x.std(0) + 1e-3
     xt = torch.from_numpy((x - mean) / std).float()
     yt = torch.from_numpy(np.log1p(y)).float()[:, None]
