@@ -157,19 +157,26 @@ def test_random_view_keeps_visible_boxes_and_ignores_cut_ones():
         assert len(v.truth) + len(v.truth.ignore) <= 2
 
 
-@pytest.mark.slow
-def test_training_smoke_run_writes_a_model_that_loads(tmp_path):
+def _train_tiny(tmp_path, size: tuple[int, int], frames: int, *options: str):
+    """`scope train --target detector` on a tiny procedural set (also its validation set), 128 px
+    views: the run folder and the CLI's result."""
     pytest.importorskip("torch")
     from scopecli.data.synth import write_visdrone
 
     data = tmp_path / "data"
-    write_visdrone(data, "a", ProceduralScene(320, 240, 12, seed=3, size_range=(16, 30), roads=True, frames_hint=4), 4,
-                   video=False)
+    scene = ProceduralScene(*size, 12, seed=3, size_range=(16, 30), roads=True, frames_hint=frames)
+    write_visdrone(data, "a", scene, frames, video=False)
     out = tmp_path / "run"
     result = CliRunner().invoke(main, ["train", "--target", "detector", "--data", str(data), "--val", str(data),
-                                       "--output", str(out), "--epochs", "2", "--steps-per-epoch", "3", "--batch", "4",
-                                       "--view", "128", "--input-size", "320", "-q"])
+                                       "--output", str(out), "--view", "128", *options, "-q"])
     assert result.exit_code == 0, result.output
+    return out, result
+
+
+@pytest.mark.slow
+def test_training_smoke_run_writes_a_model_that_loads(tmp_path):
+    out, result = _train_tiny(tmp_path, (320, 240), 4, "--epochs", "2", "--steps-per-epoch", "3", "--batch", "4",
+                              "--input-size", "320")
     record = json.loads(result.stdout.strip().splitlines()[-1])
     assert record["checkpoint"].endswith("epoch-0002.pt") and (out / "training.png").is_file()
     scores = [float(r.split(",")[-1]) for r in (out / "metrics.csv").read_text().splitlines()[1:]]
@@ -199,8 +206,9 @@ def test_training_smoke_run_writes_a_model_that_loads(tmp_path):
     trunk = load_checkpoint(weights, "--trunk", ("detector",))
     assert "optimizer" not in trunk and trunk["validation"]["val_ap50"] == max(scores)
     # resumed with another batch: what it has trained on adds up across both runs
-    more = CliRunner().invoke(main, ["train", "--target", "detector", "--data", str(data), "--output", str(tmp_path / "more"),
-                                     "--epochs", "3", "--steps-per-epoch", "3", "--batch", "2", "--view", "128",
+    more = CliRunner().invoke(main, ["train", "--target", "detector", "--data", str(tmp_path / "data"),
+                                     "--output", str(tmp_path / "more"), "--epochs", "3", "--steps-per-epoch", "3",
+                                     "--batch", "2", "--view", "128",
                                      "--input-size", "320", "--resume", str(out / "checkpoints" / "epoch-0002.pt"), "-q"])
     assert more.exit_code == 0, more.output
     last = load_checkpoint(tmp_path / "more" / "checkpoints" / "epoch-0003.pt", "checkpoint", ("detector",))
@@ -225,17 +233,8 @@ def test_a_smaller_input_on_the_same_tile_trains_on_views_zoomed_by_input_over_t
 @pytest.mark.slow
 def test_a_detector_trained_for_a_larger_tile_keeps_it_through_export(tmp_path):
     """`--tile` is what `scope detect` cuts: validation tiles at it and the exported model says so."""
-    pytest.importorskip("torch")
-    from scopecli.data.synth import write_visdrone
-
-    data = tmp_path / "data"
-    write_visdrone(data, "a", ProceduralScene(480, 360, 12, seed=3, size_range=(16, 30), roads=True, frames_hint=2), 2,
-                   video=False)
-    out = tmp_path / "run"
-    result = CliRunner().invoke(main, ["train", "--target", "detector", "--data", str(data), "--val", str(data),
-                                       "--output", str(out), "--epochs", "1", "--steps-per-epoch", "2", "--batch", "2",
-                                       "--view", "128", "--input-size", "192", "--tile", "320", "-q"])
-    assert result.exit_code == 0, result.output
+    out, _ = _train_tiny(tmp_path, (480, 360), 2, "--epochs", "1", "--steps-per-epoch", "2", "--batch", "2",
+                         "--input-size", "192", "--tile", "320")
     model = tmp_path / "det.onnx"
     exported = CliRunner().invoke(main, ["export-onnx", str(out / "checkpoints" / "best.pt"), "-o", str(model)])
     assert exported.exit_code == 0, exported.output
