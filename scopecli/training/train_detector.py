@@ -96,6 +96,7 @@ def validate(checkpoint: Path, frames: list[tuple[np.ndarray, FrameTruth]], tile
 
 
 def tile_of(cfg: DetectorConfig) -> int:
+    """The side of the tile `scope detect` will cut for this detector: `--tile`, else its input."""
     return cfg.tile or cfg.input_size
 
 
