@@ -72,14 +72,58 @@ def test_a_scope_detector_of_other_classes_is_refused_by_name():
         from_onnx(shipped_model(), ("car", "bus"))
 
 
-def test_relu_yolox_has_no_silu_left_and_keeps_the_weights():
+def test_relu_and_hardswish_yolox_have_no_silu_left_and_keep_the_weights():
     from scopecli.training.detector_net import build_detector
 
-    silu, relu = build_detector("yolox-nano", ("vehicle",), 0), build_detector("yolox-nano-relu", ("vehicle",), 0)
+    silu = build_detector("yolox-nano", ("vehicle",), 0)
     assert any(isinstance(m, torch.nn.SiLU) for m in silu.modules())
-    assert not any(isinstance(m, torch.nn.SiLU) for m in relu.modules())
-    assert sum(isinstance(m, torch.nn.ReLU) for m in relu.modules()) == sum(isinstance(m, torch.nn.SiLU) for m in silu.modules())
-    assert [tuple(p.shape) for p in silu.parameters()] == [tuple(p.shape) for p in relu.parameters()]
+    for arch, kind in (("yolox-nano-relu", torch.nn.ReLU), ("yolox-nano-hardswish", torch.nn.Hardswish)):
+        other = build_detector(arch, ("vehicle",), 0)
+        assert not any(isinstance(m, torch.nn.SiLU) for m in other.modules())
+        assert sum(isinstance(m, kind) for m in other.modules()) == sum(isinstance(m, torch.nn.SiLU) for m in silu.modules())
+        assert [tuple(p.shape) for p in silu.parameters()] == [tuple(p.shape) for p in other.parameters()]
+
+
+def test_a_relu_student_distilled_from_the_shipped_detector_moves_towards_it_on_a_real_tile():
+    """`--teacher`: the teacher against itself costs nothing; the shipped weights with ReLU
+    swapped in disagree with it on a real tile, and a few steps on the distillation loss alone
+    bring the student nearer the teacher."""
+    from scopecli.core.shipped import shipped_model
+    from scopecli.training.detector_net import build_detector, load_teacher
+    from scopecli.training.train_detector import distill_loss
+
+    frame = cv2.imread(str(need(SHARED / "data" / "aerial-cars" / "dji" / "DJI-00760" / "DJI-00760-00001.jpg")))
+    x = torch.from_numpy(np.ascontiguousarray(frame[380:700, 640:960, ::-1].transpose(2, 0, 1)))[None].float() / 255
+    student = build_detector("yolox-nano-relu", ("vehicle",), 0, shipped_model())
+    teacher = load_teacher(shipped_model(), student)
+    with torch.no_grad():
+        t_logits, t_xyxy, _, _ = teacher.head(x)
+    assert torch.sigmoid(t_logits).max() > 0.5  # the teacher sees vehicles here
+    assert distill_loss(t_logits, t_xyxy, t_logits, t_xyxy)[0].item() == 0.0
+
+    optimizer = torch.optim.Adam(student.parameters(), lr=3e-4)
+    losses = []
+    for _ in range(8):
+        logits, xyxy, _, _ = student.head(x)
+        loss, parts = distill_loss(logits, xyxy, t_logits, t_xyxy)
+        losses.append(loss.item())
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    assert losses[0] > 0.5 and losses[-1] < 0.7 * losses[0], losses
+    assert set(parts) == {"distill_cls", "distill_box"}
+
+
+def test_a_teacher_must_be_a_yolox_nano_scope_exported_predicting_where_the_model_does():
+    from scopecli.core.shipped import shipped_model
+    from scopecli.training.detector_net import build_detector, load_teacher
+
+    student = build_detector("yolox-nano-relu", ("vehicle",), 0)
+    coco = r"yolox_nano.onnx: --teacher takes a YOLOX-Nano scope exported \(its scope.arch is missing"
+    with pytest.raises(ScopeError, match=coco):
+        load_teacher(need(YOLOX), student)
+    with pytest.raises(ScopeError, match="vehicles.onnx: --teacher predicts 84 points where the model predicts 64"):
+        load_teacher(shipped_model(), build_detector("vehicle-net", ("vehicle",), 16))
 
 
 def test_a_file_that_is_not_yolox_nano_is_refused_in_one_line(tmp_path):
@@ -137,6 +181,28 @@ def test_fine_tuning_from_coco_through_the_cli_exports_a_one_class_detector(tmp_
     for bad, why in (("100", "multiple of 32"), ("0", "multiple of 32")):
         refused = CliRunner().invoke(main, ["export-onnx", checkpoint, "-o", str(tmp_path / "bad.onnx"), "--input-size", bad])
         assert refused.exit_code == 2 and why in refused.output and not (tmp_path / "bad.onnx").exists()
+
+
+@pytest.mark.slow
+def test_distilling_through_the_cli_logs_what_matching_the_teacher_costs(tmp_path):
+    from scopecli.core.shipped import shipped_model
+    from scopecli.training.checkpoints import load_checkpoint
+
+    data = tmp_path / "data"
+    write_visdrone(data, "a", ProceduralScene(320, 256, 10, seed=4, size_range=(16, 30), roads=True, frames_hint=2), 2,
+                   video=False)
+    out = tmp_path / "run"
+    result = CliRunner().invoke(main, ["train", "--target", "detector", "--arch", "yolox-nano-relu", "--pretrained",
+                                       str(shipped_model()), "--teacher", str(shipped_model()), "--classes", "vehicle",
+                                       "--data", str(data), "--output", str(out), "--epochs", "1", "--steps-per-epoch",
+                                       "2", "--batch", "2", "--view", "96", "--input-size", "160", "-q"])
+    assert result.exit_code == 0, result.output
+    row = (out / "metrics.csv").read_text().splitlines()
+    logged = dict(zip(row[0].split(","), row[1].split(",")))
+    assert float(logged["distill_cls"]) > 0 and float(logged["distill_box"]) > 0
+    assert float(logged["loss"]) > float(logged["cls_loss"]) + float(logged["box_loss"])  # the teacher's share counts
+    ckpt = load_checkpoint(out / "checkpoints" / "epoch-0001.pt", "checkpoint", ("detector",))
+    assert ckpt["config"]["teacher"] == str(shipped_model()) and ckpt["arch"] == "yolox-nano-relu"
 
 
 def test_pretrained_weights_are_for_yolox_nano_only(tmp_path):

@@ -114,10 +114,13 @@ def _yolox(classes: tuple[str, ...], width: int, pretrained: Path | None) -> nn.
     return from_onnx(pretrained, classes) if pretrained else YoloxNano(classes)
 
 
-def _yolox_relu(classes: tuple[str, ...], width: int, pretrained: Path | None) -> nn.Module:
-    from scopecli.training.yolox_net import with_relu
+def _yolox_with(activation: type[nn.Module]):
+    """YOLOX-Nano with `activation` in place of SiLU, started from the same weights."""
+    def build(classes: tuple[str, ...], width: int, pretrained: Path | None) -> nn.Module:
+        from scopecli.training.yolox_net import with_activation
 
-    return with_relu(_yolox(classes, width, pretrained))
+        return with_activation(_yolox(classes, width, pretrained), activation)
+    return build
 
 
 def _vehicle_net(classes: tuple[str, ...], width: int, pretrained: Path | None) -> nn.Module:
@@ -127,7 +130,9 @@ def _vehicle_net(classes: tuple[str, ...], width: int, pretrained: Path | None) 
 
 
 # `scope train --target detector --arch NAME`: name -> builder(classes, width, pretrained ONNX or None)
-ARCHITECTURES = {"vehicle-net": _vehicle_net, "yolox-nano": _yolox, "yolox-nano-relu": _yolox_relu}
+ARCHITECTURES = {"vehicle-net": _vehicle_net, "yolox-nano": _yolox, "yolox-nano-relu": _yolox_with(nn.ReLU),
+                 "yolox-nano-hardswish": _yolox_with(nn.Hardswish)}
+YOLOX = tuple(name for name in ARCHITECTURES if name.startswith("yolox-nano"))  # what a YOLOX-Nano file may be
 
 
 def build_detector(arch: str, classes: tuple[str, ...], width: int, pretrained: Path | None = None) -> nn.Module:
@@ -136,3 +141,21 @@ def build_detector(arch: str, classes: tuple[str, ...], width: int, pretrained: 
     if arch not in ARCHITECTURES:
         raise ScopeError(f"unknown detector architecture {arch!r}; one of {', '.join(ARCHITECTURES)}")
     return ARCHITECTURES[arch](tuple(classes), width, pretrained)
+
+
+def load_teacher(path: Path, student: nn.Module) -> nn.Module:
+    """A YOLOX-Nano scope exported, as the architecture its metadata names, frozen: what
+    `--teacher` distils into `student`, which must predict at the same points."""
+    from scopecli.training.yolox_net import exported_arch
+
+    arch = exported_arch(path)
+    if arch not in YOLOX:
+        raise ScopeError(f"{path}: --teacher takes a YOLOX-Nano scope exported (its scope.arch is {arch or 'missing'})")
+    teacher = build_detector(arch, student.classes, 0, path).eval().requires_grad_(False)
+    probe = torch.zeros(1, 3, 64, 64)
+    with torch.no_grad():
+        theirs, mine = teacher.head(probe)[0].shape, student.head(probe)[0].shape
+    if theirs != mine:
+        raise ScopeError(f"{path}: --teacher predicts {theirs[1]} points where the model predicts {mine[1]}; "
+                         f"distil into one of {', '.join(YOLOX)}")
+    return teacher

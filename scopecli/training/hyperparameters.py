@@ -83,9 +83,10 @@ class DetectorConfig:
 
     data: tuple[str, ...] = _h("annotated images or sequences: VisDrone, MOTChallenge or YOLO layout (repeatable)", ())
     output: str = _h("run folder: checkpoints, metrics.csv, training.png", "runs/detector")
-    arch: str = _h("architecture: vehicle-net (compact, from scratch), yolox-nano (YOLOX-Nano, from --pretrained) or "
-                   "yolox-nano-relu (the same with ReLU, which onnxruntime runs inside each convolution)",
-                   "vehicle-net", choices=("vehicle-net", "yolox-nano", "yolox-nano-relu"))
+    arch: str = _h("architecture: vehicle-net (compact, from scratch), yolox-nano (YOLOX-Nano, from --pretrained), "
+                   "yolox-nano-relu or yolox-nano-hardswish (the same with ReLU or hard swish in place of SiLU: "
+                   "0.76x or 0.84x a call on the CPU)", "vehicle-net",
+                   choices=("vehicle-net", "yolox-nano", "yolox-nano-relu", "yolox-nano-hardswish"))
     pretrained: str = _h("yolox-nano(-relu): the YOLOX-Nano ONNX file whose weights it starts from: COCO's "
                          "(../shared/models/yolox_nano/yolox_nano.onnx) or one scope exported", "", file=True)
     classes: tuple[str, ...] = _h("class names the detector learns (repeatable): 'vehicle' alone merges every vehicle "
@@ -96,6 +97,10 @@ class DetectorConfig:
                    "smaller input on the same tile costs less a call and sees vehicles input/tile as large: views are "
                    "zoomed by that, and validation cuts these tiles", 0, least=0)
     width: int = _h("channels of the stride-8 features (the model's size knob)", 48, least=8)
+    teacher: str = _h("a YOLOX-Nano scope exported whose scores and boxes the model also learns to match on every "
+                      "view (knowledge distillation), such as weights_export/vehicles.onnx: how a yolox-nano-hardswish "
+                      "started from its weights wins back what the swap cost", "", file=True)
+    distill: float = _h("weight of matching --teacher, beside the loss on the labels", 1.0, least=0)
     batch: int = _h("views per optimiser step", 32, least=1)
     epochs: int = _h("number of epochs", 30, least=1)
     steps_per_epoch: int = _h("optimiser steps per epoch (views are drawn at random, so an epoch is a budget)", 100, least=1)

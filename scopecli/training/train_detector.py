@@ -7,8 +7,9 @@ trained towards the IoU of the predicted box) plus a GIoU box loss. The architec
 from `detector_net.ARCHITECTURES` (`--arch`); `--pretrained` starts YOLOX-Nano from a COCO
 ONNX file. Each box is learnt at the stride that suits its size (`level_of`); there, points
 whose centre lies near the centre of a box and inside it are its positives (FCOS centre
-sampling), and a box too small to hold one gets the nearest point. Writes `metrics.csv`,
-`training.png` and a checkpoint per epoch.
+sampling), and a box too small to hold one gets the nearest point. With `--teacher`, each
+step also matches a frozen detector's outputs on the same views (`distill_loss`). Writes
+`metrics.csv`, `training.png` and a checkpoint per epoch.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ from scopecli.core.truth import FrameTruth, Labelled
 from scopecli.data.datasets import open_dataset
 from scopecli.training.augment import random_view
 from scopecli.training.checkpoints import keep_best, load_checkpoint, metrics_and_pyplot, save_checkpoint
-from scopecli.training.detector_net import build_detector
+from scopecli.training.detector_net import build_detector, load_teacher
 from scopecli.training.hyperparameters import DetectorConfig
 
 ALIASES = {"minibus": "van", "vehicle": "car"}  # dataset names -> our classes; other categories are ignored
@@ -44,6 +45,7 @@ VEHICLES = {"car", "van", "truck", "bus", *NOT_A_CAR}  # what a single `vehicle`
 IGNORE, ANY_LARGE = -1, -2
 CENTRE_RADIUS = 2.5  # strides: how far from a box's centre a point may be and still be its positive
 LEVEL_SIZE = 8  # a box is learnt at the largest stride its longest side spans this many times
+DISTILL_FLOOR = 0.05  # a teacher's score below which its box teaches nothing
 
 
 def class_of(category: str, classes: tuple[str, ...]) -> int:
@@ -192,6 +194,23 @@ def loss_fn(logits: torch.Tensor, xyxy: torch.Tensor, points: torch.Tensor, stri
     return cls_loss + box_loss, {"cls_loss": cls_loss.item(), "box_loss": box_loss.item(), "positives": positives / len(views)}
 
 
+def distill_loss(logits: torch.Tensor, xyxy: torch.Tensor, t_logits: torch.Tensor,
+                 t_xyxy: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+    """The model's `head` against a teacher's on the same views: every point's score learns
+    the teacher's (quality focal, as the labels' loss), and where the teacher scores above
+    `DISTILL_FLOOR` the box learns the teacher's, weighted by that score. Unlike the labels,
+    this teaches every point of every view, and what the teacher knows of vehicles the labels
+    miss."""
+    p, q = torch.sigmoid(t_logits), torch.sigmoid(logits)
+    weight = (q - p).abs().pow(2)
+    cls = (F.binary_cross_entropy_with_logits(logits, p, reduction="none") * weight).sum() / p.sum().clamp(min=1.0)
+    seen = p.max(-1).values
+    keep = seen > DISTILL_FLOOR
+    _, g = giou(xyxy[keep], t_xyxy[keep])
+    box = 2.0 * ((1 - g) * seen[keep]).sum() / seen[keep].sum().clamp(min=1e-6)
+    return cls + box, {"distill_cls": cls.item(), "distill_box": box.item()}
+
+
 def _tensor(views: list[Labelled]) -> torch.Tensor:
     batch = np.stack([v.image[:, :, ::-1] for v in views])  # BGR -> RGB
     return torch.from_numpy(np.ascontiguousarray(batch)).permute(0, 3, 1, 2).float().div_(255.0)
@@ -205,6 +224,7 @@ def train(cfg: DetectorConfig, quiet: bool = False) -> Path:
         torch.set_num_threads(cfg.threads)
     classes = tuple(cfg.classes)
     model = build_detector(cfg.arch, classes, cfg.width, Path(cfg.pretrained) if cfg.pretrained else None)
+    teacher = load_teacher(Path(cfg.teacher), model) if cfg.teacher else None
     sequences = load(cfg.data, cfg.megapixels_per_sequence, classes)
     if not sequences:
         raise ScopeError("no annotated sequences in --data")
@@ -237,9 +257,18 @@ def train(cfg: DetectorConfig, quiet: bool = False) -> Path:
         for epoch in range(start, cfg.epochs):
             model.train()
             t0, sums = time.perf_counter(), {"loss": 0.0, "cls_loss": 0.0, "box_loss": 0.0, "positives": 0.0}
+            if teacher is not None:
+                sums |= {"distill_cls": 0.0, "distill_box": 0.0}
             for _ in range(cfg.steps_per_epoch):
                 views, pending = pending.result(), pool.submit(draw, sequences, cfg, rng)
-                loss, parts = loss_fn(*model.head(_tensor(views)), views, classes)
+                x = _tensor(views)
+                logits, xyxy, points, strides = model.head(x)
+                loss, parts = loss_fn(logits, xyxy, points, strides, views, classes)
+                if teacher is not None:
+                    with torch.no_grad():
+                        t_logits, t_xyxy, _, _ = teacher.head(x)
+                    extra, more = distill_loss(logits, xyxy, t_logits, t_xyxy)
+                    loss, parts = loss + cfg.distill * extra, parts | more
                 if not torch.isfinite(loss):
                     raise ScopeError(f"training diverged in epoch {epoch + 1} (loss {loss.item()}); nothing saved for it; "
                                      f"resume from the last checkpoint in {out / 'checkpoints'} with a lower --lr")

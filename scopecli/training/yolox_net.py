@@ -15,9 +15,13 @@ has the ultralytics layout of `VehicleNet.predict`, so `scope detect` reads both
 YOLOX-Nano that scope exported (metadata `scope.arch`) starts a run as it is: its input and
 classes are already ours.
 
-`with_relu` swaps every SiLU for a ReLU (the `yolox-nano-relu` architecture). On the CPU,
-onnxruntime runs a ReLU inside the convolution before it, where a SiLU is a pass of its own
-over every feature map: 22% of a 640x640 call on one core (11.4 of 51.6 ms, profiled).
+`with_activation` swaps every SiLU for another activation, the weights kept: ReLU
+(`yolox-nano-relu`) or hard swish (`yolox-nano-hardswish`). On the CPU, onnxruntime runs a
+SiLU as a pass of its own over every feature map: 22% of a 640x640 call on one core (11.4 of
+51.6 ms, profiled). A ReLU runs inside the convolution before it (0.76x the call); a hard
+swish, x * clip(x + 3, 0, 6) / 6, is still a pass but a cheap one (0.84x), and so close to a
+SiLU that the swapped network starts near the original (validation AP@0.5 0.69 against 0.84
+before any training, where a ReLU starts at 0).
 """
 
 from __future__ import annotations
@@ -170,12 +174,12 @@ class YoloxNano(nn.Module):
         return self.pyramid(x)[0]
 
 
-def with_relu(model: YoloxNano) -> YoloxNano:
-    """The same network with ReLU wherever it had SiLU (in place), the weights kept."""
+def with_activation(model: YoloxNano, activation: type[nn.Module]) -> YoloxNano:
+    """The same network with `activation` wherever it had SiLU (in place), the weights kept."""
     for module in list(model.modules()):
         for name, child in module.named_children():
             if isinstance(child, nn.SiLU):
-                setattr(module, name, nn.ReLU())
+                setattr(module, name, activation())
     return model
 
 
@@ -189,17 +193,27 @@ def _convs_in_run_order(model: YoloxNano) -> list[nn.Conv2d]:
     return order
 
 
+def _proto(path: Path):
+    import onnx
+
+    try:
+        return onnx.load(str(path))
+    except Exception as exc:  # onnx raises its own types for a damaged file
+        raise ScopeError(f"{path}: not an ONNX model ({str(exc).strip().splitlines()[0][:120]})") from None
+
+
+def exported_arch(path: Path) -> str:
+    """The `scope.arch` of an ONNX file ('' for one scope did not export)."""
+    return {p.key: p.value for p in _proto(path).metadata_props}.get("scope.arch", "")
+
+
 def from_onnx(path: Path, classes: tuple[str, ...]) -> YoloxNano:
     """A YoloxNano with the weights of a YOLOX-Nano ONNX export: Megvii's (80 COCO classes),
     its class layers cut to `classes` (each from the COCO row of `COCO_START`, others from
     car's), or one scope exported, with the same classes."""
-    import onnx
     from onnx import numpy_helper
 
-    try:
-        proto = onnx.load(str(path))
-    except Exception as exc:  # onnx raises its own types for a damaged file
-        raise ScopeError(f"{path}: not an ONNX model ({str(exc).strip().splitlines()[0][:120]})") from None
+    proto = _proto(path)
     meta = {p.key: p.value for p in proto.metadata_props}
     ours = meta.get("scope.arch", "").startswith("yolox-nano")
     if ours and meta.get("names") != repr(dict(enumerate(classes))):
