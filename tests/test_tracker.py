@@ -92,6 +92,29 @@ def test_every_track_ends_where_the_frames_change_scene_and_not_between_frames_o
     assert tracker.next_id == 21
 
 
+def test_frames_too_far_apart_for_the_tracks_are_cuts_though_the_ground_follows():
+    """One scene, its vehicles tracked: consecutive frames follow; the same scene sampled every
+    30th frame (a time-lapse) moves the vehicles further than the flow can carry them while the
+    camera's ground still follows, so each such frame is a cut and its tracks end."""
+    def cuts(every: int) -> tuple[list[bool], list[float]]:
+        scene = ProceduralScene(960, 540, n_objects=20, seed=5, size_range=(30, 50), speed=4.0, pan=(1.0, 0.5))
+        motion, found, ground = FlowMotion(), [], []
+        for i in range(6 * every):
+            frame = scene.step()
+            if i % every == 0:
+                before = motion.prev
+                motion.advance(frame.image, frame.truth.ids, frame.truth.xyxy)
+                found.append(motion.cut)
+                if before is not None:  # the share of the ground's points that followed
+                    ground.append(motion._flow(before, motion.prev, np.zeros((0, 4), np.float32))[3])
+        return found, ground
+
+    consecutive, _ = cuts(1)
+    sampled, ground = cuts(30)
+    assert not any(consecutive)
+    assert sum(sampled[1:]) >= 4 and min(ground) > 0.5, (sampled, ground)
+
+
 @pytest.mark.slow
 def test_csrt_follows_the_same_clip(clip):
     overlaps, _ = follow(clip, OpenCVMotion("csrt"), frames=2 * KEY_EVERY)  # ~20 ms per object per frame

@@ -26,7 +26,7 @@ from scopecli.core.errors import ScopeError
 
 
 class MotionModel(Protocol):
-    cut: bool  # the frame `advance` last saw does not follow the one before (another scene)
+    cut: bool  # the frame `advance` last saw does not follow the one before (another scene, or too far on)
 
     def prepare(self, frame: np.ndarray) -> object:
         """The part of the work on `frame` that needs nothing but the frame (no state): the
@@ -82,6 +82,15 @@ class Forecast:
 # 0.23 of the textured background passes (KIT MOS; 0.35 on MunichStreet02, 0.40 on DJI-00760's
 # sparse frames, 0.87 on the example clip); between HIT-UAV's validation stills, 0.00 (median).
 CUT_SHARE, CUT_TEXTURE = 0.1, 8
+# A frame is also a cut when the ground follows but, of at least FOLLOW_TRACKS tracked boxes,
+# fewer than FOLLOW_SHARE do: frames too far apart in time for the tracker (a time-lapse, a
+# video sampled seconds apart), where a box of the last frame says nothing of where its
+# vehicle is now. In the default pipeline, between consecutive frames of real video at least
+# 0.73 of the tracks follow (KIT MOS, median 0.86; MunichStreet02 0.80, median 0.96;
+# procedural scenes 0.95); between drone frames sampled seconds apart, a median of 0.68
+# (DJI_0005) and 0.55 (DJI-00760). Chosen on DJI_0005, where the default scored AP@0.5 0.053
+# without this rule, 0.353 at a share of 0.5 and 0.583 at 0.6 (full-frame: 0.630).
+FOLLOW_SHARE, FOLLOW_TRACKS = 0.6, 8
 
 
 class FlowMotion:
@@ -150,7 +159,8 @@ class FlowMotion:
             moved[held >= 0], ok[held >= 0] = forecast.moved[held[held >= 0]], forecast.ok[held[held >= 0]]
             if (held < 0).any():  # new or re-detected boxes: their own flow, the same camera
                 moved[held < 0], ok[held < 0], *_ = self._flow(prev, gray, work[held < 0], self.camera)
-        self.cut = background < CUT_SHARE and (not len(ok) or ok.mean() < CUT_SHARE)
+        lost_ground = background < CUT_SHARE and (not len(ok) or ok.mean() < CUT_SHARE)
+        self.cut = lost_ground or (len(ok) >= FOLLOW_TRACKS and ok.mean() < FOLLOW_SHARE)
         if not len(xyxy):
             return xyxy, ok
         return (moved / scale).astype(np.float32), ok

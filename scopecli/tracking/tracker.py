@@ -13,7 +13,8 @@ Lifecycle, in source frames:
 - a track the motion model cannot see for `max_lost` frames in a row ends (tracker failure);
 - a track whose centre leaves the frame ends;
 - every track ends at a cut: a frame that does not follow the one before (the motion
-  model's `cut`: an edit, or the next of a folder of unrelated stills).
+  model's `cut`: an edit, the next of a folder of unrelated stills, or a frame so far on in
+  time that most tracks cannot be followed to it).
 """
 
 from __future__ import annotations
