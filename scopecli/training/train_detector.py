@@ -315,14 +315,15 @@ def _save(out: Path, model: torch.nn.Module, optimizer, schedule, cfg: DetectorC
 
 
 def plot(metrics: Path, target: Path) -> None:
-    """Losses per epoch, and with --val the validation AP."""
+    """Losses per epoch (with --teacher, its two parts too), and with --val the validation AP."""
     rows, plt = metrics_and_pyplot(metrics)
     if not rows:
         return
     epochs = [int(r["epoch"]) for r in rows]
     fig, ax = plt.subplots(figsize=(6, 3.5), dpi=100)
-    for k in ("loss", "cls_loss", "box_loss"):
-        ax.plot(epochs, [float(r[k]) for r in rows], label=k)
+    for k in ("loss", "cls_loss", "box_loss", "distill_cls", "distill_box"):  # the last two with --teacher
+        if k in rows[0]:
+            ax.plot(epochs, [float(r[k]) for r in rows], label=k)
     ax.set(xlabel="epoch", ylabel="loss", yscale="log")
     ax.grid(alpha=0.3)
     ax.legend(loc="upper left")
