@@ -32,7 +32,7 @@ from scopecli.detectors.onnx import OnnxDetector
 from scopecli.policies.scopenet import INTERFACE
 from scopecli.training import graph
 from scopecli.training.checkpoints import load_checkpoint
-from scopecli.training.detector_net import build_detector
+from scopecli.training.detector_net import YOLOX, build_detector
 from scopecli.training.hyperparameters import REWARDS
 from scopecli.training.policy_net import ScopeNet
 
@@ -105,7 +105,7 @@ def _reexport(source: Path, target: Path, input_size: int, fp16: bool, samples: 
     detector = OnnxDetector(source)
     meta = dict(detector.session.get_modelmeta().custom_metadata_map)
     arch = meta.get("scope.arch", "")
-    if not arch.startswith("yolox-nano"):
+    if arch not in YOLOX:
         raise ScopeError(f"{source}: --input-size exports again a YOLOX-Nano scope exported (this model's scope.arch is "
                          f"{arch or 'not set'}); give its training checkpoint instead")
     model = build_detector(arch, tuple(detector.model_names), 0, source).eval()

@@ -87,7 +87,7 @@ class DetectorConfig:
                    "yolox-nano-relu or yolox-nano-hardswish (the same with ReLU or hard swish in place of SiLU: "
                    "0.76x or 0.84x a call on the CPU)", "vehicle-net",
                    choices=("vehicle-net", "yolox-nano", "yolox-nano-relu", "yolox-nano-hardswish"))
-    pretrained: str = _h("yolox-nano(-relu): the YOLOX-Nano ONNX file whose weights it starts from: COCO's "
+    pretrained: str = _h("yolox-nano and its variants: the YOLOX-Nano ONNX file whose weights it starts from: COCO's "
                          "(../shared/models/yolox_nano/yolox_nano.onnx) or one scope exported", "", file=True)
     classes: tuple[str, ...] = _h("class names the detector learns (repeatable): 'vehicle' alone merges every vehicle "
                                   "category; else of car, van, truck, bus", ("car", "van", "truck", "bus"))
