@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from conftest import SHARED, need
+from conftest import KIT_MOS, SHARED, need
 
 from scopecli.cli import main
 from scopecli.core import boxes
@@ -19,7 +19,8 @@ from scopecli.core.truth import FrameTruth, Labelled
 from scopecli.data.datasets import open_dataset
 from scopecli.data.synth import ProceduralScene
 from scopecli.detectors.onnx import OnnxDetector
-from scopecli.training.augment import random_view, view_matrix, warp_boxes
+from scopecli.training import augment
+from scopecli.training.augment import cut_vehicles, paste_vehicles, random_view, view_matrix, warp_boxes
 
 WEIGHTS = Path(__file__).resolve().parents[1] / "weights_export"
 MANIFEST = WEIGHTS / "vehicles.manifest.json"
@@ -157,6 +158,67 @@ def test_random_view_keeps_visible_boxes_and_ignores_cut_ones():
         assert len(v.truth) + len(v.truth.ignore) <= 2
 
 
+def _bright_car_frame() -> Labelled:
+    """Grey ground (90) with four bright 'cars' (250): one to cut out, one too small, two
+    side by side (each the other's neighbour) and one at the frame's edge."""
+    image = np.full((300, 400, 3), 90, np.uint8)
+    xyxy = np.array([[100, 100, 140, 120], [300, 50, 306, 60], [200, 200, 240, 220], [245, 200, 285, 220],
+                     [0, 250, 40, 270]], np.float32)
+    for x0, y0, x1, y1 in xyxy.astype(int):
+        image[y0:y1, x0:x1] = 250
+    return Labelled(image, FrameTruth(xyxy, [1, 2, 3, 4, 5], ["car"] * 5, class_id=[0, 0, 1, 1, 0]))
+
+
+def test_only_vehicles_with_free_ground_around_them_are_cut_out():
+    cut = cut_vehicles([_bright_car_frame()], 10, np.random.default_rng(0))
+    assert len(cut) == 1 and cut[0].truth.ids.tolist() == [1]
+    x0, y0, x1, y1 = cut[0].box.astype(int)
+    assert (cut[0].patch[y0:y1, x0:x1] == 250).all() and (cut[0].patch[:y0] == 90).all()  # its margin: its own ground
+    assert (x1 - x0, y1 - y0) == (40, 20) and cut[0].patch.shape[:2] == (20 + 2 * 12, 40 + 2 * 12)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_pasted_vehicles_are_labelled_where_their_pixels_land(seed):
+    rng = np.random.default_rng(seed)
+    cut = cut_vehicles([_bright_car_frame()], 10, rng)
+    view = Labelled(np.full((320, 320, 3), 90, np.uint8), FrameTruth(np.zeros((0, 4)), [], []))
+    out = paste_vehicles(view, cut, 6, rng)
+    assert 1 <= len(out.truth) <= 6 and out.truth.class_id.tolist() == [0] * len(out.truth)
+    assert (out.truth.ids == -1).all() and (out.image < 90).any()  # new objects; a shadow fell somewhere
+    count, labels, stats, _ = cv2.connectedComponentsWithStats((out.image[..., 0] > 170).astype(np.uint8))
+    blobs = np.array([[x, y, x + w, y + h] for x, y, w, h, _ in stats[1:]], np.float32)
+    assert len(blobs) == len(out.truth)  # none pasted over another
+    iou = boxes.iou(out.truth.xyxy, blobs)
+    assert (iou.max(1) >= 0.6).all() and len(set(iou.argmax(1))) == len(blobs)
+
+
+def test_vehicles_are_pasted_only_into_views_from_straight_above_and_off_the_letterbox():
+    rng = np.random.default_rng(1)
+    frame = _bright_car_frame()
+    cut = cut_vehicles([frame], 10, rng)
+    tilted = [random_view(frame, 160, rng, (1, 1), oblique=1.0, cutouts=cut, paste=1.0) for _ in range(10)]
+    assert all((v.truth.ids != -1).all() for v in tilted)
+    grey = Labelled(np.full((320, 320, 3), 114, np.uint8), FrameTruth(np.zeros((0, 4)), [], []))
+    assert len(paste_vehicles(grey, cut, 6, rng).truth) == 0
+    above = [random_view(frame, 160, rng, (1, 1), cutouts=cut, paste=1.0) for _ in range(10)]
+    assert sum(int((v.truth.ids == -1).sum()) for v in above) >= 10
+
+
+@pytest.mark.slow
+def test_the_shipped_detector_finds_real_vehicles_pasted_into_a_real_frame(monkeypatch):
+    """Cut out of KIT MOS frames and pasted into another at 30-60 px and any heading: a
+    pasted vehicle looks like a vehicle to the detector, and sits where its box says."""
+    seq = open_dataset(need(KIT_MOS))[0]
+    frames = [Labelled(cv2.imread(str(f)), t) for f, t in list(zip(seq.frames.files, seq.truth))[:6]]
+    rng = np.random.default_rng(0)
+    monkeypatch.setattr(augment, "PASTE_SIZES", (30.0, 60.0))
+    det, found = OnnxDetector(shipped_model()), []
+    for frame in frames[:3]:  # each frame (684x547) whole, as the pipeline sees it
+        view = paste_vehicles(frame, cut_vehicles([f for f in frames if f is not frame], 200, rng), 8, rng)
+        found.append(recall(det([view.image])[0].xyxy, view.truth.xyxy[view.truth.ids == -1]))
+    assert np.mean(found) >= 0.7
+
+
 def _train_tiny(tmp_path, size: tuple[int, int], frames: int, *options: str):
     """`scope train --target detector` on a tiny procedural set (also its validation set), 128 px
     views: the run folder and the CLI's result."""
@@ -176,7 +238,7 @@ def _train_tiny(tmp_path, size: tuple[int, int], frames: int, *options: str):
 @pytest.mark.slow
 def test_training_smoke_run_writes_a_model_that_loads(tmp_path):
     out, result = _train_tiny(tmp_path, (320, 240), 4, "--epochs", "2", "--steps-per-epoch", "3", "--batch", "4",
-                              "--input-size", "320")
+                              "--input-size", "320", "--paste", "0.5")
     record = json.loads(result.stdout.strip().splitlines()[-1])
     assert record["checkpoint"].endswith("epoch-0002.pt") and (out / "training.png").is_file()
     scores = [float(r.split(",")[-1]) for r in (out / "metrics.csv").read_text().splitlines()[1:]]

@@ -115,6 +115,8 @@ class DetectorConfig:
     focus: float = _h("share of views centred near a vehicle (the rest anywhere)", 0.7)
     rotate: float = _h("share of views turned by any angle (the rest by quarter turns, whose boxes stay exact)", 0.0)
     oblique: float = _h("share of views tilted by a perspective warp into a 30-60 degree oblique view", 0.0)
+    paste: float = _h("share of views (of those seen from straight above) into which 1-8 real vehicles of the same "
+                      "sequence, cut out of its frames, are pasted at 8-200 px and any heading, with a shadow", 0.0)
     megapixels_per_sequence: float = _h("image data held per sequence: frames evenly spaced up to this many megapixels "
                                         "(40 frames of 1080p, 250 of 640x512; video frames are redundant)", 83.0)
     seed: int = _h("random seed", 0)

@@ -2,7 +2,8 @@
 
 Frames of every sequence (a few dozen, evenly spaced) are held in memory; each step draws
 `batch` random views (`augment.random_view`: crop, scale, any rotation, oblique tilt, mirror,
-colour, light, compression) and takes one AdamW step on a quality focal loss (class score
+colour, light, compression; with `--paste`, real vehicles of the same sequence cut out of its frames
+and pasted in) and takes one AdamW step on a quality focal loss (class score
 trained towards the IoU of the predicted box) plus a GIoU box loss. The architecture comes
 from `detector_net.ARCHITECTURES` (`--arch`); `--pretrained` starts YOLOX-Nano from a COCO
 ONNX file. Each box is learnt at the stride that suits its size (`level_of`); there, points
@@ -31,7 +32,7 @@ from tqdm import tqdm
 from scopecli.core.errors import ScopeError
 from scopecli.core.truth import FrameTruth, Labelled
 from scopecli.data.datasets import open_dataset
-from scopecli.training.augment import random_view
+from scopecli.training.augment import Cutout, cut_vehicles, random_view
 from scopecli.training.checkpoints import keep_best, load_checkpoint, metrics_and_pyplot, save_checkpoint
 from scopecli.training.detector_net import build_detector, load_teacher
 from scopecli.training.hyperparameters import DetectorConfig
@@ -46,6 +47,7 @@ IGNORE, ANY_LARGE = -1, -2
 CENTRE_RADIUS = 2.5  # strides: how far from a box's centre a point may be and still be its positive
 LEVEL_SIZE = 8  # a box is learnt at the largest stride its longest side spans this many times
 DISTILL_FLOOR = 0.05  # a teacher's score below which its box teaches nothing
+CUTOUTS = 2000  # vehicles cut out of each sequence for --paste, at most
 
 
 def class_of(category: str, classes: tuple[str, ...]) -> int:
@@ -102,14 +104,17 @@ def tile_of(cfg: DetectorConfig) -> int:
     return cfg.tile or cfg.input_size
 
 
-def draw(sequences: list[list[Labelled]], cfg: DetectorConfig, rng: np.random.Generator) -> list[Labelled]:
-    """A batch of views: a sequence at random (each weighs the same), a frame of it, a view."""
+def draw(sequences: list[list[Labelled]], cfg: DetectorConfig, rng: np.random.Generator,
+         cutouts: list[list[Cutout]] | None = None) -> list[Labelled]:
+    """A batch of views: a sequence at random (each weighs the same), a frame of it, a view;
+    with `cutouts` (per sequence), pasted into at `cfg.paste`."""
     out, shrink = [], cfg.input_size / tile_of(cfg)  # scale 1 stays "as on a tile"
     for _ in range(cfg.batch):
-        seq = sequences[rng.integers(len(sequences))]
-        f = seq[rng.integers(len(seq))]
+        s = int(rng.integers(len(sequences)))
+        f = sequences[s][rng.integers(len(sequences[s]))]
         out.append(random_view(f, cfg.view, rng, (cfg.scale_min * shrink, cfg.scale_max * shrink), cfg.focus,
-                               rotate=cfg.rotate, oblique=cfg.oblique))
+                               rotate=cfg.rotate, oblique=cfg.oblique, cutouts=cutouts[s] if cutouts else None,
+                               paste=cfg.paste))
     return out
 
 
@@ -229,6 +234,7 @@ def train(cfg: DetectorConfig, quiet: bool = False) -> Path:
     if not sequences:
         raise ScopeError("no annotated sequences in --data")
     val = [f for seq in load(cfg.val, cfg.megapixels_per_sequence, classes) for f in seq]
+    cutouts = [cut_vehicles(seq, CUTOUTS, np.random.default_rng(cfg.seed)) for seq in sequences] if cfg.paste else None
     (out / "checkpoints").mkdir(parents=True, exist_ok=True)  # once the model and the data are good: no empty run folder
     best = -1.0
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -252,7 +258,7 @@ def train(cfg: DetectorConfig, quiet: bool = False) -> Path:
     # views for the next step are drawn on a thread while this one trains (OpenCV frees the GIL)
     with open(metrics_file, "a", newline="") as log, ThreadPoolExecutor(1) as pool:
         writer = None
-        pending = pool.submit(draw, sequences, cfg, rng)
+        pending = pool.submit(draw, sequences, cfg, rng, cutouts)
         bar = tqdm(total=total, initial=start * cfg.steps_per_epoch, unit="step", disable=quiet)
         for epoch in range(start, cfg.epochs):
             model.train()
@@ -260,7 +266,7 @@ def train(cfg: DetectorConfig, quiet: bool = False) -> Path:
             if teacher is not None:
                 sums |= {"distill_cls": 0.0, "distill_box": 0.0}
             for _ in range(cfg.steps_per_epoch):
-                views, pending = pending.result(), pool.submit(draw, sequences, cfg, rng)
+                views, pending = pending.result(), pool.submit(draw, sequences, cfg, rng, cutouts)
                 x = _tensor(views)
                 logits, xyxy, points, strides = model.head(x)
                 loss, parts = loss_fn(logits, xyxy, points, strides, views, classes)
