@@ -27,6 +27,8 @@ DEFAULT_BUDGET = 0.25
 # Under a budget of B calls a frame, round-robin at B looks at each of n tiles every n/B
 # frames; the floor lets a tile wait BUDGET_SLACK times that before it is looked at whatever
 # the policy wants, so that the policy can spend up to half of its looks where it chooses.
+# Chosen on the scout's validation sequences (AP@0.5 pooled at 0.05, 0.1 and 0.25 calls a
+# frame): 1.5 gives 0.354, 0.470, 0.613; 2 gives 0.363, 0.477, 0.627; 3 gives 0.356, 0.479, 0.628.
 BUDGET_SLACK = 2.0
 # Looks the budget lets a policy save up and spend in a row: one saved look, so it can look
 # on the frame something appears rather than on the schedule's, and no long run of calls.
