@@ -32,6 +32,8 @@ DEFAULT_BUDGET = 0.25
 BUDGET_SLACK = 2.0
 # Looks the budget lets a policy save up and spend in a row: one saved look, so it can look
 # on the frame something appears rather than on the schedule's, and no long run of calls.
+# Measured as BUDGET_SLACK: 1.5 gives 0.361, 0.469, 0.619; 3 gives 0.405, 0.481, 0.622, but
+# spends 0.055 calls a frame at 0.05 (10% over round-robin's 0.052): the account starts full.
 BURST = 2.0
 
 
