@@ -122,7 +122,7 @@ def jitter_colour(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 
 
 PASTE_LEAST = 10  # px: the shorter side of a labelled vehicle worth cutting out (smaller ones are blur)
-PASTE_MARGIN = 0.3  # of a vehicle's longer side: its own ground cut out around it (a third of it blended in)
+PASTE_MARGIN = 0.3  # of a vehicle's longer side: its own ground cut out around it (the part nearest it blended in)
 PASTE_SIZES = (8.0, 200.0)  # px: the longer side of a pasted vehicle in the view, log-uniform
 PASTE_UPSCALE = 1.5  # most a cut-out vehicle is enlarged: beyond, it is a blur no camera shows
 PASTE_MOST = 8  # vehicles pasted into one view, at most
