@@ -220,9 +220,9 @@ def paste_vehicles(view: Labelled, cutouts: list[Cutout], count: int, rng: np.ra
         shade = np.array([[1, 0, np.cos(sun) * reach * length], [0, 1, np.sin(sun) * reach * length], [0, 0, 1]]) @ m
         dark, at_dark = _warp_into(image, shadow, shade)
         image[at_dark] = (image[at_dark] * (1 - (1 - light) * dark[..., None])).astype(np.uint8)
-        patch, at_patch = _warp_into(image, c.patch, m)
-        opacity = _warp_into(image, alpha, m)[0][..., None]
-        image[at_patch] = (patch * opacity + image[at_patch] * (1 - opacity)).astype(np.uint8)
+        layer, at_patch = _warp_into(image, np.dstack([c.patch.astype(np.float32), alpha]), m)  # pixels and opacity
+        opacity = layer[..., 3:]
+        image[at_patch] = (layer[..., :3] * opacity + image[at_patch] * (1 - opacity)).astype(np.uint8)
         taken = np.concatenate([taken, box])
         added.append(box)
         rows.append(c.truth)
