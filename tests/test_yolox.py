@@ -72,6 +72,13 @@ def test_a_scope_detector_of_other_classes_is_refused_by_name():
         from_onnx(shipped_model(), ("car", "bus"))
 
 
+def test_the_cli_offers_exactly_the_registered_architectures():
+    from scopecli.training.detector_net import ARCHITECTURES
+    from scopecli.training.hyperparameters import DETECTOR_ARCHS
+
+    assert tuple(ARCHITECTURES) == DETECTOR_ARCHS
+
+
 def test_relu_and_hardswish_yolox_have_no_silu_left_and_keep_the_weights():
     from scopecli.training.detector_net import build_detector
 

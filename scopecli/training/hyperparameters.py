@@ -10,6 +10,8 @@ from scopecli.core.defaults import GRID_TEXT, OBS_SIZE_TEXT
 
 MODELS = ("A", "B", "C", "D")  # ScopeNet variants (`policy_net`)
 REWARDS = {"model-c": 2.0, "thesis-1": 1.0}  # reward function -> its default zoom cost
+# the names of `detector_net.ARCHITECTURES`, here without importing torch (a test ties the two)
+DETECTOR_ARCHS = ("vehicle-net", "yolox-nano", "yolox-nano-relu", "yolox-nano-hardswish")
 
 def _h(text: str, default: object, **check: object) -> object:
     """A hyperparameter: its help line, default, and what the CLI checks before any work
@@ -86,7 +88,7 @@ class DetectorConfig:
     arch: str = _h("architecture: vehicle-net (compact, from scratch), yolox-nano (YOLOX-Nano, from --pretrained), "
                    "yolox-nano-relu or yolox-nano-hardswish (the same with ReLU or hard swish in place of SiLU: "
                    "0.76x or 0.84x a call on the CPU)", "vehicle-net",
-                   choices=("vehicle-net", "yolox-nano", "yolox-nano-relu", "yolox-nano-hardswish"))
+                   choices=DETECTOR_ARCHS)
     pretrained: str = _h("yolox-nano and its variants: the YOLOX-Nano ONNX file whose weights it starts from: COCO's "
                          "(../shared/models/yolox_nano/yolox_nano.onnx) or one scope exported", "", file=True)
     classes: tuple[str, ...] = _h("class names the detector learns (repeatable): 'vehicle' alone merges every vehicle "
