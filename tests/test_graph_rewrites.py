@@ -154,3 +154,109 @@ def test_the_rewrite_refuses_to_replace_its_own_source(raw_policy):
     result = CliRunner().invoke(main, ["export-onnx", str(raw_policy), "-o", str(raw_policy)])
     assert result.exit_code == 2 and "its own source" in result.stderr
     assert raw_policy.read_bytes() == before
+
+
+class _Stacked(torch.nn.Module):
+    """A Focus stem as YOLOX's: an image's four pixel phases stacked as channels, read by
+    convolutions (and by `extra`, when given, by something else too)."""
+
+    def __init__(self, phases, extra: bool = False) -> None:
+        super().__init__()
+        self.phases, self.extra = phases, extra
+        self.convs = torch.nn.ModuleList([torch.nn.Conv2d(12, 16, 3, 1, 1), torch.nn.Conv2d(12, 8, 1)])
+
+    def forward(self, x):
+        s = torch.cat([x[..., r::2, c::2] for r, c in self.phases], 1)
+        return tuple(conv(s) for conv in self.convs) + ((s.mean((2, 3)),) if self.extra else ())
+
+
+def _exported(module, path) -> onnx.ModelProto:
+    torch.manual_seed(0)
+    module.eval()
+    torch.onnx.export(module, (torch.rand(1, 3, 64, 96),), str(path), dynamo=False, opset_version=17,
+                      input_names=["images"])
+    return onnx.load(str(path))
+
+
+def _outputs(proto, x: np.ndarray) -> list[np.ndarray]:
+    session = ort.InferenceSession(proto.SerializeToString(), providers=["CPUExecutionProvider"])
+    return session.run(None, {"images": x})
+
+
+@pytest.mark.parametrize("phases", [((0, 0), (1, 0), (0, 1), (1, 1)), ((1, 1), (0, 1), (0, 0), (1, 0))])
+def test_a_focus_stem_becomes_strided_convolutions_of_the_image(tmp_path, phases):
+    proto = _exported(_Stacked(phases), tmp_path / "focus.onnx")
+    x = np.random.default_rng(1).random((1, 3, 64, 96), dtype=np.float32)
+    before = _outputs(proto, x)
+    assert graph.fold_space_to_depth(proto) == 1
+    ops = [n.op_type for n in proto.graph.node]
+    assert ops == ["Conv", "Conv"]  # slices, concat and their constants gone
+    for conv, kernel in zip(proto.graph.node, ([6, 6], [2, 2])):
+        attrs = {a.name: list(onnx.helper.get_attribute_value(a)) for a in conv.attribute}
+        assert conv.input[0] == "images" and attrs["kernel_shape"] == kernel and attrs["strides"] == [2, 2]
+    for a, b in zip(before, _outputs(proto, x)):
+        np.testing.assert_allclose(b, a, atol=1e-5)
+    assert graph.fold_space_to_depth(proto) == 0
+
+
+def test_a_phase_stack_read_by_more_than_convolutions_is_left_as_it_is(tmp_path):
+    proto = _exported(_Stacked(((0, 0), (1, 0), (0, 1), (1, 1)), extra=True), tmp_path / "focus.onnx")
+    assert graph.fold_space_to_depth(proto) == 0 and "Concat" in [n.op_type for n in proto.graph.node]
+
+
+def test_a_stack_of_other_slices_is_left_as_it_is(tmp_path):
+    proto = _exported(_Stacked(((0, 0), (1, 0), (0, 1), (0, 0))), tmp_path / "twice.onnx")  # a phase twice
+    assert graph.fold_space_to_depth(proto) == 0
+
+
+def test_a_folded_kernel_unfolds_to_the_weights_it_came_from():
+    from scopecli.training.yolox_net import FOCUS_PHASES
+
+    w = np.random.default_rng(2).random((16, 12, 3, 3), dtype=np.float32)
+    wide = graph.phases_to_kernel(w, list(FOCUS_PHASES))
+    assert wide.shape == (16, 3, 6, 6)
+    np.testing.assert_array_equal(graph.kernel_to_phases(wide, list(FOCUS_PHASES)), w)
+
+
+class _Pools(torch.nn.Module):
+    """YOLOX's SPP: one map max-pooled at several sides, stacked."""
+
+    def __init__(self, sides) -> None:
+        super().__init__()
+        self.pools = torch.nn.ModuleList(torch.nn.MaxPool2d(k, 1, k // 2) for k in sides)
+
+    def forward(self, x):
+        return torch.cat([x] + [pool(x) for pool in self.pools], 1)
+
+
+def _pool_sides(proto) -> list[int]:
+    return [list(onnx.helper.get_attribute_value(a))[0] for n in proto.graph.node if n.op_type == "MaxPool"
+            for a in n.attribute if a.name == "kernel_shape"]
+
+
+def test_max_pools_of_growing_sides_become_a_chain_of_the_smallest(tmp_path):
+    proto = _exported(_Pools((13, 5, 9)), tmp_path / "spp.onnx")
+    x = np.random.default_rng(3).standard_normal((1, 3, 64, 96)).astype(np.float32)
+    before = _outputs(proto, x)
+    others = [n.name for n in proto.graph.node if n.op_type != "MaxPool"]
+    assert graph.chain_max_pools(proto) == 2 and _pool_sides(proto) == [5, 5, 5]
+    assert [n.name for n in proto.graph.node if n.op_type != "MaxPool"] == others  # only the pools moved
+    onnx.checker.check_model(proto)
+    np.testing.assert_array_equal(_outputs(proto, x)[0], before[0])  # the border included, exactly
+    assert graph.chain_max_pools(proto) == 0
+
+
+@pytest.mark.parametrize("sides", [(5, 7), (5, 13)])
+def test_max_pools_that_are_no_chain_are_left_as_they_are(tmp_path, sides):
+    proto = _exported(_Pools(sides), tmp_path / "spp.onnx")
+    assert graph.chain_max_pools(proto) == 0 and _pool_sides(proto) == list(sides)
+
+
+def test_the_shipped_detector_has_the_rewrites():
+    from scopecli.core.shipped import shipped_model
+
+    proto = onnx.load(str(shipped_model()))
+    assert graph.fold_space_to_depth(proto) == 0 and graph.chain_max_pools(proto) == 0
+    assert sorted(_pool_sides(proto)) == [5, 5, 5]
+    first = next(n for n in proto.graph.node if n.op_type == "Conv")
+    assert first.input[0] == "images" and not [n for n in proto.graph.node if n.op_type == "Slice" and "images" in n.input]

@@ -13,7 +13,8 @@ Inputs follow the project's detector convention (RGB / 255, letterboxed at the c
 the file's BGR 0..255 is folded into the first convolution's weights. The exported graph
 has the ultralytics layout of `VehicleNet.predict`, so `scope detect` reads both alike. A
 YOLOX-Nano that scope exported (metadata `scope.arch`) starts a run as it is: its input and
-classes are already ours.
+classes are already ours, and its stem, folded by the export into one strided convolution
+(`graph.fold_space_to_depth`), is read back over the four pixel phases.
 
 `with_activation` swaps every SiLU for another activation, the weights kept: ReLU
 (`yolox-nano-relu`) or hard swish (`yolox-nano-hardswish`). On the CPU, onnxruntime runs a
@@ -35,6 +36,9 @@ from torch import nn
 from scopecli.core.errors import ScopeError
 
 STRIDES = (8, 16, 32)
+# the Focus stem's pixel phases (row, col), in the order it stacks them as channels; an export
+# folds the stack and the convolution after it into one strided convolution (`graph.py`)
+FOCUS_PHASES = ((0, 0), (1, 0), (0, 1), (1, 1))
 COCO_START = {"car": 2, "van": 2, "truck": 7, "bus": 5, "vehicle": 2}  # our class -> the COCO row it starts from
 
 
@@ -122,7 +126,7 @@ class YoloxNano(nn.Module):
 
     def pyramid(self, x: torch.Tensor) -> list[torch.Tensor]:
         """x (B, 3, H, W), H and W multiples of 32 -> the neck's maps at strides 8, 16, 32."""
-        x = torch.cat([x[..., ::2, ::2], x[..., 1::2, ::2], x[..., ::2, 1::2], x[..., 1::2, 1::2]], 1)
+        x = torch.cat([x[..., row::2, col::2] for row, col in FOCUS_PHASES], 1)
         c3 = self.dark3(self.dark2(self.stem(x)))
         c4 = self.dark4(c3)
         c5 = self.dark5(c4)
@@ -213,6 +217,8 @@ def from_onnx(path: Path, classes: tuple[str, ...]) -> YoloxNano:
     car's), or one scope exported, with the same classes."""
     from onnx import numpy_helper
 
+    from scopecli.training import graph
+
     proto = _proto(path)
     meta = {p.key: p.value for p in proto.metadata_props}
     ours = meta.get("scope.arch", "").startswith("yolox-nano")
@@ -221,6 +227,8 @@ def from_onnx(path: Path, classes: tuple[str, ...]) -> YoloxNano:
                          f"--classes {','.join(classes)} must name the same ones, in order")
     weights = {i.name: numpy_helper.to_array(i) for i in proto.graph.initializer}
     convs = [[weights[n] for n in node.input[1:3]] for node in proto.graph.node if node.op_type == "Conv"]
+    if convs and convs[0][0].shape[1:] == (3, 6, 6):  # an export's folded stem: back over the four phases
+        convs[0][0] = graph.kernel_to_phases(convs[0][0], list(FOCUS_PHASES))
     model = YoloxNano(classes)
     mine = _convs_in_run_order(model)
     if len(convs) != len(mine) or any(len(c) != 2 for c in convs):
