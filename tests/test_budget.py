@@ -169,6 +169,45 @@ def test_scout_sees_new_ground_where_the_camera_moves_and_forgets_it_where_it_lo
     assert x[2, never] == 0 and x[2, age] < x[5, age]
 
 
+def test_scout_values_ground_no_look_has_seen_at_the_density_of_the_ground_seen():
+    grid = TileGrid(1920, 1080, 2, 3)
+    frame = _texture(1080, 1920)
+    features, tracker = TileFeatures(), Tracker(FlowMotion())
+    features.reset(grid)
+    unseen = FEATURES.index("unseen")
+    tracker.advance(frame)
+    assert (features(Glance(tracker, cells(frame)))[:, unseen] == 0).all()  # nothing seen: no density yet
+    features.looked((0,))
+    boxes = np.array([[40 + 120 * k, 100, 90 + 120 * k, 130] for k in range(4)], np.float32)
+    tracker.update(Detections(boxes, np.ones(4), np.zeros(4)), [grid.tiles[0]])
+    tracker.advance(frame)
+    x = features(Glance(tracker, cells(frame)))
+    seen = features.membership[0] > 0
+    density = 4 / seen.sum()
+    for k in (2, 5):  # never looked at, nothing of them seen through another tile
+        assert x[k, unseen] == pytest.approx(np.log1p(features.membership[k].sum() * density), rel=1e-5)
+    assert x[0, unseen] == 0 and x[1, unseen] == pytest.approx(np.log1p(features.membership[1].sum() * density), rel=1e-5)
+
+
+def test_a_scout_model_reads_the_features_it_names_and_refuses_unknown_ones(tmp_path):
+    rng = np.random.default_rng(4)
+    names = ("births", "age")  # a model of other features, in another order
+    w = rng.normal(size=(2, 1)).astype(np.float32)
+    model = ScoutModel(np.zeros(2, np.float32), np.ones(2, np.float32), [(w, np.ones(1, np.float32))], 1.0,
+                       features=names)
+    path = tmp_path / "scout.json"
+    path.write_text(model.to_json())
+    x = rng.normal(size=(6, len(FEATURES))).astype(np.float32)
+    cols = [FEATURES.index(n) for n in names]
+    want = np.expm1(np.maximum(x[:, cols] @ w[:, 0] + 1, 0))
+    assert ScoutModel.load(path).features == names
+    np.testing.assert_allclose(ScoutModel.load(path).predict(x), want, rtol=1e-5)
+    d = json.loads(path.read_text())
+    path.write_text(json.dumps({**d, "features": ["births", "speed"]}))
+    with pytest.raises(ScopeError, match="scout.json: not a scout model .*features among age, never"):
+        ScoutModel.load(path)
+
+
 def test_scout_feels_change_where_nothing_is_tracked_and_counts_births_and_tracks():
     grid = TileGrid(1920, 1080, 2, 3)
     base = _texture(1080, 1920)

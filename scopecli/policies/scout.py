@@ -9,8 +9,10 @@ last saw each cell (cells the camera brings into view have never been seen), how
 changed there, camera motion taken out, outside every tracked box (a vehicle nobody tracks moves
 there), and where new tracks were born (the roads and edges traffic comes from). Per tile it
 sums these and counts its tracks, the tracks weighted by how long since a look re-anchored them
-(a track carried by flow alone drifts off its vehicle) and the tracks the flow lost
-(`FEATURES`); a small network trained on ground truth (`scope train --target scout`) turns them
+(a track carried by flow alone drifts off its vehicle), the tracks the flow lost, and the
+vehicles its ground no look has seen would hold at the density of the tracks on the ground
+seen (a tile never looked at holds about what the looked-at ones did: on 4K's 24 tiles, most
+of the scene for a while) (`FEATURES`); a small network trained on ground truth (`scope train --target scout`) turns them
 into the number of untracked vehicles a look at that tile would find.
 
 It asks to look when a tile is worth at least `threshold` of them and ranks the tiles for the
@@ -33,7 +35,7 @@ from scopecli.policies.base import SKIP, Plan, Policy
 from scopecli.policies.observation import Glance, cell_shape
 
 INTERFACE = "scout/1"
-FEATURES = ("age", "never", "tracks", "stale", "lost", "change", "births")
+FEATURES = ("age", "never", "tracks", "stale", "lost", "change", "births", "unseen")
 NEVER = 1e4  # the age of ground no look has seen
 AGE_SCALE = 300.0  # frames: ages are read as min(age, AGE_SCALE) / AGE_SCALE
 BIRTHS_KEEP = 0.995  # a frame's share of the birth map kept: births of the last ~200 frames count
@@ -122,14 +124,17 @@ class TileFeatures:
         lost = np.bincount(cells[tracker.lost > 0], minlength=n).astype(np.float32)
         age = np.minimum(self.age.ravel(), AGE_SCALE) / AGE_SCALE
         stale = np.bincount(cells, weights=age[cells] * STALE_UNITS, minlength=n).astype(np.float32)
+        never = self.age.ravel() >= NEVER / 2
+        density = count[~never].sum() / max(int((~never).sum()), 1)  # tracks a seen cell
         return np.stack([
             self.share @ age,
-            self.share @ (self.age.ravel() >= NEVER / 2),
+            self.share @ never,
             np.log1p(self.membership @ count),
             np.log1p(self.membership @ stale),
             np.log1p(self.membership @ lost),
             np.log1p(self.membership @ self.change.ravel()),
             np.log1p(self.membership @ self.births.ravel()),
+            np.log1p(self.membership @ never * density),
         ], 1).astype(np.float32)
 
     def looked(self, plan: Plan) -> None:
@@ -142,36 +147,40 @@ class TileFeatures:
 
 class ScoutModel:
     """The trained network: standardised features through a small ReLU MLP to the log of one
-    plus the untracked vehicles a look would find, in plain numpy (microseconds a frame)."""
+    plus the untracked vehicles a look would find, in plain numpy (microseconds a frame). It
+    reads the `features` it was trained on, any of `FEATURES` in any order (a file trained
+    before a feature was added reads the others)."""
 
     def __init__(self, mean: np.ndarray, std: np.ndarray, layers: list[tuple[np.ndarray, np.ndarray]],
-                 threshold: float, meta: dict | None = None) -> None:
+                 threshold: float, meta: dict | None = None, features: tuple[str, ...] = FEATURES) -> None:
         self.mean, self.std, self.layers, self.threshold = mean, std, layers, threshold
-        self.meta = meta or {}
+        self.meta, self.features = meta or {}, features
+        self.columns = [FEATURES.index(f) for f in features]
 
     @classmethod
     def load(cls, path: str | Path) -> ScoutModel:
         path = Path(path)
         try:
             d = json.loads(path.read_text(encoding="utf-8"))
-            if d.get("interface") != INTERFACE or tuple(d["features"]) != FEATURES:
-                raise ValueError(f"needs interface {INTERFACE} over the features {', '.join(FEATURES)}")
+            features = tuple(d["features"])
+            if d.get("interface") != INTERFACE or not set(features) <= set(FEATURES):
+                raise ValueError(f"needs interface {INTERFACE} over features among {', '.join(FEATURES)}")
             layers = [(np.array(w, np.float32), np.array(b, np.float32)) for w, b in d["layers"]]
             model = cls(np.array(d["mean"], np.float32), np.array(d["std"], np.float32), layers,
-                        float(d["threshold"]), d.get("meta"))
+                        float(d["threshold"]), d.get("meta"), features)
             model.predict(np.zeros((1, len(FEATURES)), np.float32))
         except (OSError, ValueError, KeyError, TypeError) as exc:
             raise ScopeError(f"{path}: not a scout model ({exc})") from None
         return model
 
     def to_json(self) -> str:
-        return json.dumps({"interface": INTERFACE, "features": FEATURES, "mean": self.mean.tolist(),
+        return json.dumps({"interface": INTERFACE, "features": self.features, "mean": self.mean.tolist(),
                            "std": self.std.tolist(), "layers": [[w.tolist(), b.tolist()] for w, b in self.layers],
                            "threshold": self.threshold, "meta": self.meta}, indent=1)
 
     def predict(self, x: np.ndarray) -> np.ndarray:
-        """Untracked vehicles expected in each row's tile."""
-        h = (x - self.mean) / self.std
+        """Untracked vehicles expected in each row's tile, from its `FEATURES`."""
+        h = (x[:, self.columns] - self.mean) / self.std
         for i, (w, b) in enumerate(self.layers):
             h = h @ w + b
             if i < len(self.layers) - 1:
