@@ -252,6 +252,15 @@ def test_max_pools_that_are_no_chain_are_left_as_they_are(tmp_path, sides):
     assert graph.chain_max_pools(proto) == 0 and _pool_sides(proto) == list(sides)
 
 
+def test_two_pools_of_one_side_are_no_chain():
+    h = onnx.helper
+    pools = [h.make_node("MaxPool", ["x"], [f"p{i}"], kernel_shape=[5, 5], pads=[2, 2, 2, 2]) for i in range(2)]
+    proto = h.make_model(h.make_graph([*pools, h.make_node("Concat", ["p0", "p1"], ["y"], axis=1)], "pools",
+                                      [h.make_tensor_value_info("x", onnx.TensorProto.FLOAT, [1, 2, 8, 8])],
+                                      [h.make_tensor_value_info("y", onnx.TensorProto.FLOAT, [1, 4, 8, 8])]))
+    assert graph.chain_max_pools(proto) == 0 and [n.input[0] for n in proto.graph.node[:2]] == ["x", "x"]
+
+
 def test_the_shipped_detector_has_the_rewrites():
     from scopecli.core.shipped import shipped_model
 

@@ -214,8 +214,8 @@ def chain_max_pools(model: onnx.ModelProto) -> int:
     graph = model.graph
     rewired = 0
     for source in {n.input[0] for n in graph.node if n.op_type == "MaxPool"}:
-        pools = sorted((side, n) for n in graph.node if n.op_type == "MaxPool" and n.input[0] == source
-                       and (side := _square_pool(n)) is not None)
+        pools = sorted(((side, n) for n in graph.node if n.op_type == "MaxPool" and n.input[0] == source
+                        and (side := _square_pool(n)) is not None), key=lambda pool: pool[0])
         if len(pools) < 2:
             continue
         k = pools[0][0]
