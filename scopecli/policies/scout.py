@@ -10,10 +10,11 @@ changed there, camera motion taken out, outside every tracked box (a vehicle nob
 there), and where new tracks were born (the roads and edges traffic comes from). Per tile it
 sums these and counts its tracks, the tracks weighted by how long since a look re-anchored them
 (a track carried by flow alone drifts off its vehicle), the tracks the flow lost, and the
-vehicles its ground no look has seen would hold at the density of the tracks on the ground
-seen (a tile never looked at holds about what the looked-at ones did: on 4K's 24 tiles, most
-of the scene for a while) (`FEATURES`); a small network trained on ground truth (`scope train --target scout`) turns them
-into the number of untracked vehicles a look at that tile would find.
+vehicles its ground that no look has seen would hold at the density of the tracks on the
+ground seen: a tile never looked at holds about what the looked-at ones did, and on 4K's 24
+tiles most of the scene is unseen for a while (`FEATURES`). A small network trained on ground
+truth (`scope train --target scout`) turns them into the number of untracked vehicles a look
+at that tile would find.
 
 It asks to look when a tile is worth at least `threshold` of them and ranks the tiles for the
 floor's looks (`best`); the floor holds it to its budget (`floor.Floor`). It runs on any grid:
