@@ -1,6 +1,7 @@
 """The budget (detector calls a frame) that the floor holds a policy to, and the scout policy."""
 
 import json
+import math
 
 import cv2
 import numpy as np
@@ -74,21 +75,25 @@ def test_a_budget_holds_any_policy_to_its_calls_a_frame_and_no_tile_waits_past_t
     assert max(_gaps(plans, n)) <= gap + n / budget + 1  # overdue tiles take the next paid looks, in turn
 
 
-def test_a_policy_that_asks_for_nothing_becomes_round_robin_at_the_budget():
+def test_round_robin_at_a_budget_spends_it_in_turn_and_a_silent_policy_keeps_a_call_saved():
     grid = TileGrid(1920, 1080, 2, 3)
-    plans = _run(Floor(_Wants(0, lambda i: False), None, budget=0.1), grid, 120)
-    # the first frame: a tile and the whole frame, paid with the saved call; then a tile in turn
-    # every 10 frames once a call is saved again: 12 calls in 120 frames
-    assert plans[0] == (FULL_FRAME, 0)
-    assert [(i, _tiles(p)) for i, p in enumerate(plans) if p][1:] == [(10 * k, [(k - 1) % 6]) for k in range(2, 12)]
-    assert plans == _run(make_policy("round-robin", budget=0.1), grid, 120)
+    rr = _run(make_policy("round-robin", budget=0.1), grid, 120)
+    # the first frame: a tile and the whole frame, the whole look owed; then the next tile in
+    # turn each time the account holds a call, every 10 frames: 12 calls in 120 frames
+    assert rr[0] == (FULL_FRAME, 0)
+    assert [(i, _tiles(p)) for i, p in enumerate(rr) if p][1:] == [(10 * k, [(k - 1) % 6]) for k in range(2, 12)]
+    silent = _run(Floor(_Wants(0, lambda i: False), None, budget=0.1), grid, 120)
+    # asked for nothing, the floor waits for two calls: the same turn, a call behind, 11 calls
+    assert silent[0] == (FULL_FRAME,)
+    assert [(i, _tiles(p)) for i, p in enumerate(silent) if p][1:] == [(10 * k, [(k - 2) % 6]) for k in range(2, 12)]
 
 
-@pytest.mark.parametrize("frames,budget", [(20, 0.05), (20, 0.25), (7, 0.1), (200, 0.05)])
-def test_a_short_run_spends_no_more_than_one_saved_call_over_the_budget(frames, budget):
+@pytest.mark.parametrize("frames,budget", [(20, 0.05), (20, 0.25), (7, 0.1), (200, 0.05), (300, 0.05), (301, 0.1)])
+def test_a_run_makes_no_more_calls_than_the_budget_past_the_first_frames_two(frames, budget):
     greedy = _run(Floor(_Wants(0), None, budget=budget), TileGrid(1920, 1080, 2, 3), frames)
-    assert greedy[0] == (FULL_FRAME, 0)  # the first frame: a tile and the whole frame, both paid
-    assert sum(map(len, greedy)) <= 2 + budget * (frames - 1) + 1e-9
+    assert greedy[0] == (FULL_FRAME, 0)  # the first frame: a tile and the whole frame, the whole look owed
+    # at most max(2, 1 + budget x (frames - 1)): never over round-robin's ceil(budget x frames) but for those two
+    assert sum(map(len, greedy)) <= max(2, math.ceil(budget * frames - 1e-9))
 
 
 def test_a_policy_spends_its_budget_where_it_asks_and_when():
@@ -117,7 +122,7 @@ def test_a_folder_of_unrelated_stills_sees_every_image_whole(budget):
     stills = 40
     plans = _run(Floor(_Wants(3), None, budget=budget), grid, stills, cut_at=set(range(1, stills)))
     assert all(FULL_FRAME in p for p in plans[1:])  # each still seen at least as full-frame sees it
-    assert sum(len(p) - 1 for p in plans[1:]) <= 2 + budget * (stills - 1)  # the tiles still on the budget
+    assert sum(len(p) - 1 for p in plans[1:]) <= 1 + budget * (stills - 1)  # the tiles still on the budget
     one = _run(Floor(_Wants(0, lambda i: False), None, budget=budget), TileGrid(640, 512, 1, 1), stills,
                cut_at=set(range(1, stills)))
     assert one[1:] == [(0,)] * (stills - 1)  # one tile: it is the whole frame, looked at once
@@ -400,4 +405,17 @@ def test_the_python_api_takes_a_budget(clip):
     import scopecli
 
     looks = [len(r.regions) for r in scopecli.track(clip / "procedural-3.mp4", policy="round-robin", budget=0.2)]
-    assert len(looks) == 60 and sum(looks) == 12 and looks[0] == 2  # the first frame: a tile and the whole frame
+    # the first frame: a tile and the whole frame (owed); then a tile every 5 frames from frame 10
+    assert len(looks) == 60 and looks[0] == 2 and sum(looks) == 12 and looks[10::5] == [1] * 10
+
+
+@pytest.mark.parametrize("grid", [TileGrid(1920, 1080, 2, 3), TileGrid(3840, 2160, 4, 6), TileGrid(1024, 540, 1, 2)])
+@pytest.mark.parametrize("budget", [0.05, 0.1, 0.25])
+def test_round_robin_at_a_budget_makes_the_calls_of_its_budget_in_turn(grid, budget):
+    """Each tile in turn, every 1 / budget frames: its calls, the first frame's whole look
+    among them, are exactly the budget's."""
+    frames = 1000
+    plans = _run(make_policy("round-robin", budget=budget), grid, frames)
+    assert sum(map(len, plans)) == round(budget * frames)
+    looks = [k for p in plans for k in _tiles(p)]
+    assert looks == [k % len(grid) for k in range(len(looks))]

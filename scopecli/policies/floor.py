@@ -33,7 +33,7 @@ BUDGET_SLACK = 2.0
 # Looks the budget lets a policy save up and spend in a row: one saved look, so it can look
 # on the frame something appears rather than on the schedule's, and no long run of calls.
 # Measured as BUDGET_SLACK: 1.5 gives 0.361, 0.469, 0.619; 3 gives 0.405, 0.481, 0.622, but
-# spends 0.055 calls a frame at 0.05 (10% over round-robin's 0.052): the account starts full.
+# spent 0.055 calls a frame at 0.05 (10% over round-robin's 0.052) when the account started full.
 BURST = 2.0
 
 
@@ -93,20 +93,24 @@ class Floor(Policy):
        policy asks for nothing, it goes to the policy's `best` tile, or without one to the
        tile looked at least recently. Frames the policy was not made for (1.) get
        round-robin at the budget's interval. A policy that sees nothing thus
-       becomes round-robin at the budget; one that looks where things are spends its calls
-       there, in its own time. The account starts full: the first frame, where nothing is
-       tracked yet, gets a tile look and a look at the whole frame, downsampled, paid with
-       the call saved at the start; N frames make at most 2 + budget x (N - 1) calls. On the
-       validation sequences that whole look raised AP@0.5 (pooled) by 0.034, 0.041 and 0.001
-       for scout and by 0.050, 0.019 and 0.015 for round-robin at 0.05, 0.1 and 0.25 calls
-       a frame, against spending the saved call on a tile. The frame after a cut is also
-       looked at whole, one call outside the budget: a scene's tiles take n / budget frames
-       to come round, and on footage that is all cuts (a folder of unrelated stills) they
-       never would; the whole look shows each scene's larger vehicles at once, as
-       `full-frame` does (HIT-UAV's validation stills: README, "Budgets"). The learned
-       policy is not told of either: at a third of the tile's resolution or less, the
-       ground is not seen as a tile look sees it. On a grid of one tile that tile is the
-       whole frame, so the whole look is the tile's.
+       becomes round-robin at the budget, one call held back; one that looks where things are spends its calls
+       there, in its own time. The account starts with one call: the first frame, where nothing
+       is tracked yet, gets the tile look it pays for and a look at the whole frame,
+       downsampled, which it owes (the account is a call short until it has earned it back). N
+       frames make at most max(2, 1 + budget x (N - 1)) calls: past the first frame's two,
+       never more than round-robin at the budget (ceil(budget x N)). Started full, the account
+       lets a run spend one call more (0.053-0.055 calls a frame at 0.05 over 200-300 frames)
+       for AP@0.5 as high on average: scout's on the validation sequences, pooled at 0.05, 0.1
+       and 0.25, is 0.342, 0.453 and 0.621 starting with one call, 0.336, 0.470 and 0.611
+       starting full. There (started full) a whole look at the first frame raised AP@0.5
+       (pooled) by 0.034, 0.041 and 0.001 for scout and by 0.050, 0.019 and 0.015 for
+       round-robin, against a second tile look. The frame after a cut is also looked at whole,
+       one call outside the budget: a scene's tiles take n / budget frames to come round, and
+       on footage that is all cuts (a folder of unrelated stills) they never would; the whole
+       look shows each scene's larger vehicles at once, as `full-frame` does (HIT-UAV's
+       validation stills: README, "Budgets"). The learned policy is not told of either: at a
+       third of the tile's resolution or less, the ground is not seen as a tile look sees it.
+       On a grid of one tile that tile is the whole frame, so the whole look is the tile's.
 
     The learned policy's own attributes (model path, grid, observation size) read through.
     """
@@ -166,9 +170,9 @@ class Floor(Policy):
             self.effective_gap = max(self.gap or LOOK_EVERY * n, n)
         else:  # gap 0: the budget alone, no tile's look forced (but the whole look at a cut)
             self.effective_gap = math.inf if self.gap == 0 else self.gap or math.ceil(BUDGET_SLACK * n / self.budget)
-            # full at the first frame, which is looked at (nothing is tracked yet): a run of N
-            # frames makes at most 2 + budget x (N - 1) calls
-            self.account = BURST - self.budget
+            # one call at the first frame, which also owes its whole look (4.): a run of N
+            # frames makes at most max(2, 1 + budget x (N - 1)) calls
+            self.account = 1.0 - self.budget
         # tile k is first due at frame k * gap / n (under a budget, tile 0 is the oldest)
         period = self.effective_gap if self.budget is None else n / self.budget
         self.last_look = np.array([k * period // n - period for k in range(n)])
@@ -194,7 +198,7 @@ class Floor(Policy):
             plan, everywhere = (0,), False
         elif self.budget is not None:
             plan = self._paid(frame_index, plan, everywhere)
-            if first:  # the first frame's whole look, paid with the call saved at the start (4.)
+            if first:  # the first frame's whole look, owed: the account goes a call short (4.)
                 self.account -= 1.0
         elif everywhere:
             # every tile seen; their clocks staggered again, tile k due (k + 1) * gap / n frames

@@ -19,7 +19,7 @@ from scopecli.core.errors import ScopeError
 from scopecli.policies.base import Policy
 from scopecli.policies.baselines import OraclePolicy, RandomPolicy
 from scopecli.policies.floor import DEFAULT_BUDGET, Floor
-from scopecli.policies.schedules import FullFrame, RoundRobin, Tiles
+from scopecli.policies.schedules import FullFrame, LeastRecent, RoundRobin, Tiles
 
 
 @dataclass(frozen=True)
@@ -112,17 +112,11 @@ def _scout(spec: Spec, o: Options) -> Policy:
 
 def _round_robin(spec: Spec, o: Options) -> Policy:
     """`round-robin:N` a key-frame every N frames; `round-robin` under a budget, as often as it
-    allows (the floor's order, with a policy that asks for nothing); else every frame."""
+    allows (every 1 / budget frames: the tile seen least recently, on every call the account
+    holds); else every frame."""
     if o.budget is not None and spec.arg is None:
-        return Floor(_Nothing(), 0, o.tile, o.budget)
+        return Floor(LeastRecent(), 0, o.tile, o.budget)
     return RoundRobin(every=spec.every(1))
-
-
-class _Nothing(Policy):
-    name = "round-robin"
-
-    def plan(self, frame_index: int, observation: object) -> tuple[int, ...]:
-        return ()
 
 
 def _fixed(make: Callable[[], Policy]) -> Callable[[Spec, Options], Policy]:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from scopecli.core.grid import FULL_FRAME
+from scopecli.core.grid import FULL_FRAME, TileGrid
 from scopecli.policies.base import SKIP, Plan, Policy
 
 
@@ -43,3 +43,24 @@ class RoundRobin(Policy):
         if frame_index % self.every:
             return SKIP
         return ((frame_index // self.every) % len(self.grid),)
+
+
+class LeastRecent(Policy):
+    """Round-robin under a budget (`floor.Floor`): asks on every frame for the tile seen least
+    recently, so the floor spends each call as soon as the account holds it, a look every
+    1 / budget frames. A policy that asks for nothing keeps one call saved, waiting to be asked
+    (`floor.BURST`), and so makes one look fewer in a run than its budget."""
+
+    name = "round-robin"
+
+    def reset(self, grid: TileGrid) -> None:
+        super().reset(grid)
+        self.last = np.arange(len(grid)) - len(grid)  # tile 0 the oldest, as the floor's clocks
+
+    def plan(self, frame_index: int, observation: np.ndarray | None) -> Plan:
+        return (int(np.argmin(self.last)),)
+
+    def looked(self, frame_index: int, plan: Plan) -> None:
+        for k in plan:
+            if k >= 0:
+                self.last[k] = frame_index
