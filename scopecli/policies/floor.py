@@ -83,34 +83,34 @@ class Floor(Policy):
        tracker ending its tracks at each cut: 0.104 AP@0.5 without this look, 0.269 with
        it, against 0.274 for full-frame.
 
-    4. **A budget** (`budget`, detector calls a frame). Every look is paid for from an
-       account that gains `budget` a frame; there is no look without a whole call in it, so
-       a run's calls a frame stay at the budget on any footage and grid (the floor's looks
-       and the tile looks at a cut are paid for too: at a cut every tile falls due at once,
-       and they come in turn). A paid look goes to the tile longest overdue (unvisited for the
-       gap, by default `BUDGET_SLACK` times the n/budget frames of round-robin at that
-       budget), else where the policy asks; when the account holds `BURST` calls and the
-       policy asks for nothing, it goes to the policy's `best` tile, or without one to the
-       tile looked at least recently. Frames the policy was not made for (1.) get
-       round-robin at the budget's interval. A policy that sees nothing thus
-       becomes round-robin at the budget, one call held back; one that looks where things are spends its calls
-       there, in its own time. The account starts with one call: the first frame, where nothing
-       is tracked yet, gets the tile look it pays for and a look at the whole frame,
-       downsampled, which it owes (the account is a call short until it has earned it back). N
-       frames make at most max(2, 1 + budget x (N - 1)) calls: past the first frame's two,
-       never more than round-robin at the budget (ceil(budget x N)). Started full, the account
-       lets a run spend one call more (0.053-0.055 calls a frame at 0.05 over 200-300 frames)
-       for AP@0.5 as high on average: scout's on the validation sequences, pooled at 0.05, 0.1
-       and 0.25, is 0.342, 0.453 and 0.621 starting with one call, 0.336, 0.470 and 0.611
-       starting full. There (started full) a whole look at the first frame raised AP@0.5
-       (pooled) by 0.034, 0.041 and 0.001 for scout and by 0.050, 0.019 and 0.015 for
-       round-robin, against a second tile look. The frame after a cut is also looked at whole,
-       one call outside the budget: a scene's tiles take n / budget frames to come round, and
-       on footage that is all cuts (a folder of unrelated stills) they never would; the whole
-       look shows each scene's larger vehicles at once, as `full-frame` does (HIT-UAV's
-       validation stills: README, "Budgets"). The learned policy is not told of either: at a
-       third of the tile's resolution or less, the ground is not seen as a tile look sees it.
-       On a grid of one tile that tile is the whole frame, so the whole look is the tile's.
+    4. **A budget** (`budget`, detector calls a frame). Every look is paid for from an account
+       that gains `budget` a frame; there is no look without a whole call in it, so a run's
+       calls a frame stay at the budget on any footage and grid (the floor's looks and the tile
+       looks at a cut are paid for too: at a cut every tile falls due at once, and they come in
+       turn). A paid look goes to the tile longest overdue (unvisited for the gap, by default
+       `BUDGET_SLACK` times the n/budget frames of round-robin at that budget), else where the
+       policy asks; when the account holds `BURST` calls and the policy asks for nothing, it
+       goes to the policy's `best` tile, or without one to the tile looked at least recently.
+       Frames the policy was not made for (1.) get round-robin at the budget's interval. A
+       policy that sees nothing thus becomes round-robin at the budget, one call held back; one
+       that looks where things are spends its calls there, in its own time. The account starts
+       with one call: the first frame, where nothing is tracked yet, gets the tile look it pays
+       for and a look at the whole frame, downsampled, which it owes (the account is a call
+       short until it has earned it back). N frames make at most max(2, 1 + budget x (N - 1))
+       calls: past the first frame's two, never more than round-robin at the budget
+       (ceil(budget x N)). Started full, the account lets a run spend one call more
+       (0.053-0.055 calls a frame at 0.05 over 200-300 frames) for AP@0.5 as high on average:
+       scout's on the validation sequences, pooled at 0.05, 0.1 and 0.25, is 0.342, 0.453 and
+       0.621 starting with one call, 0.336, 0.470 and 0.611 starting full. There (started full)
+       a whole look at the first frame raised AP@0.5 (pooled) by 0.034, 0.041 and 0.001 for
+       scout and by 0.050, 0.019 and 0.015 for round-robin, against a second tile look. The
+       frame after a cut is also looked at whole, one call outside the budget: a scene's tiles
+       take n / budget frames to come round, and on footage that is all cuts (a folder of
+       unrelated stills) they never would; the whole look shows each scene's larger vehicles at
+       once, as `full-frame` does (HIT-UAV's validation stills: README, "Budgets"). The learned
+       policy is not told of either: at a third of the tile's resolution or less, the ground is
+       not seen as a tile look sees it. On a grid of one tile that tile is the whole frame, so
+       the whole look is the tile's.
 
     The learned policy's own attributes (model path, grid, observation size) read through.
     """
