@@ -206,7 +206,7 @@ def stages_alone(clip: Path, tmp: Path, frames: int = 30) -> dict[str, float | i
         state = SimpleNamespace(motion=SimpleNamespace(prev=grey, camera=tracker.motion.camera.copy()),
                                 tracks=tracker.tracks[np.arange(len(tracker.tracks))], lost=tracker.lost.copy(),
                                 frame=image)
-        states.append(observation.Glance(state, observation.cells(image, grey)))
+        states.append(observation.Glance(state, observation.grey(image, grey)))
     tracker = Tracker(make_motion("flow"))
     tracker.advance(images[0], greys[0])
     tracker.update(truth[0], [])
@@ -214,11 +214,11 @@ def stages_alone(clip: Path, tmp: Path, frames: int = 30) -> dict[str, float | i
     row = {"objects tracked": len(truth[0]), "decode": decode,
            "grey work image and policy view": cpu(lambda im: (tracker.motion.prepare(im), observation.downsample(im)),
                                                   images),
-           "grey work image and scout's cells": cpu(lambda im: observation.cells(im, tracker.motion.prepare(im)), images),
+           "grey work image and scout's grey": cpu(lambda im: observation.grey(im, tracker.motion.prepare(im)), images),
            "tracker, the main thread's part (flow and association)":
                cpu(lambda i: (tracker.advance(images[i], greys[i]), tracker.update(None)), range(1, len(images))),
            "policy: scopenet (on its view)": cpu(lambda i: policy(i, views[i]), range(len(views))),
-           "policy: scout (its maps and features, from the tracker and cells)": cpu(lambda i: scout(i, states[i]),
+           "policy: scout (its maps and features, from the tracker and grey)": cpu(lambda i: scout(i, states[i]),
                                                                           range(len(states))),
            "detector, one tile call": cpu(lambda im: detector([im[y0:y1, x0:x1]]), images[:20]),
            # last: it draws on the frames

@@ -251,7 +251,7 @@ def results(
         work = tracker.motion.prepare(frame)
         if policy.needs_observation:
             return frame, work, observation.downsample(frame, obs_size)
-        return frame, work, observation.cells(frame, work) if policy.reads_tracker else None
+        return frame, work, observation.grey(frame, work) if policy.reads_tracker else None
 
     forecast = None
     with contextlib.closing(prefetch(frames, ahead, prepare)) as stream, \
@@ -277,7 +277,7 @@ def results(
                 small, box = view or observation.downsample(frame, obs_size)
                 obs = observation.draw_marks(small, tracks.xyxy, box)
             elif policy.reads_tracker:
-                obs = observation.Glance(tracker, observation.cells(frame, motion_input) if view is None else view)
+                obs = observation.Glance(tracker, observation.grey(frame, motion_input) if view is None else view)
             clock.lap("observe")
             plan = policy(index, obs)
             clock.lap("policy")

@@ -14,7 +14,7 @@ from scopecli.core.truth import FrameTruth
 from scopecli.evaluate.metrics import discovery
 from scopecli.policies.base import SKIP, Policy
 from scopecli.policies.floor import BUDGET_SLACK, Floor
-from scopecli.policies.observation import Glance, cells
+from scopecli.policies.observation import Glance, grey
 from scopecli.policies.registry import make_policy
 from scopecli.policies.scout import FEATURES, ScoutModel, ScoutPolicy, TileFeatures
 from scopecli.tracking.motion import FlowMotion
@@ -162,7 +162,7 @@ def test_scout_sees_new_ground_where_the_camera_moves_and_forgets_it_where_it_lo
     for step in range(12):  # the camera pans right: new ground enters at the right edge
         frame = np.ascontiguousarray(world[:, 20 * step: 20 * step + 1920])
         tracker.advance(frame)
-        x = features(Glance(tracker, cells(frame)))
+        x = features(Glance(tracker, grey(frame)))
         if step == 0:
             features.looked(tuple(range(6)))  # everything seen once
     right, left = x[[2, 5], never], x[[0, 3], never]
@@ -170,7 +170,7 @@ def test_scout_sees_new_ground_where_the_camera_moves_and_forgets_it_where_it_lo
     age = FEATURES.index("age")
     assert (x[[0, 3], age] > 0).all()
     features.looked((2,))
-    x = features(Glance(tracker, cells(frame)))
+    x = features(Glance(tracker, grey(frame)))
     assert x[2, never] == 0 and x[2, age] < x[5, age]
 
 
@@ -181,12 +181,12 @@ def test_scout_values_ground_no_look_has_seen_at_the_density_of_the_ground_seen(
     features.reset(grid)
     unseen = FEATURES.index("unseen")
     tracker.advance(frame)
-    assert (features(Glance(tracker, cells(frame)))[:, unseen] == 0).all()  # nothing seen: no density yet
+    assert (features(Glance(tracker, grey(frame)))[:, unseen] == 0).all()  # nothing seen: no density yet
     features.looked((0,))
     boxes = np.array([[40 + 120 * k, 100, 90 + 120 * k, 130] for k in range(4)], np.float32)
     tracker.update(Detections(boxes, np.ones(4), np.zeros(4)), [grid.tiles[0]])
     tracker.advance(frame)
-    x = features(Glance(tracker, cells(frame)))
+    x = features(Glance(tracker, grey(frame)))
     seen = features.membership[0] > 0
     density = 4 / seen.sum()
     for k in (2, 5):  # never looked at, nothing of them seen through another tile
@@ -226,11 +226,31 @@ def test_scout_feels_change_where_nothing_is_tracked_and_counts_births_and_track
         if step == 3:  # a track is born in tile 0
             tracker.update(Detections(np.array([[100, 100, 150, 130]], np.float32), np.ones(1), np.zeros(1)),
                            [(0, 0, 640, 540)])
-        x = features(Glance(tracker, cells(frame)))
+        x = features(Glance(tracker, grey(frame)))
     change, births, tracks = (FEATURES.index(k) for k in ("change", "births", "tracks"))
     assert x[4, change] > 0.5 and np.delete(x[:, change], 4).max() < 0.01 * x[4, change]
     assert x[0, births] > 0 and np.delete(x[:, births], 0).max() == 0
     assert x[0, tracks] == pytest.approx(np.log1p(1)) and np.delete(x[:, tracks], 0).max() == 0
+
+
+def test_scout_feels_a_small_car_move_on_a_4k_frame_and_not_a_tracked_one():
+    """A 24x12 px car on a 3840x2160 frame: a hundredth of a 1/32-wide cell, felt at the grey's
+    points. A car as small that a track follows is not felt."""
+    grid = TileGrid(3840, 2160, 4, 6)
+    base = _texture(2160, 3840)
+    features, tracker = TileFeatures(), Tracker(FlowMotion())
+    features.reset(grid)
+    change = FEATURES.index("change")
+    tracked = np.array([[2000, 1200, 2024, 1212]], np.float32)
+    x = None
+    for step in range(6):  # one car in tile 7 (row 1, column 1), one tracked in tile 15 (row 2, column 3)
+        frame = base.copy()
+        cv2.rectangle(frame, (800 + 6 * step, 700), (824 + 6 * step, 712), (20, 20, 20), -1)
+        cv2.rectangle(frame, (2000 + 6 * step, 1200), (2024 + 6 * step, 1212), (20, 20, 20), -1)
+        tracker.advance(frame)
+        tracker.update(Detections(tracked + [6 * step, 0, 6 * step, 0], np.ones(1), np.zeros(1)), [grid.tiles[15]])
+        x = features(Glance(tracker, grey(frame)))
+    assert x[7, change] > 0.05 and np.delete(x[:, change], 7).max() < 0.05 * x[7, change]
 
 
 def test_a_scout_model_survives_its_file_and_a_bad_file_is_one_line(tmp_path):
@@ -245,8 +265,12 @@ def test_a_scout_model_survives_its_file_and_a_bad_file_is_one_line(tmp_path):
     assert np.allclose(ScoutPolicy(path).model.predict(x), model.predict(x))
     assert ScoutPolicy(path).threshold == 1.5 and ScoutPolicy(path, 3.0).name == "scout:3"
     bad = tmp_path / "bad.json"
-    bad.write_text(json.dumps({"interface": "scout/1", "features": ["age"]}))
+    bad.write_text(json.dumps({"interface": "scout/2", "features": ["age"]}))
     with pytest.raises(ScopeError, match="bad.json: not a scout model"):
+        ScoutPolicy(bad)
+    old = json.loads(model.to_json())
+    bad.write_text(json.dumps({**old, "interface": "scout/1"}))
+    with pytest.raises(ScopeError, match=r"bad.json: not a scout model \(made for interface scout/1.*retrain it"):
         ScoutPolicy(bad)
 
 

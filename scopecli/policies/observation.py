@@ -1,10 +1,10 @@
 """What the policy sees: the frame downsampled whole, with a mark on every tracked object;
-or, for a policy that reads the tracker, the tracker and the frame's grey in coarse cells
-(`Glance`).
+or, for a policy that reads the tracker, the tracker and the frame's grey, a few points a
+vehicle (`Glance`).
 
 `scope detect`, `scope eval` and the training environment all build it from `downsample`
-and `draw_marks` (`render` is the two in one) or from `cells`, and `scope detect` makes
-the frame-only part (`downsample`, `cells`) on its decode thread, so a policy sees in
+and `draw_marks` (`render` is the two in one) or from `grey`, and `scope detect` makes
+the frame-only part (`downsample`, `grey`) on its decode thread, so a policy sees in
 deployment exactly what it saw in training.
 """
 
@@ -24,6 +24,14 @@ if TYPE_CHECKING:
 MARK_COLOR = (255, 0, 255)  # BGR magenta: rare in aerial scenes, so marks read as marks
 MARK_SIZE_AT_640 = 4  # the thesis's 4x4 px mark at 640x360
 CELLS_ACROSS = 32  # a tracker-reading policy's cells: 1/32 of the frame's width
+# The grey a tracker-reading policy reads, in points across the frame (4 px each at 1080p, 8
+# at 4K): a vehicle is a few points, so its motion stands out (averaged into a whole cell, 1/32
+# of the frame's width, a car moves the grey by a level or two, below the noise). Half the flow
+# tracker's 960 px work image, an exact reduction and a cheap one. Chosen on the scout's
+# validation sequences as the share of the untracked count its features explain: on the 4K
+# scene 0.27 at 32 points across (the change map empty), 0.40 at 120, 0.57 at 240, 0.68 at 480
+# (README, "Scout").
+GREY_ACROSS = 480
 
 
 @dataclass(frozen=True)
@@ -107,24 +115,25 @@ def render(frame: np.ndarray, tracked_xyxy: np.ndarray, size: tuple[int, int] = 
 
 
 def cell_shape(width: int, height: int) -> tuple[int, int]:
-    """Rows and columns of `cells` for a frame of this size: square-ish cells, 32 across."""
+    """Rows and columns of a tracker-reading policy's cells for a frame of this size: square-ish
+    cells, `CELLS_ACROSS` across."""
     return max(1, round(CELLS_ACROSS * height / width)), CELLS_ACROSS
 
 
-def cells(frame: np.ndarray, work: np.ndarray | None = None) -> np.ndarray:
-    """The frame's grey averaged into `cell_shape` cells (float32, about 32x18). `work`: the
-    flow tracker's grey work image of this frame (the same picture, smaller to average), if
-    it has one."""
+def grey(frame: np.ndarray, work: np.ndarray | None = None) -> np.ndarray:
+    """The frame's grey averaged into `GREY_ACROSS` points across (float32, 480x270 at 16:9).
+    `work`: the flow tracker's grey work image of this frame (the same picture, smaller to
+    average), if it has one."""
     if work is None:
         work = cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY) if frame.ndim == 3 else frame
-    rows, cols = cell_shape(frame.shape[1], frame.shape[0])
-    return cv2.resize(work, (cols, rows), interpolation=cv2.INTER_AREA).astype(np.float32)
+    size = (GREY_ACROSS, max(1, round(GREY_ACROSS * frame.shape[0] / frame.shape[1])))
+    return cv2.resize(work, size, interpolation=cv2.INTER_AREA).astype(np.float32)
 
 
 class Glance(NamedTuple):
     """The observation of a policy that reads the tracker (`Policy.reads_tracker`): the
     run's tracker after it moved to this frame (tracks, lost counts, camera motion) and the
-    frame's `cells`."""
+    frame's `grey`."""
 
     tracker: Tracker
-    cells: np.ndarray
+    grey: np.ndarray

@@ -2,19 +2,19 @@
 knows instead of looking at pixels.
 
 Its observation (`observation.Glance`) is the run's tracker, with its tracks, how long each has
-been lost and the camera's motion, and the frame's grey in cells of 1/32 of its width (made on
-the decode thread). Scout keeps a few coarse maps of the ground in those cells, moved with the
-camera every frame (`cv2.warpAffine` on maps of about 32x18): how many frames since the detector
-last saw each cell (cells the camera brings into view have never been seen), how much the ground
-changed there, camera motion taken out, outside every tracked box (a vehicle nobody tracks moves
-there), and where new tracks were born (the roads and edges traffic comes from). Per tile it
-sums these and counts its tracks, the tracks weighted by how long since a look re-anchored them
-(a track carried by flow alone drifts off its vehicle), the tracks the flow lost, and the
-vehicles its ground that no look has seen would hold at the density of the tracks on the
-ground seen: a tile never looked at holds about what the looked-at ones did, and on 4K's 24
-tiles most of the scene is unseen for a while (`FEATURES`). A small network trained on ground
-truth (`scope train --target scout`) turns them into the number of untracked vehicles a look
-at that tile would find.
+been lost and the camera's motion, and the frame's grey at 480 points across (made on the decode
+thread). Scout keeps a few coarse maps of the ground in those cells,
+moved with the camera every frame (`cv2.warpAffine` on maps of about 32x18): how many frames since
+the detector last saw each cell (cells the camera brings into view have never been seen), how much
+the ground changed there, camera motion taken out, outside every tracked box (a vehicle nobody
+tracks moves there; read at the grey's points, where a car is a few of them, and summed into the
+cells), and where new tracks were born (the roads and edges traffic comes from). Per tile it sums
+these and counts its tracks, the tracks weighted by how long since a look re-anchored them (a track
+carried by flow alone drifts off its vehicle), the tracks the flow lost, and the vehicles its
+ground that no look has seen would hold at the density of the tracks on the ground seen: a tile
+never looked at holds about what the looked-at ones did, and on 4K's 24 tiles most of the scene is
+unseen for a while (`FEATURES`). A small network trained on ground truth (`scope train --target
+scout`) turns them into the number of untracked vehicles a look at that tile would find.
 
 It asks to look when a tile is worth at least `threshold` of them and ranks the tiles for the
 floor's looks (`best`); the floor holds it to its budget (`floor.Floor`). It runs on any grid:
@@ -35,7 +35,9 @@ from scopecli.core.shipped import SCOUT, shipped_if_any
 from scopecli.policies.base import SKIP, Plan, Policy
 from scopecli.policies.observation import Glance, cell_shape
 
-INTERFACE = "scout/1"
+# scout/2: "change" read on the grey's points (`observation.GREY_ACROSS`); a scout/1 file was
+# trained on a grey of one point a cell, where that feature stayed 0, and reads nonsense now
+INTERFACE = "scout/2"
 FEATURES = ("age", "never", "tracks", "stale", "lost", "change", "births", "unseen")
 NEVER = 1e4  # the age of ground no look has seen
 AGE_SCALE = 300.0  # frames: ages are read as min(age, AGE_SCALE) / AGE_SCALE
@@ -78,19 +80,23 @@ class TileFeatures:
         cy = np.clip(((xyxy[:, 1] + xyxy[:, 3]) / 2 / self.cell[1]).astype(np.int64), 0, self.rows - 1)
         return cy * self.cols + cx
 
-    def _covered(self, xyxy: np.ndarray) -> np.ndarray:
-        """Cells whose centre lies in any of these boxes (frame px), by a summed-area table."""
-        mark = np.zeros((self.rows + 1, self.cols + 1), np.int32)
+    @staticmethod
+    def _covered(xyxy: np.ndarray, shape: tuple[int, int], point: tuple[float, float]) -> np.ndarray:
+        """The grey's points (`shape`, `point` frame px wide and high) whose centre lies in any
+        of these boxes (frame px) grown by a point each way (the ground a tracked vehicle just
+        left changed too), by a summed-area table."""
+        rows, cols = shape
+        mark = np.zeros((rows + 1, cols + 1), np.float32)
         if len(xyxy):
-            x0 = np.clip(np.ceil(xyxy[:, 0] / self.cell[0] - 0.5), 0, self.cols).astype(np.int64)
-            x1 = np.clip(np.ceil(xyxy[:, 2] / self.cell[0] - 0.5), 0, self.cols).astype(np.int64)
-            y0 = np.clip(np.ceil(xyxy[:, 1] / self.cell[1] - 0.5), 0, self.rows).astype(np.int64)
-            y1 = np.clip(np.ceil(xyxy[:, 3] / self.cell[1] - 0.5), 0, self.rows).astype(np.int64)
+            x0 = np.clip(np.ceil(xyxy[:, 0] / point[0] - 1.5), 0, cols).astype(np.int64)
+            x1 = np.clip(np.ceil(xyxy[:, 2] / point[0] + 0.5), 0, cols).astype(np.int64)
+            y0 = np.clip(np.ceil(xyxy[:, 1] / point[1] - 1.5), 0, rows).astype(np.int64)
+            y1 = np.clip(np.ceil(xyxy[:, 3] / point[1] + 0.5), 0, rows).astype(np.int64)
             np.add.at(mark, (y0, x0), 1)
             np.add.at(mark, (y0, x1), -1)
             np.add.at(mark, (y1, x0), -1)
             np.add.at(mark, (y1, x1), 1)
-        return mark.cumsum(0).cumsum(1)[:-1, :-1] > 0
+        return cv2.integral(mark, sdepth=cv2.CV_32F)[1:-1, 1:-1] > 0.5
 
     def __call__(self, glance: Glance) -> np.ndarray:
         """(tiles, len(FEATURES)) for this frame: call once a frame, after the tracker advanced."""
@@ -111,10 +117,15 @@ class TileFeatures:
         self.births *= BIRTHS_KEEP
         tracks = tracker.tracks
         if self.small is not None and self.small.shape == small.shape:
-            before = cv2.warpAffine(self.small, camera, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            shift = camera.copy()
+            shift[:, 2] *= small.shape[1] / self.cols  # cells to the grey's points
+            before = cv2.warpAffine(self.small, shift, small.shape[::-1], flags=cv2.INTER_LINEAR,
+                                    borderMode=cv2.BORDER_REPLICATE)
             moved = np.maximum(np.abs(small - before) - CHANGE_STEP, 0) / CHANGE_STEP
-            moved[self._covered(tracks.xyxy)] = 0
-            self.change += moved
+            point = (tracker.frame.shape[1] / small.shape[1], tracker.frame.shape[0] / small.shape[0])
+            moved[self._covered(tracks.xyxy, small.shape, point)] = 0
+            # a cell's mean over the points inside it
+            self.change += cv2.resize(moved, size, interpolation=cv2.INTER_AREA)
         self.small = small
         cells = self._cells(tracks.xyxy)
         n = self.rows * self.cols
@@ -164,6 +175,9 @@ class ScoutModel:
         try:
             d = json.loads(path.read_text(encoding="utf-8"))
             features = tuple(d["features"])
+            if d.get("interface") == "scout/1":
+                raise ValueError(f"made for interface scout/1, whose change feature this version reads on a finer "
+                                 f"grey; retrain it (scope train --target scout) for {INTERFACE}")
             if d.get("interface") != INTERFACE or not set(features) <= set(FEATURES):
                 raise ValueError(f"needs interface {INTERFACE} over features among {', '.join(FEATURES)}")
             layers = [(np.array(w, np.float32), np.array(b, np.float32)) for w, b in d["layers"]]
