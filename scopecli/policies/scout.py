@@ -3,18 +3,18 @@ knows instead of looking at pixels.
 
 Its observation (`observation.Glance`) is the run's tracker, with its tracks, how long each has
 been lost and the camera's motion, and the frame's grey at 480 points across (made on the decode
-thread). Scout keeps a few coarse maps of the ground in those cells,
-moved with the camera every frame (`cv2.warpAffine` on maps of about 32x18): how many frames since
-the detector last saw each cell (cells the camera brings into view have never been seen), how much
-the ground changed there, camera motion taken out, outside every tracked box (a vehicle nobody
-tracks moves there; read at the grey's points, where a car is a few of them, and summed into the
-cells), and where new tracks were born (the roads and edges traffic comes from). Per tile it sums
-these and counts its tracks, the tracks weighted by how long since a look re-anchored them (a track
-carried by flow alone drifts off its vehicle), the tracks the flow lost, and the vehicles its
-ground that no look has seen would hold at the density of the tracks on the ground seen: a tile
-never looked at holds about what the looked-at ones did, and on 4K's 24 tiles most of the scene is
-unseen for a while (`FEATURES`). A small network trained on ground truth (`scope train --target
-scout`) turns them into the number of untracked vehicles a look at that tile would find.
+thread). Scout keeps a few coarse maps of the ground in cells of 1/32 of the frame's width, moved
+with the camera every frame (`cv2.warpAffine` on maps of about 32x18): how many frames since the
+detector last saw each cell (cells the camera brings into view have never been seen), how much the
+ground changed there, camera motion taken out, outside every tracked box (a vehicle nobody tracks
+moves there; read on the grey's points, where a car is a few of them, and averaged into the cells),
+and where new tracks were born (the roads and edges traffic comes from). Per tile it sums these and
+counts its tracks, the tracks weighted by how long since a look re-anchored them (a track carried
+by flow alone drifts off its vehicle), the tracks the flow lost, and the vehicles its ground that
+no look has seen would hold at the density of the tracks on the ground seen: a tile never looked at
+holds about what the looked-at ones did, and on 4K's 24 tiles most of the scene is unseen for a
+while (`FEATURES`). A small network trained on ground truth (`scope train --target scout`) turns
+them into the number of untracked vehicles a look at that tile would find.
 
 It asks to look when a tile is worth at least `threshold` of them and ranks the tiles for the
 floor's looks (`best`); the floor holds it to its budget (`floor.Floor`). It runs on any grid:
