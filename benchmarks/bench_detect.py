@@ -12,8 +12,9 @@ policy network (round-robin:4) and without the video, to show what the other sta
 A GPU row runs when onnxruntime has the CUDA provider. In-process, the same clips with and
 without the work done ahead on the decode thread, and each stage alone (`--stages`): CPU ms per
 frame of decoding, the grey image and policy view (or scout's grey cells), the tracker
-(carrying the true boxes of the first frame), the policy, one detector call on a tile and the
-annotated video, one after the other on 30 frames of each clip.
+(carrying the true boxes of the first frame), the policy (scout also with OpenCV on one
+thread: its cost on one core), one detector call on a tile and the annotated video, one after
+the other on 30 frames of each clip.
 
 Part 2, policies with YOLOX-Nano, in-process. Two groups of rows:
 - "yolox": the real YOLOX-Nano on the crops, its own boxes to the tracker;
@@ -45,6 +46,7 @@ import time
 from pathlib import Path
 from types import SimpleNamespace
 
+import cv2
 import numpy as np
 import onnxruntime as ort
 
@@ -181,6 +183,16 @@ def stages_alone(clip: Path, tmp: Path, frames: int = 30) -> dict[str, float | i
             work(item)
         return (time.process_time() - start) / n * 1000
 
+    def one_core(work, items) -> float:
+        """`cpu` with OpenCV on one thread: a stage's cost on one core (on maps as small as
+        scout's, OpenCV's thread pool costs more CPU than the work it shares)."""
+        threads = cv2.getNumThreads()
+        cv2.setNumThreads(1)
+        try:
+            return cpu(work, items)
+        finally:
+            cv2.setNumThreads(threads)
+
     decode = cpu(lambda frame: None, itertools.islice(VideoSource(clip), frames))  # frames dropped: decoding alone
     source = VideoSource(clip)
     images = list(itertools.islice(source, frames))
@@ -190,7 +202,6 @@ def stages_alone(clip: Path, tmp: Path, frames: int = 30) -> dict[str, float | i
     grid = policy.fit(pipeline.GridSpec(tile=detector.tile).build(source.width, source.height, clip.stem))
     policy.reset(grid)
     scout = make_policy("scout", tile=detector.tile)
-    scout.reset(grid)
     x0, y0, x1, y1 = region(grid, 0)
     views = [observation.render(image, t.xyxy) for image, t in zip(images, truth)]
     tracker = Tracker(make_motion("flow"))
@@ -207,6 +218,11 @@ def stages_alone(clip: Path, tmp: Path, frames: int = 30) -> dict[str, float | i
                                 tracks=tracker.tracks[np.arange(len(tracker.tracks))], lost=tracker.lost.copy(),
                                 frame=image)
         states.append(observation.Glance(state, observation.grey(image, grey)))
+
+    def scout_run(timer) -> float:
+        scout.reset(grid)
+        return timer(lambda i: scout(i, states[i]), range(len(states)))
+
     tracker = Tracker(make_motion("flow"))
     tracker.advance(images[0], greys[0])
     tracker.update(truth[0], [])
@@ -218,8 +234,8 @@ def stages_alone(clip: Path, tmp: Path, frames: int = 30) -> dict[str, float | i
            "tracker, the main thread's part (flow and association)":
                cpu(lambda i: (tracker.advance(images[i], greys[i]), tracker.update(None)), range(1, len(images))),
            "policy: scopenet (on its view)": cpu(lambda i: policy(i, views[i]), range(len(views))),
-           "policy: scout (its maps and features, from the tracker and grey)": cpu(lambda i: scout(i, states[i]),
-                                                                          range(len(states))),
+           "policy: scout (its maps and features, from the tracker and grey)": scout_run(cpu),
+           "policy: scout, OpenCV on one thread": scout_run(one_core),
            "detector, one tile call": cpu(lambda im: detector([im[y0:y1, x0:x1]]), images[:20]),
            # last: it draws on the frames
            "annotate and encode the video (at most 1920 wide)":

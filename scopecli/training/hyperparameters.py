@@ -141,8 +141,8 @@ class ScoutConfig:
     explore: float = _h("share of a later round's looks sent to a random tile", 0.2)
     hidden: int = _h("units of each hidden layer", 32, least=1)
     layers: int = _h("hidden layers", 2, least=0)
-    members: int = _h("networks fitted from their own seeds and averaged into one: one fit's seed moves the "
-                      "validation gain as much as the policy gains", 5, least=1)
+    members: int = _h("networks fitted from their own seeds and averaged into one, so that no seed is chosen "
+                      "on --val", 5, least=1)
     epochs: int = _h("passes over the records per fit", 20, least=1)
     batch: int = _h("records per Adam step", 256, least=1)
     lr: float = _h("Adam learning rate", 3e-3)

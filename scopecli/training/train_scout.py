@@ -85,10 +85,10 @@ def run(seq, policy: Policy, recall, seed: int) -> list:
 
 def fit(x: np.ndarray, y: np.ndarray, cfg: ScoutConfig, model_seed: int) -> ScoutModel:
     """`cfg.members` MLPs on standardised features, squared error on log(1 + untracked), each
-    from its own seed, as one network that averages them (`average`). Measured on the
-    validation sequences, five fits of the same records from seeds 0-4 gained 0.016 to 0.039
-    over round-robin, their average 0.040 (of ten: 0.030; the figure moves by about 0.01 with
-    any change of the network): averaging spares choosing a seed on the validation set."""
+    from its own seed, as one network that averages them (`average`), so that no seed is
+    chosen on the validation set. Measured there (`weights_export/scout.sh`'s sequences), the
+    recipe gains 0.061 over round-robin with one fit a round and 0.065 with five; held out, the
+    two are level (README, "Train a policy")."""
     mean, std = x.mean(0), x.std(0) + 1e-3
     xt = torch.from_numpy((x - mean) / std).float()
     yt = torch.from_numpy(np.log1p(y)).float()[:, None]
