@@ -27,13 +27,18 @@ DEFAULT_BUDGET = 0.25
 # Under a budget of B calls a frame, round-robin at B looks at each of n tiles every n/B
 # frames; the floor lets a tile wait BUDGET_SLACK times that before it is looked at whatever
 # the policy wants, so that the policy can spend up to half of its looks where it chooses.
-# Chosen on the scout's validation sequences (AP@0.5 pooled at 0.05, 0.1 and 0.25 calls a
-# frame): 1.5 gives 0.354, 0.470, 0.613; 2 gives 0.363, 0.477, 0.627; 3 gives 0.356, 0.479, 0.628.
+# Chosen on the shipped scout's validation sequences (AP@0.5 pooled at 0.05, 0.1 and 0.25
+# calls a frame; round-robin 0.327, 0.417, 0.587): 2 gives 0.373, 0.475, 0.621; 3 gives
+# 0.372, 0.470, 0.636, a mean 0.003 above, but lower on the 1080p scene at 0.25 (0.874
+# against 0.887) and on the fly-over at 0.1 (0.950 against 0.968): a gain on the 4K scene
+# paid for on the others, where no sequence should fall, so 2 stays.
 BUDGET_SLACK = 2.0
 # Looks the budget lets a policy save up and spend in a row: one saved look, so it can look
 # on the frame something appears rather than on the schedule's, and no long run of calls.
-# Measured as BUDGET_SLACK: 1.5 gives 0.361, 0.469, 0.619; 3 gives 0.405, 0.481, 0.622, but
-# spent 0.055 calls a frame at 0.05 (10% over round-robin's 0.052) when the account started full.
+# Measured as BUDGET_SLACK: 3 and 4 give 0.373, 0.474-0.475, 0.629 (4 spends 0.242 calls a
+# frame at 0.25): the same at the low budgets, where scout asks often enough that the
+# account never fills, and at 0.25 less than a validation gain foretells of held-out
+# sequences (about 0.01; README, "Train a policy"), at the price of longer runs of calls.
 BURST = 2.0
 
 
