@@ -425,6 +425,51 @@ def test_scope_train_scout_runs_its_rounds_and_writes_a_model_scope_detect_runs(
     assert abs(json.loads((out / "procedural-3.summary.json").read_text())["detector_calls_per_frame"] - 0.25) <= 0.03
 
 
+@pytest.mark.slow
+def test_zooms_a_real_detector_answers_are_computed_once_a_tile_and_count_only_what_it_finds(clip):
+    """`--zoom-detector`: the shipped detector answers each tile of each frame once, in the
+    pipeline's crop px, and a tile's target is at most the boxes it found there."""
+    from types import SimpleNamespace
+
+    pytest.importorskip("torch")
+    from scopecli.data.datasets import open_dataset
+    from scopecli.training.train_scout import Recorder, real_zooms, run
+
+    seq = open_dataset(clip)[0]
+    zooms = real_zooms("shipped", [seq])[seq.name]
+    detector, calls = zooms.detector, []
+    zooms.detector = lambda crops: calls.append(len(crops)) or detector(crops)
+    recorder = Recorder(seq.truth, None, np.random.default_rng(0), 0.0, zooms)
+    tracks = run(seq, Floor(recorder, None, budget=0.25), None, 0, zooms)
+    grid = recorder.grid
+    assert len(grid) == 2 and sum(calls) == 60 * 2 and len(zooms.found) == 60 * 2  # every tile, once
+    assert sum(len(t) for t in tracks) > 0
+    run(seq, Floor(Recorder(seq.truth, None, np.random.default_rng(1), 0.0, zooms), None, budget=0.1), None, 0, zooms)
+    assert sum(calls) == 60 * 2  # a second run is answered from what was kept
+    y = np.stack(recorder.y)
+    found = np.array([[len(zooms.found[f, k]) for k in range(2)] for f in range(60)])
+    assert y.sum() > 0 and (y == y.round()).all() and (y <= found).all()
+    x0, y0, x1, y1 = grid.tiles[1]
+    frame = cv2.imread(str(seq.frames.files[7]))
+    answer = zooms.answering(SimpleNamespace(index=7, last=(1,), grid=grid))([frame[y0:y1, x0:x1]])[0]
+    direct = detector([frame[y0:y1, x0:x1]])[0]
+    assert len(direct) and np.allclose(answer.xyxy, direct.xyxy, atol=1e-3)
+
+
+def test_a_zoom_detector_that_is_no_model_is_one_line_and_writes_nothing(clip, tmp_path):
+    pytest.importorskip("torch")
+    from click.testing import CliRunner
+
+    from scopecli.cli import main
+
+    run = tmp_path / "run"
+    result = CliRunner().invoke(main, ["train", "--target", "scout", "--data", str(clip), "--val", str(clip),
+                                       "--output", str(run), "--zoom-detector", str(tmp_path / "none.onnx")])
+    assert result.exit_code != 0 and not run.exists()
+    assert result.output.strip().splitlines() == [f"scope: --zoom-detector {tmp_path / 'none.onnx'}: no such detector "
+                                                  "model (or 'shipped')"]
+
+
 def test_the_python_api_takes_a_budget(clip):
     import scopecli
 

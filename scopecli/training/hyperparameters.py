@@ -148,6 +148,10 @@ class ScoutConfig:
     lr: float = _h("Adam learning rate", 3e-3)
     zoom_recall: str = _h("how zooms fail: 'shipped' (the shipped detector's recall by size, measured on --data), a "
                           "detector ONNX file, or 'ideal'", "shipped")
+    zoom_detector: str = _h("'shipped' or a detector ONNX file that answers every zoom itself, on the frames (its "
+                            "misses, repeated where a vehicle is hard, and its false finds as they are; each tile of "
+                            "each frame computed once): the target is then the untracked vehicles it finds in a tile, "
+                            "and --zoom-recall is not used (default: zooms from the labels)", "")
     categories: str = _h("dataset categories that count as objects, comma-separated (default: all)", "")
     seed: int = _h("random seed", 0)
     threads: int = _h("torch threads (0: torch's default)", 0, least=0)

@@ -3,12 +3,13 @@ read top to bottom.
 
 1. Every training sequence runs through the real pipeline and the real tracker, zooms
    answered by the ground truth inside them at the shipped detector's recall by size
-   (`--zoom-recall`), under each budget of `--budgets`. On every frame the scout's features
-   of every tile (`policies.scout.TileFeatures`) are recorded beside the target: how many
-   true vehicles in that tile no track covers (IoU < 0.5), the number a look there would
-   catch. The first round acts at random under the budget; each later round acts with the
-   network the round before fitted, so the states it learns from are the states it causes
-   (DAgger).
+   (`--zoom-recall`), or by a real detector on the frames (`--zoom-detector`, `RealZooms`),
+   under each budget of `--budgets`. On every frame the scout's features of every tile
+   (`policies.scout.TileFeatures`) are recorded beside the target: how many true vehicles
+   in that tile no track covers (IoU < 0.5), the number a look there would catch; with a
+   real detector, those of them its boxes there on that frame find, one a box. The first
+   round acts at random under the budget; each later round acts with the network the round
+   before fitted, so the states it learns from are the states it causes (DAgger).
 2. After each round the network is fitted on all the rounds' records (Adam, squared error on
    log(1 + count)), `--members` times from other seeds, the fits averaged into one network.
 3. Each round's network is scored on the `--val` sequences: the share of true object-frames
@@ -25,16 +26,22 @@ import json
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 from scipy.linalg import block_diag
 from tqdm import tqdm
 
 from scopecli import pipeline
+from scopecli.core import boxes
+from scopecli.core.detections import Detections
 from scopecli.core.errors import ScopeError
+from scopecli.core.grid import FULL_FRAME, TileGrid, region
+from scopecli.core.shipped import shipped_model
 from scopecli.data.datasets import open_dataset
 from scopecli.data.ideal import tile_counts
-from scopecli.detectors.ideal import IdealDetector
+from scopecli.detectors.ideal import IdealDetector, LastPlan
+from scopecli.detectors.onnx import OnnxDetector
 from scopecli.evaluate.metrics import covered, discovery
 from scopecli.policies.base import Policy, Recording
 from scopecli.policies.floor import Floor
@@ -49,13 +56,68 @@ from scopecli.training.train_policy import zoom_recall
 THRESHOLDS = (0.5, 1.0, 2.0, float("inf"))  # look thresholds tried on --val (inf: only the floor's looks)
 
 
+class RealZooms:
+    """A real detector's boxes (frame px) on the tiles of one sequence's frames, each tile of
+    each frame computed the first time a run or a target asks and then kept: the rounds and
+    budgets look at the same tiles of the same frames again and again. Zooms simulated from
+    the labels at the detector's recall by size fail independently, look after look; a real
+    detector misses the same hard vehicle on every look and finds things that are not there,
+    as it will in `scope detect`."""
+
+    def __init__(self, detector: OnnxDetector, files: list[Path]) -> None:
+        self.detector, self.files = detector, files
+        self.found: dict[tuple[int, int], Detections] = {}
+
+    def tiles(self, index: int, grid: TileGrid, ks: list[int]) -> list[Detections]:
+        """The detector's boxes on these tiles of frame `index`, in frame px."""
+        missing = [k for k in ks if (index, k) not in self.found]
+        if missing:
+            image = cv2.imread(str(self.files[index]), cv2.IMREAD_COLOR)
+            rects = [region(grid, k) for k in missing]
+            crops = [image[y0:y1, x0:x1] for x0, y0, x1, y1 in rects]
+            for k, rect, found in zip(missing, rects, self.detector(crops)):
+                self.found[index, k] = found.shifted(rect[0], rect[1])
+        return [self.found[index, k] for k in ks]
+
+    def answering(self, policy: LastPlan):
+        """The pipeline's detector: the kept boxes of the tiles `policy` planned, in crop px; a
+        whole-frame look finds nothing, as `IdealDetector(whole_frame=False)` and for the
+        same reason."""
+        def detect(crops: list[np.ndarray]) -> list[Detections]:
+            out = []
+            for k in policy.last:
+                if k == FULL_FRAME:
+                    out.append(Detections.empty())
+                else:
+                    x0, y0, _, _ = region(policy.grid, k)
+                    out.append(self.tiles(policy.index, policy.grid, [k])[0].shifted(-x0, -y0))
+            return out
+        return detect
+
+
+def real_zooms(choice: str, seqs: list) -> dict[str, RealZooms]:
+    """`--zoom-detector`: per sequence name, zooms that detector answers; none for zooms from
+    the labels."""
+    if not choice:
+        return {}
+    path = shipped_model(option="--zoom-detector") if choice == "shipped" else Path(choice)
+    if not path.is_file():
+        raise ScopeError(f"--zoom-detector {choice}: no such detector model (or 'shipped')")
+    for seq in seqs:
+        if not hasattr(seq.frames, "files"):
+            raise ScopeError(f"--zoom-detector: {seq.name} is not a folder of frames, which its answers are cut from")
+    detector = OnnxDetector(path)
+    return {seq.name: RealZooms(detector, seq.frames.files) for seq in seqs}
+
+
 class Recorder(ScoutPolicy):
     """Acts as the scout acts (`ScoutPolicy.choose`, so that the states it records are the
     states the shipped policy meets), at random without a model or on `explore` of its
     frames, and records each frame's features and targets."""
 
-    def __init__(self, truth: list, model: ScoutModel | None, rng: np.random.Generator, explore: float) -> None:
-        self.truth, self.rng, self.explore = truth, rng, explore
+    def __init__(self, truth: list, model: ScoutModel | None, rng: np.random.Generator, explore: float,
+                 zooms: RealZooms | None = None) -> None:
+        self.truth, self.rng, self.explore, self.zooms = truth, rng, explore, zooms
         self.path, self.model = None, model
         self.threshold = model.threshold if model is not None else np.inf
         self.features = TileFeatures()
@@ -65,20 +127,26 @@ class Recorder(ScoutPolicy):
     def plan(self, frame_index: int, glance: Glance) -> tuple[int, ...]:
         x = self.features(glance)
         t = self.truth[frame_index]
-        untracked = t.xyxy[~covered(t, glance.tracker.tracks)]
+        untracked = ~covered(t, glance.tracker.tracks)
         self.x.append(x)
-        self.y.append(tile_counts(untracked, self.grid.tiles, 0.5).astype(np.float32))
+        if self.zooms is None:
+            self.y.append(tile_counts(t.xyxy[untracked], self.grid.tiles, 0.5).astype(np.float32))
+        else:
+            found = self.zooms.tiles(frame_index, self.grid, list(range(len(self.grid))))
+            # each box finds one vehicle (two parked side by side may both overlap it by 0.5)
+            self.y.append(np.array([untracked[boxes.match(t.xyxy, f.xyxy, 0.5)[0]].sum() for f in found], np.float32))
         if self.model is None or self.rng.random() < self.explore:
             self.ranking = self.rng.random(len(x)).astype(np.float32)  # the floor's looks go anywhere
             return ()
         return self.choose(x)
 
 
-def run(seq, policy: Policy, recall, seed: int) -> list:
-    """One sequence through the real pipeline and tracker, zooms answered by the truth; the
-    tracks of each frame."""
+def run(seq, policy: Policy, recall, seed: int, zooms: RealZooms | None = None) -> list:
+    """One sequence through the real pipeline and tracker, zooms answered by the truth (or by
+    `zooms`); the tracks of each frame."""
     recording = Recording(policy)
-    detector = IdealDetector(seq.truth, recording, recall=recall, seed=seed, whole_frame=False)
+    detector = (zooms.answering(recording) if zooms is not None
+                else IdealDetector(seq.truth, recording, recall=recall, seed=seed, whole_frame=False))
     return [r.tracks for r in pipeline.results(seq.frames, seq.name, recording, detector, Tracker(FlowMotion()),
                                                pipeline.GridSpec())]
 
@@ -133,7 +201,8 @@ def average(members: list[list[tuple[np.ndarray, np.ndarray]]]) -> list[tuple[np
     return [(w.astype(np.float32), b.astype(np.float32)) for w, b in out]
 
 
-def validate(val: list, model: ScoutModel | None, cfg: ScoutConfig, recall, threshold: float | None = None) -> dict[float, float]:
+def validate(val: list, model: ScoutModel | None, cfg: ScoutConfig, recall, threshold: float | None = None,
+             zooms: dict[str, RealZooms] | None = None) -> dict[float, float]:
     """Per budget, the share of true object-frames tracked on the --val sequences (pooled):
     the scout with `model`, or round-robin at that budget without one."""
     out = {}
@@ -145,7 +214,7 @@ def validate(val: list, model: ScoutModel | None, cfg: ScoutConfig, recall, thre
             else:
                 policy = Floor(ScoutPolicy(model, threshold), None, budget=budget)
             truth.append(seq.truth)
-            tracks.append(run(seq, policy, recall, cfg.seed + k))
+            tracks.append(run(seq, policy, recall, cfg.seed + k, (zooms or {}).get(seq.name)))
         out[budget] = discovery(truth, tracks)["tracked"]
     return out
 
@@ -160,25 +229,26 @@ def train(cfg: ScoutConfig, quiet: bool = False) -> Path:
     if not val:
         raise ScopeError("--target scout needs --val sequences to choose its round and threshold on")
     budgets = cfg.budget_list()
-    recall = zoom_recall(cfg.zoom_recall, seqs)
+    zooms = real_zooms(cfg.zoom_detector, seqs + val)
+    recall = None if zooms else zoom_recall(cfg.zoom_recall, seqs)
     out = Path(cfg.output)
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=1) + "\n")
     rng = np.random.default_rng(cfg.seed)
-    baseline = validate(val, None, cfg, recall)
+    baseline = validate(val, None, cfg, recall, zooms=zooms)
     xs, ys, rows, model, best = [], [], [], None, None
     bar = tqdm(total=cfg.rounds * len(seqs) * len(budgets), disable=quiet, desc="scout", unit="run")
     for round_ in range(cfg.rounds):
         for k, seq in enumerate(seqs):
             for budget in budgets:
-                recorder = Recorder(seq.truth, model, rng, cfg.explore)
-                run(seq, Floor(recorder, None, budget=budget), recall, cfg.seed + 1000 * round_ + k)
+                recorder = Recorder(seq.truth, model, rng, cfg.explore, zooms.get(seq.name))
+                run(seq, Floor(recorder, None, budget=budget), recall, cfg.seed + 1000 * round_ + k, recorder.zooms)
                 xs += recorder.x
                 ys += recorder.y
                 bar.update()
         x, y = np.concatenate(xs), np.concatenate(ys)
         model = fit(x, y, cfg, cfg.seed + round_)
-        score = validate(val, model, cfg, recall)
+        score = validate(val, model, cfg, recall, zooms=zooms)
         gain = float(np.mean([score[b] - baseline[b] for b in budgets]))
         rows.append({"round": round_, "samples": len(x), "gain": round(gain, 4),
                      **{f"tracked@{b:g}": round(score[b], 4) for b in budgets},
@@ -195,7 +265,7 @@ def train(cfg: ScoutConfig, quiet: bool = False) -> Path:
     gain, model, round_ = best
     tried = {}
     for threshold in THRESHOLDS:  # the look threshold, on the chosen round's network
-        score = validate(val, model, cfg, recall, threshold) if threshold != model.threshold else None
+        score = validate(val, model, cfg, recall, threshold, zooms) if threshold != model.threshold else None
         tried[threshold] = gain if score is None else float(np.mean([score[b] - baseline[b] for b in budgets]))
     threshold = max(tried, key=tried.get)
     model.threshold = threshold if np.isfinite(threshold) else 1e9
