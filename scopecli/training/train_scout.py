@@ -68,29 +68,31 @@ class RealZooms:
         self.detector, self.files = detector, files
         self.found: dict[tuple[int, int], Detections] = {}
 
-    def tiles(self, index: int, grid: TileGrid, ks: list[int]) -> list[Detections]:
-        """The detector's boxes on these tiles of frame `index`, in frame px."""
-        missing = [k for k in ks if (index, k) not in self.found]
+    def tiles(self, index: int, grid: TileGrid, ks: list[int], crops: list[np.ndarray] | None = None) -> list[Detections]:
+        """The detector's boxes on these tiles of frame `index`, in frame px; `crops` (of
+        these tiles), where the caller has them, save reading the frame again."""
+        missing = [j for j, k in enumerate(ks) if (index, k) not in self.found]
         if missing:
-            image = cv2.imread(str(self.files[index]), cv2.IMREAD_COLOR)
-            rects = [region(grid, k) for k in missing]
-            crops = [image[y0:y1, x0:x1] for x0, y0, x1, y1 in rects]
-            for k, rect, found in zip(missing, rects, self.detector(crops)):
-                self.found[index, k] = found.shifted(rect[0], rect[1])
+            if crops is None:
+                image = cv2.imread(str(self.files[index]), cv2.IMREAD_COLOR)
+                crops = [image[y0:y1, x0:x1] for x0, y0, x1, y1 in (region(grid, k) for k in ks)]
+            for j, found in zip(missing, self.detector([crops[j] for j in missing])):
+                x0, y0, _, _ = region(grid, ks[j])
+                self.found[index, ks[j]] = found.shifted(x0, y0)
         return [self.found[index, k] for k in ks]
 
     def answering(self, policy: LastPlan):
-        """The pipeline's detector: the kept boxes of the tiles `policy` planned, in crop px; a
+        """The pipeline's detector: the boxes of the tiles `policy` planned, in crop px; a
         whole-frame look finds nothing, as `IdealDetector(whole_frame=False)` and for the
         same reason."""
         def detect(crops: list[np.ndarray]) -> list[Detections]:
             out = []
-            for k in policy.last:
+            for k, crop in zip(policy.last, crops):
                 if k == FULL_FRAME:
                     out.append(Detections.empty())
                 else:
                     x0, y0, _, _ = region(policy.grid, k)
-                    out.append(self.tiles(policy.index, policy.grid, [k])[0].shifted(-x0, -y0))
+                    out.append(self.tiles(policy.index, policy.grid, [k], [crop])[0].shifted(-x0, -y0))
             return out
         return detect
 
