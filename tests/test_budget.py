@@ -436,7 +436,7 @@ def test_zooms_a_real_detector_answers_are_computed_once_a_tile_and_count_only_w
     from scopecli.training.train_scout import Recorder, real_zooms, run
 
     seq = open_dataset(clip)[0]
-    zooms = real_zooms("shipped", [seq])[seq.name]
+    zooms = real_zooms("shipped", [seq])[seq.frames.path]
     detector, calls = zooms.detector, []
     zooms.detector = lambda crops: calls.append(len(crops)) or detector(crops)
     recorder = Recorder(seq.truth, None, np.random.default_rng(0), 0.0, zooms)

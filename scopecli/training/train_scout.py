@@ -97,9 +97,9 @@ class RealZooms:
         return detect
 
 
-def real_zooms(choice: str, seqs: list) -> dict[str, RealZooms]:
-    """`--zoom-detector`: per sequence name, zooms that detector answers; none for zooms from
-    the labels."""
+def real_zooms(choice: str, seqs: list) -> dict[Path, RealZooms]:
+    """`--zoom-detector`: per sequence (its frames' folder: two folders of --data may hold
+    sequences of one name), zooms that detector answers; none for zooms from the labels."""
     if not choice:
         return {}
     path = shipped_model(option="--zoom-detector") if choice == "shipped" else Path(choice)
@@ -109,7 +109,7 @@ def real_zooms(choice: str, seqs: list) -> dict[str, RealZooms]:
         if not hasattr(seq.frames, "files"):
             raise ScopeError(f"--zoom-detector: {seq.name} is not a folder of frames, which its answers are cut from")
     detector = OnnxDetector(path)
-    return {seq.name: RealZooms(detector, seq.frames.files) for seq in seqs}
+    return {seq.frames.path: RealZooms(detector, seq.frames.files) for seq in seqs}
 
 
 class Recorder(ScoutPolicy):
@@ -204,7 +204,7 @@ def average(members: list[list[tuple[np.ndarray, np.ndarray]]]) -> list[tuple[np
 
 
 def validate(val: list, model: ScoutModel | None, cfg: ScoutConfig, recall, threshold: float | None = None,
-             zooms: dict[str, RealZooms] | None = None) -> dict[float, float]:
+             zooms: dict[Path, RealZooms] | None = None) -> dict[float, float]:
     """Per budget, the share of true object-frames tracked on the --val sequences (pooled):
     the scout with `model`, or round-robin at that budget without one."""
     out = {}
@@ -216,7 +216,7 @@ def validate(val: list, model: ScoutModel | None, cfg: ScoutConfig, recall, thre
             else:
                 policy = Floor(ScoutPolicy(model, threshold), None, budget=budget)
             truth.append(seq.truth)
-            tracks.append(run(seq, policy, recall, cfg.seed + k, (zooms or {}).get(seq.name)))
+            tracks.append(run(seq, policy, recall, cfg.seed + k, (zooms or {}).get(seq.frames.path)))
         out[budget] = discovery(truth, tracks)["tracked"]
     return out
 
@@ -243,7 +243,7 @@ def train(cfg: ScoutConfig, quiet: bool = False) -> Path:
     for round_ in range(cfg.rounds):
         for k, seq in enumerate(seqs):
             for budget in budgets:
-                recorder = Recorder(seq.truth, model, rng, cfg.explore, zooms.get(seq.name))
+                recorder = Recorder(seq.truth, model, rng, cfg.explore, zooms.get(seq.frames.path))
                 run(seq, Floor(recorder, None, budget=budget), recall, cfg.seed + 1000 * round_ + k, recorder.zooms)
                 xs += recorder.x
                 ys += recorder.y
