@@ -19,6 +19,8 @@ Sweeps, on the RGB sets (MunichStreet02 and DJI-00760), tiles, AP@0.5:
   (a perspective warp, the ground at the centre at its scale);
 - light: grey, dark (a night-like gamma and gain) and dark under street light (orange).
 "worst / upright" is the worst rotation or scale cell against the 0 degree, 1x figure.
+Real viewpoints and night: HIT-UAV val by light (day, night) and camera pitch off the horizon
+(30-40, 50-60, 70-90 degrees; 90 is straight down), read off its file names.
 
 Cost: median ms of a whole call (resize, network, decoding, NMS) on one core, the detectors
 interleaved tile by tile, and per frame at the default schedule's detector budget
@@ -56,6 +58,8 @@ SETS = {"MunichStreet02": DATA / "aerial-cars" / "kit-ais" / "MunichStreet02",
         "stills DJI_0019, DJI_0020": DATA / "aerial-cars" / "dji" / "stills",
         "HIT-UAV val (thermal)": DATA / "hit-uav" / "val"}
 SWEPT = ("MunichStreet02", "DJI-00760")
+THERMAL = "HIT-UAV val (thermal)"
+PITCHES = ((30, 40), (50, 60), (70, 90))  # degrees off the horizon, HIT-UAV's 30-90 in bands
 STILLS = ("DJI_0019", "DJI_0020")  # the stills held out; DJI_0010 and DJI_0012 train
 YOLOX = SHARED / "models" / "yolox_nano" / "yolox_nano.onnx"
 ROTATIONS, SCALES, TILTS = (0, 30, 45, 60, 90), (0.5, 0.75, 1.0, 1.5, 2.0, 3.0), (30, 45, 60)
@@ -73,6 +77,19 @@ def load(folder: Path) -> Frames:
                 continue
             out.append((cv2.imread(str(file), cv2.IMREAD_COLOR), truth))
     return out
+
+
+def camera_views(folder: Path) -> dict[str, list[int]]:
+    """HIT-UAV frames by light and camera pitch, from their names (scene_altitude_pitch_...,
+    scene 0 by day, 1 at night): per view, indices into `load(folder)`."""
+    views: dict[str, list[int]] = {}
+    files = [f for seq in open_dataset(folder) for f in seq.frames.files]
+    for light in ("day", "night"):
+        for low, high in PITCHES:
+            views[f"{light} {low}-{high} deg"] = [
+                i for i, f in enumerate(files)
+                if f.name.split("_")[0] == ("0" if light == "day" else "1") and low <= int(f.name.split("_")[2]) <= high]
+    return views
 
 
 def warped(image: np.ndarray, truth: FrameTruth, m: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, FrameTruth]:
@@ -136,12 +153,14 @@ def ms_per_call(detectors: dict[str, OnnxDetector], frames: Frames, repeats: int
     return {name: 1000 * float(np.median(s)) for name, s in seconds.items()}
 
 
-def evaluate(name: str, detector: OnnxDetector, sets: dict[str, Frames]) -> dict:
+def evaluate(name: str, detector: OnnxDetector, sets: dict[str, Frames], views: dict[str, list[int]]) -> dict:
     tiles = "" if detector.tile == detector.size else f", tiles {detector.tile[0]}x{detector.tile[1]}"
     row: dict = {"detector": name, "input": f"{detector.size[0]}x{detector.size[1]}{tiles}", "sets": {}}
     for set_name, frames in sets.items():
         truth = [t for _, t in frames]
         found = tiled_detections(detector, [i for i, _ in frames], detector.tile)
+        if set_name == THERMAL:
+            row["views"] = {v: round(ap50([truth[i] for i in at], [found[i] for i in at]), 4) for v, at in views.items()}
         whole = [detector([i])[0] for i, _ in frames]
         present = [c for c in CLASSES if any(str(x).lower() == c for t in truth for x in t.category)]
         row["sets"][set_name] = {
@@ -172,8 +191,9 @@ def main() -> None:
                  **{f"baseline ({p.name})": dict(path=p) for p in args.baseline},
                  "COCO YOLOX-Nano (car+truck+bus)": dict(path=YOLOX, classes=["car", "truck", "bus"],
                                                           class_map={"car": "vehicle", "truck": "vehicle", "bus": "vehicle"})}
+    views = camera_views(SETS[THERMAL])
     print("held-out frames: " + ", ".join(f"{k} ({len(v)}, {sum(len(t.xyxy) for _, t in v)} vehicles)" for k, v in sets.items()))
-    rows = [evaluate(name, OnnxDetector(conf=args.conf, threads=1, **kw), sets) for name, kw in detectors.items()]
+    rows = [evaluate(name, OnnxDetector(conf=args.conf, threads=1, **kw), sets, views) for name, kw in detectors.items()]
     ms = ms_per_call({name: OnnxDetector(threads=1, **kw) for name, kw in detectors.items()}, sets["DJI-00760"])
     for r in rows:
         r["ms_per_call"] = round(ms[r["detector"]], 2)
@@ -194,6 +214,13 @@ def main() -> None:
         cells = [*r["rotation"].values(), *r["scale"].values(), *r["oblique"].values(), *r["light"].values()]
         print(f"| {r['detector']} | " + " | ".join(f"{c:.3f}" for c in cells)
               + f" | {r['worst_vs_upright']:.2f} | {r['ms_per_call']:.1f} | {r['ms_per_frame']:.1f} |")
+    thermal = sets[THERMAL]
+    print(f"\n{THERMAL} by light and camera pitch off the horizon (tiles, AP@0.5; frames, vehicles)\n")
+    print("| detector | " + " | ".join(f"{v} ({len(at)}, {sum(len(thermal[i][1].xyxy) for i in at)})"
+                                        for v, at in views.items()) + " |")
+    print("|---|" + "---|" * len(views))
+    for r in rows:
+        print(f"| {r['detector']} | " + " | ".join(f"{ap:.3f}" for ap in r["views"].values()) + " |")
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1) + "\n")
 
