@@ -53,12 +53,12 @@ from scopecli.training.augment import STREET_LIGHT_TINT, darken, view_matrix, wa
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
 DATA = SHARED / "data"
+THERMAL = "HIT-UAV val (thermal)"
 SETS = {"MunichStreet02": DATA / "aerial-cars" / "kit-ais" / "MunichStreet02",
         "DJI-00760": DATA / "aerial-cars" / "dji" / "DJI-00760",
         "stills DJI_0019, DJI_0020": DATA / "aerial-cars" / "dji" / "stills",
-        "HIT-UAV val (thermal)": DATA / "hit-uav" / "val"}
+        THERMAL: DATA / "hit-uav" / "val"}
 SWEPT = ("MunichStreet02", "DJI-00760")
-THERMAL = "HIT-UAV val (thermal)"
 PITCHES = ((30, 40), (50, 60), (70, 90))  # degrees off the horizon, HIT-UAV's 30-90 in bands
 STILLS = ("DJI_0019", "DJI_0020")  # the stills held out; DJI_0010 and DJI_0012 train
 YOLOX = SHARED / "models" / "yolox_nano" / "yolox_nano.onnx"
@@ -82,13 +82,13 @@ def load(folder: Path) -> Frames:
 def camera_views(folder: Path) -> dict[str, list[int]]:
     """HIT-UAV frames by light and camera pitch, from their names (scene_altitude_pitch_...,
     scene 0 by day, 1 at night): per view, indices into `load(folder)`."""
-    views: dict[str, list[int]] = {}
+    views: dict[str, list[int]] = {f"{light} {low}-{high} deg": [] for light in ("day", "night") for low, high in PITCHES}
     files = [f for seq in open_dataset(folder) for f in seq.frames.files]
-    for light in ("day", "night"):
+    for i, f in enumerate(files):
+        scene, _, pitch = f.name.split("_")[:3]
         for low, high in PITCHES:
-            views[f"{light} {low}-{high} deg"] = [
-                i for i, f in enumerate(files)
-                if f.name.split("_")[0] == ("0" if light == "day" else "1") and low <= int(f.name.split("_")[2]) <= high]
+            if low <= int(pitch) <= high:
+                views[f"{'day' if scene == '0' else 'night'} {low}-{high} deg"].append(i)
     return views
 
 
