@@ -83,7 +83,9 @@ class TrainConfig:
 class DetectorConfig:
     """Hyperparameters of `scope train --target detector`; each is an option and a YAML key."""
 
-    data: tuple[str, ...] = _h("annotated images or sequences: VisDrone, MOTChallenge or YOLO layout (repeatable)", ())
+    data: tuple[str, ...] = _h("annotated images or sequences: VisDrone, MOTChallenge or YOLO layout (repeatable; "
+                               "each sequence weighs the same in the views drawn, so a folder given twice counts "
+                               "twice)", ())
     output: str = _h("run folder: checkpoints, metrics.csv, training.png", "runs/detector")
     arch: str = _h("architecture: vehicle-net (compact, from scratch), yolox-nano (YOLOX-Nano, from --pretrained), "
                    "yolox-nano-relu or yolox-nano-hardswish (the same with ReLU or hard swish in place of SiLU: "
