@@ -204,12 +204,14 @@ VIEW_OPTIONS = [
     click.option("--budget", type=click.FloatRange(0, 1, min_open=True),
                  help="Detector calls a frame, on average: scout, scopenet and round-robin (without :N) spend this "
                       "many, the policy choosing where and when, no tile waiting more than twice round-robin's "
-                      "turn [default: scout 0.25; scopenet and round-robin none]."),
+                      "turn; where that turn is 30 frames or less (0.25 on 1080p's 2x3), round-robin runs in a "
+                      "learned policy's place [default: scout 0.25; scopenet and round-robin none]."),
     click.option("--max-look-gap", type=click.IntRange(0),
                  help="The learned policy's floor: look at any tile unvisited for this many frames, and use "
-                      "round-robin:4 on frames the policy was not made for (0: no floor, the policy alone) [default: "
-                      "under a budget B, 2 x tiles / B; without one 4 frames per tile, 24 on 2x3, so that a policy "
-                      "that stops zooming becomes round-robin:4]."),
+                      "round-robin:4 on frames the policy was not made for (0: no floor, the policy alone); given, "
+                      "the policy runs under a budget whatever round-robin's turn [default: under a budget B, "
+                      "2 x tiles / B; without one 4 frames per tile, 24 on 2x3, so that a policy that stops zooming "
+                      "becomes round-robin:4]."),
     click.option("--grid", type=GRID, default="auto", show_default=True,
                  help="Zoom grid, ROWSxCOLS; auto: tiles of about the detector's input at full resolution (2x3 on 1080p). "
                       "scopenet uses the grid it was trained for."),

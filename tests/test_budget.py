@@ -342,8 +342,8 @@ def test_scope_detect_holds_a_budget(clip, tmp_path, policy):
 
     video = clip / "procedural-3.mp4"
     args = ["detect", str(video), "-o", str(tmp_path / "out"), "--policy", policy, "--budget", "0.2", "-q", "--no-video"]
-    if policy == "scout":
-        args += ["--policy-model", str(_random_scout(tmp_path / "s.json"))]
+    if policy == "scout":  # a look gap given: scout runs on the clip's 1x2 tiles, short as their turn is
+        args += ["--policy-model", str(_random_scout(tmp_path / "s.json")), "--max-look-gap", "20"]
     result = CliRunner().invoke(main, args)
     assert result.exit_code == 0, result.output
     summary = json.loads((tmp_path / "out" / "procedural-3.summary.json").read_text())
@@ -381,7 +381,7 @@ def test_scope_eval_budgets_compares_a_policy_with_round_robin_at_each_budget(cl
     out = tmp_path / "eval"
     result = CliRunner().invoke(main, ["eval", "--data", str(clip), "--policy", "scout", "--policy-model",
                                        str(_random_scout(tmp_path / "s.json")), "--budgets", "0.1,0.25", "-q",
-                                       "-o", str(out)])
+                                       "--max-look-gap", "20", "-o", str(out)])
     assert result.exit_code == 0, result.output
     rows = json.loads((out / "eval.json").read_text())["budgets"]
     assert [(r["budget"], r["policy"]) for r in rows] == [(0.1, "round-robin"), (0.1, "scout"),
@@ -488,3 +488,36 @@ def test_round_robin_at_a_budget_makes_the_calls_of_its_budget_in_turn(grid, bud
     assert sum(map(len, plans)) == round(budget * frames)
     looks = [k for p in plans for k in _tiles(p)]
     assert looks == [k % len(grid) for k in range(len(looks))]
+
+
+def test_where_round_robins_turn_is_short_it_stands_in_for_scout_under_the_same_budget(tmp_path):
+    """On 1080p's 2x3 at 0.25 round-robin sees each tile every 24 frames (at most
+    `SHORT_TURN`): the default scout then plans exactly as round-robin at the budget, cuts
+    included, and reads nothing; at 0.1 (60 frames) or with a look gap given, scout runs."""
+    from scopecli.policies.floor import SHORT_TURN
+
+    grid, model = TileGrid(1920, 1080, 2, 3), _random_scout(tmp_path / "s.json")
+    assert len(grid) / 0.25 <= SHORT_TURN < len(grid) / 0.1
+    scout, rr = make_policy("scout", model=model, budget=0.25), make_policy("round-robin", budget=0.25)
+    assert scout.fit(grid) is grid and scout.fallback is not None and scout.fallback.name == "round-robin"
+    rr.fit(grid)
+    assert _run(scout, grid, 300, cut_at={90, 91, 200}) == _run(rr, grid, 300, cut_at={90, 91, 200})
+    assert not scout.reads_tracker and not scout.needs_observation
+    for runs_scout in (make_policy("scout", model=model, budget=0.1), make_policy("scout", model=model, budget=0.25,
+                                                                                  max_look_gap=30)):
+        runs_scout.fit(grid)
+        runs_scout.reset(grid)
+        assert runs_scout.fallback is None and runs_scout.reads_tracker
+
+
+def test_scope_detect_records_round_robin_standing_in_for_scout(clip, tmp_path):
+    from click.testing import CliRunner
+
+    from scopecli.cli import main
+
+    video = clip / "procedural-3.mp4"  # 1280x720: 1x2 tiles, a turn of 8 frames at 0.25
+    result = CliRunner().invoke(main, ["detect", str(video), "-o", str(tmp_path), "--no-video"])
+    assert result.exit_code == 0, result.output
+    summary = json.loads((tmp_path / "procedural-3.summary.json").read_text())
+    assert summary["policy"] == "scout" and summary["fallback"] == "round-robin"
+    assert "round-robin in the scout policy's place" in result.output

@@ -12,7 +12,7 @@ from scopecli.core.defaults import DETECTOR_INPUT
 from scopecli.core.grid import FULL_FRAME, TileGrid, grid_for
 from scopecli.policies.base import Plan, Policy
 from scopecli.policies.observation import Letterbox
-from scopecli.policies.schedules import RoundRobin
+from scopecli.policies.schedules import LeastRecent, RoundRobin
 
 log = logging.getLogger("scope")
 
@@ -40,6 +40,16 @@ BUDGET_SLACK = 2.0
 # account never fills, and at 0.25 less than a validation gain foretells of held-out
 # sequences (about 0.01; README, "Train a policy"), at the price of longer runs of calls.
 BURST = 2.0
+# Where round-robin at the budget comes back to every tile within this many frames (about a
+# second of 30 fps video), the floor runs round-robin in a learned policy's place: each tile
+# is seen so often that a policy's choice of where to look gains less than the waits it
+# imposes lose. Chosen for scout (AP@0.5, `scope eval --budgets`) on its 1080p validation
+# sequences with six more 1080p scenes (procedural seeds 31-36): on 2x3 at 0.25, a turn of 24
+# frames, round-robin leads on 6 of the 8 (mean 0.897 against 0.887); at 0.1, a turn of 60,
+# scout is at or above it on 4 of 8 (mean 0.819 against 0.815); on the 2.7K validation
+# scene's 3x4 at 0.25, a turn of 48, scout leads (0.733 against 0.700). So the line lies
+# between 24 and 48 frames. An explicit look gap (`--max-look-gap`) runs the policy anyway.
+SHORT_TURN = 30
 
 
 def parse_budgets(text: str) -> list[float]:
@@ -116,14 +126,21 @@ class Floor(Policy):
        policy is not told of either: at a third of the tile's resolution or less, the ground is
        not seen as a tile look sees it. On a grid of one tile that tile is the whole frame, so
        the whole look is the tile's.
+    5. **Short turns** (`short_turn`, frames). Where round-robin at the budget comes back to
+       every tile within `short_turn` frames (`SHORT_TURN` by default: 0.25 on 1080p's 2x3 is
+       24), the floor asks round-robin (`LeastRecent`) in the learned policy's place, under the
+       same budget, cuts and first look: there a tile is seen so often that the policy's picks
+       gain less than its waits lose (measured: `SHORT_TURN`). The policy is not run at all.
 
     The learned policy's own attributes (model path, grid, observation size) read through.
     """
 
     def __init__(self, inner: Policy, gap: int | None, tile: tuple[int, int] = DETECTOR_INPUT,
-                 budget: float | None = None) -> None:
+                 budget: float | None = None, short_turn: float = 0) -> None:
         self.inner, self.gap, self.name, self.tile = inner, gap, inner.name, tile
-        self.budget = budget
+        self.budget, self.short_turn = budget, short_turn
+        self.asked: Policy = inner  # the policy the floor asks each frame (5.)
+        self.schedule: Policy | None = None  # the fixed schedule in its place (1.)
         self.needs_observation, self.uses_tiles = inner.needs_observation, inner.uses_tiles
         self.reads_tracker = inner.reads_tracker
 
@@ -150,12 +167,19 @@ class Floor(Policy):
 
     def fit(self, grid: TileGrid) -> TileGrid:
         reason = self.misfit(grid)
+        self.asked, self.schedule = self.inner, None
         self.fallback = None
         if reason is None:
+            turn = len(grid) / self.budget if self.budget is not None else math.inf
+            if turn <= self.short_turn:
+                self.asked = self.fallback = LeastRecent()
+                log.info(f"round-robin at {self.budget:g} calls a frame sees each of the {grid.rows}x{grid.cols} tiles "
+                         f"every {turn:.0f} frames: round-robin in the {self.name} policy's place "
+                         "(--max-look-gap runs it anyway)")
             return grid
         rows, cols = grid_for(grid.width, grid.height, self.tile)
         auto = TileGrid(grid.width, grid.height, rows, cols)
-        self.fallback = RoundRobin(4 if self.budget is None else max(1, round(1 / self.budget)))
+        self.schedule = self.fallback = RoundRobin(4 if self.budget is None else max(1, round(1 / self.budget)))
         log.warning(f"the {self.name} policy does not suit these frames ({reason}): "
                     f"{self.fallback.name} on a {rows}x{cols} grid instead")
         return auto
@@ -164,12 +188,12 @@ class Floor(Policy):
         super().reset(grid)
         self.scene_look = False
         self.first_look = self.budget is not None  # the run's first frame is seen whole too (4.)
-        self.needs_observation = self.fallback is None and self.inner.needs_observation
-        self.reads_tracker = self.fallback is None and self.inner.reads_tracker
-        if self.fallback is not None:
-            self.fallback.reset(grid)
+        self.needs_observation = self.asked.needs_observation and self.schedule is None
+        self.reads_tracker = self.asked.reads_tracker and self.schedule is None
+        if self.schedule is not None:
+            self.schedule.reset(grid)
             return
-        self.inner.reset(grid)
+        self.asked.reset(grid)
         n = len(grid)
         if self.budget is None:
             self.effective_gap = max(self.gap or LOOK_EVERY * n, n)
@@ -184,16 +208,16 @@ class Floor(Policy):
 
     def new_scene(self) -> None:
         self.scene_look = True
-        if self.fallback is None:
-            self.inner.reset(self.grid)
+        if self.schedule is None:
+            self.asked.reset(self.grid)
 
     def plan(self, frame_index: int, observation: np.ndarray | None) -> Plan:
         everywhere, self.scene_look = self.scene_look, False
         first, self.first_look = self.first_look, False
-        if self.fallback is not None:
-            plan = self.fallback(frame_index, observation)
+        if self.schedule is not None:
+            plan = self.schedule(frame_index, observation)
             return tuple(range(len(self.grid))) if everywhere else plan
-        plan = self.inner(frame_index, observation)  # it sees the new scene's first frame too
+        plan = self.asked(frame_index, observation)  # it sees the new scene's first frame too
         n = len(self.grid)
         first = first and n > 1  # on one tile that tile is the whole look
         if self.budget is not None and everywhere and n == 1:
@@ -221,7 +245,7 @@ class Floor(Policy):
                 self.last_look[k] = frame_index
         if everywhere and self.budget is None:
             self.last_look = frame_index + (np.arange(n) + 1) * self.effective_gap // n - self.effective_gap
-        self.inner.looked(frame_index, plan)
+        self.asked.looked(frame_index, plan)
         # under a budget the first frame and a cut's are also looked at whole, and the policy is
         # not told (4.); on one tile (no `first`, no `everywhere` left) that tile was the whole look
         whole = self.budget is not None and (everywhere or first)
@@ -241,7 +265,7 @@ class Floor(Policy):
         elif wanted:
             chosen = wanted[0]
         elif self.account >= BURST:
-            best = self.inner.best()
+            best = self.asked.best()
             chosen = oldest if best is None else best
         else:
             return ()

@@ -18,7 +18,7 @@ from scopecli.core.defaults import DETECTOR_INPUT
 from scopecli.core.errors import ScopeError
 from scopecli.policies.base import Policy
 from scopecli.policies.baselines import OraclePolicy, RandomPolicy
-from scopecli.policies.floor import DEFAULT_BUDGET, Floor
+from scopecli.policies.floor import DEFAULT_BUDGET, SHORT_TURN, Floor
 from scopecli.policies.schedules import FullFrame, LeastRecent, RoundRobin, Tiles
 
 
@@ -83,10 +83,11 @@ class Options:
 
 def _floored(learned: Policy, o: Options) -> Policy:
     """A learned policy on its floor, under the budget if there is one; gap 0 and no budget:
-    the policy alone."""
+    the policy alone. With the default gap, round-robin stands in for it where the budget's
+    turn is short (`floor.SHORT_TURN`); a gap given runs the policy there too."""
     if o.max_look_gap == 0 and o.budget is None:
         return learned
-    return Floor(learned, o.max_look_gap, o.tile, o.budget)
+    return Floor(learned, o.max_look_gap, o.tile, o.budget, SHORT_TURN if o.max_look_gap is None else 0)
 
 
 def _scopenet(spec: Spec, o: Options) -> Policy:
