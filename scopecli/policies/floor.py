@@ -165,23 +165,29 @@ class Floor(Policy):
             return f"{grid.width}x{grid.height} frames fill {filled:.0%} of its {ow}x{oh} observation"
         return None
 
+    @property
+    def fallback(self) -> Policy | None:
+        """The fixed schedule running in the learned policy's place, if any (1. or 5.)."""
+        if self.schedule is not None:
+            return self.schedule
+        return None if self.asked is self.inner else self.asked
+
     def fit(self, grid: TileGrid) -> TileGrid:
         reason = self.misfit(grid)
         self.asked, self.schedule = self.inner, None
-        self.fallback = None
         if reason is None:
             turn = len(grid) / self.budget if self.budget is not None else math.inf
             if turn <= self.short_turn:
-                self.asked = self.fallback = LeastRecent()
+                self.asked = LeastRecent()
                 log.info(f"round-robin at {self.budget:g} calls a frame sees each of the {grid.rows}x{grid.cols} tiles "
                          f"every {turn:.0f} frames: round-robin in the {self.name} policy's place "
                          "(--max-look-gap runs it anyway)")
             return grid
         rows, cols = grid_for(grid.width, grid.height, self.tile)
         auto = TileGrid(grid.width, grid.height, rows, cols)
-        self.schedule = self.fallback = RoundRobin(4 if self.budget is None else max(1, round(1 / self.budget)))
+        self.schedule = RoundRobin(4 if self.budget is None else max(1, round(1 / self.budget)))
         log.warning(f"the {self.name} policy does not suit these frames ({reason}): "
-                    f"{self.fallback.name} on a {rows}x{cols} grid instead")
+                    f"{self.schedule.name} on a {rows}x{cols} grid instead")
         return auto
 
     def reset(self, grid: TileGrid) -> None:
