@@ -78,6 +78,7 @@ class RunStats:
             setattr(self, key, getattr(self, key) + getattr(other, key))
         for stage, seconds in other.seconds.items():
             self.seconds[stage] += seconds
+        self.fallback = self.fallback or other.fallback  # it ran in the policy's place on some of them
 
     def summary(self) -> dict[str, object]:
         n = max(self.frames, 1)

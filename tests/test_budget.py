@@ -521,3 +521,18 @@ def test_scope_detect_records_round_robin_standing_in_for_scout(clip, tmp_path):
     summary = json.loads((tmp_path / "procedural-3.summary.json").read_text())
     assert summary["policy"] == "scout" and summary["fallback"] == "round-robin"
     assert "round-robin in the scout policy's place" in result.output
+
+
+def test_scope_eval_names_round_robin_where_it_ran_in_scouts_place(clip, tmp_path):
+    from click.testing import CliRunner
+
+    from scopecli.cli import main
+
+    out = tmp_path / "eval"  # the clip's 1x2 tiles at 0.25: a turn of 8 frames
+    result = CliRunner().invoke(main, ["eval", "--data", str(clip), "--policy", "scout", "--budgets", "0.25", "-q",
+                                       "-o", str(out)])
+    assert result.exit_code == 0, result.output
+    budgets = {r["policy"]: r for r in json.loads((out / "eval.json").read_text())["budgets"]}
+    assert budgets["scout"]["fallback"] == "round-robin" and budgets["round-robin"]["fallback"] == ""
+    assert budgets["scout"]["AP50"] == budgets["round-robin"]["AP50"]
+    assert "| procedural-3 | 0.25 | scout | round-robin |" in result.output

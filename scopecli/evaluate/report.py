@@ -40,7 +40,8 @@ def markdown(rows: list[dict[str, object]], columns: list[tuple[str, str, str]])
     return "\n".join([head, rule, *body])
 
 
-PIPELINE_COLUMNS = [("policy", "policy", ""), ("AP50", "AP@0.5", ".3f"), ("AP50_per_class", "AP@0.5 per class", ".3f"),
+FALLBACK = ("fallback", "in its place", "")  # the fixed schedule that ran instead of a learned policy
+PIPELINE_COLUMNS = [("policy", "policy", ""), FALLBACK, ("AP50", "AP@0.5", ".3f"), ("AP50_per_class", "AP@0.5 per class", ".3f"),
                     ("AP", "AP@[.5:.95]", ".3f"),
                     ("MOTA", "MOTA", ".3f"), ("IDF1", "IDF1", ".3f"), ("HOTA", "HOTA", ".3f"), ("DetA", "DetA", ".3f"),
                     ("AssA", "AssA", ".3f"), ("keyframe_ratio", "key-frames", ".2f"),
@@ -55,7 +56,7 @@ def recall_columns(thresholds=CONTAINMENT_THRESHOLDS) -> list[tuple[str, str, st
            [(f"recall@{c:.1f}", f"recall @{c:.1f}", ".3f") for c in thresholds]
 
 
-BUDGET_COLUMNS = [("sequence", "sequence", ""), ("budget", "budget", "g"), ("policy", "policy", ""),
+BUDGET_COLUMNS = [("sequence", "sequence", ""), ("budget", "budget", "g"), ("policy", "policy", ""), FALLBACK,
                   ("detector_calls_per_frame", "calls / frame", ".3f"), ("AP50", "AP@0.5", ".3f"), ("MOTA", "MOTA", ".3f"),
                   ("HOTA", "HOTA", ".3f"), ("latency_median", "discovery median", ".0f"),
                   ("latency_p90", "discovery p90", ".0f"), ("ideal_tracked", "ideal-detector recall", ".3f"),

@@ -149,7 +149,8 @@ def score(run: PolicyRun, seqs: list[Sequence], names: list[str] | None = None) 
     row = accuracy(run.name, run.tracks, seqs, names)
     summary = run.stats.summary()
     ms = summary["ms_per_frame"]
-    return {**{k: v for k, v in row.items() if k != "pr"}, "keyframe_ratio": summary["keyframe_ratio"],
+    return {**{k: v for k, v in row.items() if k != "pr"}, "fallback": run.stats.fallback,
+            "keyframe_ratio": summary["keyframe_ratio"],
             "detector_calls_per_frame": summary["detector_calls_per_frame"],
             "megapixels_per_frame": summary["megapixels_per_frame"], "fps": summary["fps"],
             **{f"ms_{k}": v for k, v in ms.items() if k != "observe"}, "pr": row["pr"]}
@@ -243,7 +244,7 @@ def budget_rows(seqs: list[Sequence], specs: list[str], budgets: list[float], de
                     stats.add(r.stats)
                 ideal = discovery(truth, [runs[spec, k][1].tracks[0] for k in members])["tracked"]
                 acc = accuracy(real[0].name, tracks, [seqs[k] for k in members])
-                row = {"sequence": group, "budget": budget, "policy": real[0].name,
+                row = {"sequence": group, "budget": budget, "policy": real[0].name, "fallback": stats.fallback,
                        "detector_calls_per_frame": stats.summary()["detector_calls_per_frame"],
                        "AP50": acc["AP50"], "MOTA": acc["MOTA"], "HOTA": acc["HOTA"],
                        **{k: v for k, v in discovery(truth, tracks).items() if k != "tracked"},
