@@ -206,7 +206,8 @@ def average(members: list[list[tuple[np.ndarray, np.ndarray]]]) -> list[tuple[np
 def validate(val: list, model: ScoutModel | None, cfg: ScoutConfig, recall, threshold: float | None = None,
              zooms: dict[Path, RealZooms] | None = None) -> dict[float, float]:
     """Per budget, the share of true object-frames tracked on the --val sequences (pooled):
-    the scout with `model`, or round-robin at that budget without one."""
+    the scout with `model` (itself at short turns too: no round-robin in its place, the floor's
+    `short_turn` left at 0), or round-robin at that budget without one."""
     out = {}
     for budget in cfg.budget_list():
         truth, tracks = [], []
