@@ -53,6 +53,16 @@ def test_flow_keeps_boxes_on_objects_and_ids_stable(clip):
     assert switches <= 2  # vehicles that pass over each other may swap once
 
 
+def test_flow_keeps_fast_vehicles_by_searching_where_their_own_motion_takes_them(tmp_path):
+    # vehicles of 30-50 px at up to 20 px a frame, seen by the detector every 8th frame: searched
+    # for where the camera alone would take them, 0.82 of the boxes between key-frames kept an
+    # IoU of 0.5 with their vehicle; searched for where their last motion takes them, 0.92
+    path = tmp_path / "fast.mp4"
+    scene = ProceduralScene(960, 540, n_objects=25, seed=7, size_range=(30, 50), speed=20.0, pan=(3.0, 1.5))
+    overlaps, _ = follow((path, write_video(str(path), scene, FRAMES)), FlowMotion())
+    assert np.mean(overlaps > 0.5) > 0.88
+
+
 def test_flow_started_before_the_update_moves_every_box_as_flow_after_it(clip):
     # the pipeline starts frame t+1's flow while frame t is planned and updated
     # (`Tracker.forecast`); boxes the update changed or added are redone at t+1, the rest kept
@@ -106,7 +116,8 @@ def test_frames_too_far_apart_for_the_tracks_are_cuts_though_the_ground_follows(
                 motion.advance(frame.image, frame.truth.ids, frame.truth.xyxy)
                 found.append(motion.cut)
                 if before is not None:  # the share of the ground's points that followed
-                    ground.append(motion._flow(before, motion.prev, np.zeros((0, 4), np.float32))[3])
+                    none = np.zeros((0, 4), np.float32)
+                    ground.append(motion._flow(before, motion.prev, none, none[:, :2])[3])
         return found, ground
 
     consecutive, _ = cuts(1)

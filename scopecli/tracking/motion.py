@@ -4,7 +4,8 @@ The tracker (`tracker.py`) owns track identity and lifecycle; a motion model onl
 "where is each box now, and can you still see it?". One interface, three models:
 
 - `FlowMotion` (default): pyramidal Lucas-Kanade on a 3x3 grid of points inside each box,
-  with a forward-backward check, plus global camera motion from a sparse grid over the whole
+  searched for first where the box's own last motion takes it (`Velocities`), with a
+  forward-backward check, plus global camera motion from a sparse grid over the whole
   frame. All points of all boxes go through one LK call forwards and one backwards, so cost is
   two pyramid builds plus a few microseconds per object. `forecast` hands that work to another
   thread a frame early.
@@ -75,6 +76,33 @@ class Forecast:
         return np.where(same, at, -1)
 
 
+class Velocities:
+    """Each track's own motion over the ground (camera motion taken out), work pixels a frame,
+    as the flow last measured it: the next frame's search starts where it says.
+
+    LK follows a point by refining a guess, coarse pyramid level to fine; a small vehicle is a
+    few pixels at the coarse levels, where the ground around it decides the guess. From a
+    guess of "no motion of its own" it loses vehicles that move by more than a fifth of their
+    length a frame: of KIT MOS's cars moving 8-35 px a frame (about 40 px long, at 684 px
+    across), 0.47 kept an IoU of 0.5 over one frame. Started from the last frame's own
+    motion, LK has only the change in speed to find. A box the flow loses coasts at it."""
+
+    def __init__(self) -> None:
+        self.of: dict[int, np.ndarray] = {}
+
+    def __call__(self, ids: np.ndarray) -> np.ndarray:
+        zero = np.zeros(2, np.float32)
+        return np.array([self.of.get(int(i), zero) for i in ids], np.float32).reshape(-1, 2)
+
+    def learn(self, ids: np.ndarray, own: np.ndarray, ok: np.ndarray) -> None:
+        for i, v in zip(ids[ok], own[ok]):
+            self.of[int(i)] = v
+
+    def forget(self, ids: np.ndarray) -> None:
+        for i in ids:
+            self.of.pop(int(i), None)
+
+
 # A frame is a cut when, of the background points with texture enough for LK to follow (at
 # least CUT_TEXTURE of them; fewer, and a flat frame could not be told from a new one),
 # fewer than CUT_SHARE pass the forward-backward check, and fewer than CUT_SHARE of the boxes
@@ -86,10 +114,11 @@ CUT_SHARE, CUT_TEXTURE = 0.1, 8
 # fewer than FOLLOW_SHARE do: frames too far apart in time for the tracker (a time-lapse, a
 # video sampled seconds apart), where a box of the last frame says nothing of where its
 # vehicle is now. In the default pipeline, between consecutive frames of real video at least
-# 0.73 of the tracks follow (KIT MOS, median 0.86; MunichStreet02 0.80, median 0.96;
+# 0.77 of the tracks follow (KIT MOS, median 0.92; MunichStreet02 0.82, median 0.97;
 # procedural scenes 0.95); between drone frames sampled seconds apart, a median of 0.68
-# (DJI_0005) and 0.55 (DJI-00760). Chosen on DJI_0005, where the default scored AP@0.5 0.053
-# without this rule, 0.353 at a share of 0.5 and 0.583 at 0.6 (full-frame: 0.630).
+# (DJI_0005) and 0.55 (DJI-00760) when the share was chosen, on DJI_0005, where the default
+# then scored AP@0.5 0.053 without this rule, 0.353 at a share of 0.5 and 0.583 at 0.6
+# (full-frame: 0.630). Fewer than FOLLOW_TRACKS tracks tell nothing either way.
 FOLLOW_SHARE, FOLLOW_TRACKS = 0.6, 8
 
 
@@ -111,6 +140,7 @@ class FlowMotion:
         self.prev: np.ndarray | None = None
         self.camera = np.eye(2, 3, dtype=np.float32)  # last frame-to-frame motion, work pixels
         self.cut = False
+        self.velocity = Velocities()
 
     def _scale(self, width: int) -> float:
         return min(1.0, self.work_width / width)
@@ -149,16 +179,17 @@ class FlowMotion:
         if prev.shape != gray.shape:  # an image of another size: another scene
             self.cut = True
             return xyxy, np.zeros(len(xyxy), dtype=bool)
-        work = xyxy * scale
+        work, prior = xyxy * scale, self.velocity(ids)
         if forecast is None or forecast.prev is not prev or forecast.gray is not gray:
-            moved, ok, self.camera, background = self._flow(prev, gray, work)
+            moved, ok, self.camera, background = self._flow(prev, gray, work, prior)
         else:
             moved, ok = np.empty_like(work), np.zeros(len(work), dtype=bool)
             self.camera, background = forecast.camera, forecast.background
             held = forecast.rows(ids, work)  # boxes this frame's update left as they were
             moved[held >= 0], ok[held >= 0] = forecast.moved[held[held >= 0]], forecast.ok[held[held >= 0]]
             if (held < 0).any():  # new or re-detected boxes: their own flow, the same camera
-                moved[held < 0], ok[held < 0], *_ = self._flow(prev, gray, work[held < 0], self.camera)
+                moved[held < 0], ok[held < 0], *_ = self._flow(prev, gray, work[held < 0], prior[held < 0], self.camera)
+        self.velocity.learn(ids, self._centres(moved) - self._carried(work, self.camera), ok)  # own motion
         lost_ground = background < CUT_SHARE and (not len(ok) or ok.mean() < CUT_SHARE)
         self.cut = lost_ground or (len(ok) >= FOLLOW_TRACKS and ok.mean() < FOLLOW_SHARE)
         if not len(xyxy):
@@ -175,18 +206,33 @@ class FlowMotion:
         if prev is None or prev.shape != gray.shape:
             return None
         work, ids = xyxy * self._scale(frame.shape[1]), ids.copy()
-        return lambda: Forecast(prev, gray, ids, work, *self._flow(prev, gray, work))
+        prior = self.velocity(ids)  # what advance(frame) reads for them too: only advance changes it
+        return lambda: Forecast(prev, gray, ids, work, *self._flow(prev, gray, work, prior))
 
-    def _flow(self, prev: np.ndarray, gray: np.ndarray, work: np.ndarray,
+    @staticmethod
+    def _centres(work: np.ndarray) -> np.ndarray:
+        return (work[:, :2] + work[:, 2:]) / 2
+
+    @staticmethod
+    def _carried(work: np.ndarray, camera: np.ndarray) -> np.ndarray:
+        """The boxes' centres where the camera's motion alone takes them."""
+        centres = FlowMotion._centres(work)
+        return centres @ camera[:, :2].T + camera[:, 2]
+
+    def _flow(self, prev: np.ndarray, gray: np.ndarray, work: np.ndarray, prior: np.ndarray,
               camera: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-        """Boxes (work pixels) moved from `prev` to `gray`, a mask of those still seen, the
-        camera motion and the share of textured background points that followed (1 where too
-        few have texture to tell), both measured on the background points unless the camera
-        is given (then the share is 1). LK follows every point on its own, so a box moves the
-        same whichever other boxes share the call."""
+        """Boxes (work pixels) moved from `prev` to `gray`, each searched for first at its
+        own motion `prior` (`Velocities`), a mask of those still seen, the camera motion and
+        the share of textured background points that followed (1 where too few have texture
+        to tell), both measured on the background points unless the camera is given (then the
+        share is 1). LK follows every point on its own, so a box moves the same whichever other
+        boxes share the call."""
         bg = self._background_points(gray.shape) if camera is None else np.zeros((0, 2))
-        start = np.concatenate([bg, self._box_points(work)]).astype(np.float32)[:, None]
-        fwd, st_f, _ = cv2.calcOpticalFlowPyrLK(prev, gray, start, None, **self.lk)
+        box_points = self._box_points(work)
+        start = np.concatenate([bg, box_points]).astype(np.float32)[:, None]
+        ahead = box_points + np.repeat(prior, self.k * self.k, axis=0)
+        guess = np.concatenate([bg, ahead]).astype(np.float32).reshape(-1, 1, 2)
+        fwd, st_f, _ = cv2.calcOpticalFlowPyrLK(prev, gray, start, guess, flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **self.lk)
         back, st_b, _ = cv2.calcOpticalFlowPyrLK(gray, prev, fwd, start.copy(), flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **self.lk)
         good = (st_f[:, 0] == 1) & (st_b[:, 0] == 1) & (np.linalg.norm((back - start)[:, 0], axis=1) < self.fb)
         start, fwd = start[:, 0], fwd[:, 0]
@@ -200,11 +246,11 @@ class FlowMotion:
         disp = np.where(good[len(bg):, None], fwd[len(bg):] - start[len(bg):], np.nan).reshape(-1, n, 2)
         n_good = good[len(bg):].reshape(-1, n).sum(1)
         ok = n_good >= self.min_good
-        centres = (work[:, :2] + work[:, 2:]) / 2
-        camera_shift = centres @ camera[:, :2].T + camera[:, 2] - centres
-        disp[n_good == 0] = 0.0  # all-NaN rows: replaced by camera motion below anyway
+        centres = self._centres(work)
+        coast = self._carried(work, camera) - centres + prior  # where a box the flow lost goes
+        disp[n_good == 0] = 0.0  # all-NaN rows: replaced by the coast below anyway
         own = _median_of_valid(disp)
-        shift = np.where(ok[:, None], own, camera_shift)
+        shift = np.where(ok[:, None], own, coast)
         zoom = float(np.sqrt(abs(np.linalg.det(camera[:, :2]))))
         half = (work[:, 2:] - work[:, :2]) / 2 * zoom
         return np.concatenate([centres + shift - half, centres + shift + half], 1), ok, camera, background
@@ -219,10 +265,11 @@ class FlowMotion:
         return np.eye(2, 3, dtype=np.float32)
 
     def anchor(self, frame: np.ndarray, ids: np.ndarray, xyxy: np.ndarray) -> None:
-        """Flow needs no per-object state: points are re-sampled from each box every frame."""
+        """Nothing to set: points are re-sampled from each box every frame, and a track keeps
+        its own motion through a detection's new box."""
 
     def forget(self, ids: np.ndarray) -> None:
-        """Nothing per object to free."""
+        self.velocity.forget(ids)
 
 
 def _median_of_valid(disp: np.ndarray) -> np.ndarray:
