@@ -3,9 +3,12 @@ True boxes are fed as detections on key-frames only; between them the tracker is
 
 import numpy as np
 import pytest
+from conftest import KIT_MOS, need
+from scipy.optimize import linear_sum_assignment
 
 from scopecli.core import boxes
 from scopecli.core.detections import Detections
+from scopecli.data.datasets import read_yolo
 from scopecli.data.synth import ProceduralScene, write_video
 from scopecli.sources.frames import VideoSource
 from scopecli.tracking.motion import FlowMotion, OpenCVMotion
@@ -63,6 +66,40 @@ def test_flow_keeps_fast_vehicles_by_searching_where_their_own_motion_takes_them
     assert np.mean(overlaps > 0.5) > 0.88
 
 
+def test_flow_follows_the_fast_cars_of_real_aerial_video_from_their_first_frame():
+    """KIT MOS: cars of about 40 px, one in six moving 8-35 px a frame. Every labelled car of
+    a frame starts a track (motion unknown) and the flow alone carries it four frames; a car is
+    followed while its box keeps an IoU of 0.5 with its label (labels linked frame to frame by
+    their centres, within 60 px). Searched for where the camera alone takes them, 0.48 of the
+    fast cars were followed one frame and 0.18 four; at their own last motion after the
+    first, 0.48 and 0.45; at SEARCH as well on their first frame, 0.69 and 0.65."""
+    seq = read_yolo(need(KIT_MOS))
+    frames, truth = list(seq.frames), seq.truth
+    centres = [(t.xyxy[:, :2] + t.xyxy[:, 2:]) / 2 for t in truth]
+    link = []
+    for a, b in zip(centres, centres[1:]):
+        d = np.linalg.norm(a[:, None] - b[None], axis=2)
+        rows, cols = linear_sum_assignment(d)
+        step = np.full(len(a), -1)
+        step[rows[d[rows, cols] < 60]] = cols[d[rows, cols] < 60]
+        link.append(step)
+    kept = {1: [], 4: []}
+    for k in range(len(frames) - 4):
+        motion, ids, xyxy = FlowMotion(), np.arange(len(truth[k])), truth[k].xyxy.astype(np.float32)
+        motion.advance(frames[k], ids, xyxy)
+        at, fast = np.arange(len(ids)), None
+        for h in range(1, 5):
+            xyxy, _ = motion.advance(frames[k + h], ids, xyxy)
+            at = np.where(at >= 0, link[k + h - 1][np.maximum(at, 0)], -1)
+            if fast is None:
+                fast = (at >= 0) & (np.linalg.norm(centres[k + 1][np.maximum(at, 0)] - centres[k], axis=1) > 8)
+            if h in kept:
+                still = fast & (at >= 0)
+                kept[h] += list(np.diag(boxes.iou(xyxy[still], truth[k + h].xyxy[at[still]])) >= 0.5)
+    assert len(kept[1]) > 50
+    assert np.mean(kept[1]) > 0.6 and np.mean(kept[4]) > 0.55, {h: np.mean(v) for h, v in kept.items()}
+
+
 def test_flow_started_before_the_update_moves_every_box_as_flow_after_it(clip):
     # the pipeline starts frame t+1's flow while frame t is planned and updated
     # (`Tracker.forecast`); boxes the update changed or added are redone at t+1, the rest kept
@@ -117,7 +154,7 @@ def test_frames_too_far_apart_for_the_tracks_are_cuts_though_the_ground_follows(
                 found.append(motion.cut)
                 if before is not None:  # the share of the ground's points that followed
                     none = np.zeros((0, 4), np.float32)
-                    ground.append(motion._flow(before, motion.prev, none, none[:, :2])[3])
+                    ground.append(motion._flow(before, motion.prev, none, none[:, :2], none[:, 0] > 0)[4])
         return found, ground
 
     consecutive, _ = cuts(1)

@@ -62,6 +62,7 @@ class Forecast:
     work: np.ndarray  # the boxes it moved, work pixels
     moved: np.ndarray
     ok: np.ndarray
+    searched: np.ndarray  # of those, the ones found only at SEARCH
     camera: np.ndarray
     background: float
 
@@ -84,23 +85,41 @@ class Velocities:
     few pixels at the coarse levels, where the ground around it decides the guess. From a
     guess of "no motion of its own" it loses vehicles that move by more than a fifth of their
     length a frame: of KIT MOS's cars moving 8-35 px a frame (about 40 px long, at 684 px
-    across), 0.47 kept an IoU of 0.5 over one frame. Started from the last frame's own
-    motion, LK has only the change in speed to find. A box the flow loses coasts at it."""
+    across), 0.48 kept an IoU of 0.5 over one frame. Started from the last frame's own
+    motion, LK has only the change in speed to find. A box the flow loses coasts at it.
+
+    A track whose motion is not known yet (`unknown`: new, and never followed) and that the
+    flow loses from "no motion" is searched for once more, at `SEARCH` (`FlowMotion._search`)."""
 
     def __init__(self) -> None:
         self.of: dict[int, np.ndarray] = {}
+        self.searched: set[int] = set()  # ids searched for at SEARCH already: once a track
 
-    def __call__(self, ids: np.ndarray) -> np.ndarray:
+    def __call__(self, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The tracks' motions (zero where unknown) and which are unknown and not searched for yet."""
         zero = np.zeros(2, np.float32)
-        return np.array([self.of.get(int(i), zero) for i in ids], np.float32).reshape(-1, 2)
+        known = np.array([self.of.get(int(i), zero) for i in ids], np.float32).reshape(-1, 2)
+        unknown = np.array([int(i) not in self.of and int(i) not in self.searched for i in ids], bool)
+        return known, unknown
 
-    def learn(self, ids: np.ndarray, own: np.ndarray, ok: np.ndarray) -> None:
+    def learn(self, ids: np.ndarray, own: np.ndarray, ok: np.ndarray, unknown: np.ndarray) -> None:
         for i, v in zip(ids[ok], own[ok]):
             self.of[int(i)] = v
+        self.searched.update(int(i) for i in ids[unknown])
 
     def forget(self, ids: np.ndarray) -> None:
         for i in ids:
             self.of.pop(int(i), None)
+            self.searched.discard(int(i))
+
+
+# Where a vehicle lost from "no motion" is searched for next (`Velocities`): 8 headings at a
+# third and two thirds of its box's longest side a frame, slowest first; the first place the
+# flow follows it to wins. On KIT MOS, of the 45 true boxes lost from "no motion" over one
+# frame, 20 were found so, 19 of them on their vehicle (IoU 0.5); of its cars moving 8 px a
+# frame or more, 0.69 were followed over one frame against 0.48 (`test_tracker.py`).
+SEARCH = np.array([(s * np.cos(a), s * np.sin(a)) for s in (1 / 3, 2 / 3) for a in np.arange(8) * np.pi / 4],
+                  np.float32)
 
 
 # A frame is a cut when, of the background points with texture enough for LK to follow (at
@@ -179,19 +198,25 @@ class FlowMotion:
         if prev.shape != gray.shape:  # an image of another size: another scene
             self.cut = True
             return xyxy, np.zeros(len(xyxy), dtype=bool)
-        work, prior = xyxy * scale, self.velocity(ids)
+        work, (prior, unknown) = xyxy * scale, self.velocity(ids)
         if forecast is None or forecast.prev is not prev or forecast.gray is not gray:
-            moved, ok, self.camera, background = self._flow(prev, gray, work, prior)
+            moved, ok, searched, self.camera, background = self._flow(prev, gray, work, prior, unknown)
         else:
-            moved, ok = np.empty_like(work), np.zeros(len(work), dtype=bool)
+            moved, ok, searched = np.empty_like(work), np.zeros(len(work), dtype=bool), np.zeros(len(work), dtype=bool)
             self.camera, background = forecast.camera, forecast.background
             held = forecast.rows(ids, work)  # boxes this frame's update left as they were
-            moved[held >= 0], ok[held >= 0] = forecast.moved[held[held >= 0]], forecast.ok[held[held >= 0]]
-            if (held < 0).any():  # new or re-detected boxes: their own flow, the same camera
-                moved[held < 0], ok[held < 0], *_ = self._flow(prev, gray, work[held < 0], prior[held < 0], self.camera)
-        self.velocity.learn(ids, self._centres(moved) - self._carried(work, self.camera), ok)  # own motion
-        lost_ground = background < CUT_SHARE and (not len(ok) or ok.mean() < CUT_SHARE)
-        self.cut = lost_ground or (len(ok) >= FOLLOW_TRACKS and ok.mean() < FOLLOW_SHARE)
+            kept, at = held >= 0, held[held >= 0]
+            moved[kept], ok[kept], searched[kept] = forecast.moved[at], forecast.ok[at], forecast.searched[at]
+            if (~kept).any():  # new or re-detected boxes: their own flow, the same camera
+                moved[~kept], ok[~kept], searched[~kept], *_ = self._flow(
+                    prev, gray, work[~kept], prior[~kept], unknown[~kept], self.camera)
+        own = self._centres(moved) - self._carried(work, self.camera)
+        self.velocity.learn(ids, own, ok, unknown)
+        # a box found only by the search says nothing of whether this frame follows the last:
+        # on a frame of another scene some spot near a box often looks like it
+        followed = ok & ~searched
+        lost_ground = background < CUT_SHARE and (not len(ok) or followed.mean() < CUT_SHARE)
+        self.cut = lost_ground or (len(ok) >= FOLLOW_TRACKS and followed.mean() < FOLLOW_SHARE)
         if not len(xyxy):
             return xyxy, ok
         return (moved / scale).astype(np.float32), ok
@@ -206,8 +231,8 @@ class FlowMotion:
         if prev is None or prev.shape != gray.shape:
             return None
         work, ids = xyxy * self._scale(frame.shape[1]), ids.copy()
-        prior = self.velocity(ids)  # what advance(frame) reads for them too: only advance changes it
-        return lambda: Forecast(prev, gray, ids, work, *self._flow(prev, gray, work, prior))
+        prior, unknown = self.velocity(ids)  # what advance(frame) reads for them too: only advance changes it
+        return lambda: Forecast(prev, gray, ids, work, *self._flow(prev, gray, work, prior, unknown))
 
     @staticmethod
     def _centres(work: np.ndarray) -> np.ndarray:
@@ -219,41 +244,69 @@ class FlowMotion:
         centres = FlowMotion._centres(work)
         return centres @ camera[:, :2].T + camera[:, 2]
 
-    def _flow(self, prev: np.ndarray, gray: np.ndarray, work: np.ndarray, prior: np.ndarray,
-              camera: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    def _flow(self, prev: np.ndarray, gray: np.ndarray, work: np.ndarray, prior: np.ndarray, unknown: np.ndarray,
+              camera: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
         """Boxes (work pixels) moved from `prev` to `gray`, each searched for first at its
-        own motion `prior` (`Velocities`), a mask of those still seen, the camera motion and
+        own motion `prior` and, where `unknown` and lost there, at `SEARCH` (`Velocities`), a
+        mask of those still seen, a mask of those found only at SEARCH, the camera motion and
         the share of textured background points that followed (1 where too few have texture
         to tell), both measured on the background points unless the camera is given (then the
         share is 1). LK follows every point on its own, so a box moves the same whichever other
         boxes share the call."""
         bg = self._background_points(gray.shape) if camera is None else np.zeros((0, 2))
         box_points = self._box_points(work)
-        start = np.concatenate([bg, box_points]).astype(np.float32)[:, None]
-        ahead = box_points + np.repeat(prior, self.k * self.k, axis=0)
-        guess = np.concatenate([bg, ahead]).astype(np.float32).reshape(-1, 1, 2)
-        fwd, st_f, _ = cv2.calcOpticalFlowPyrLK(prev, gray, start, guess, flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **self.lk)
-        back, st_b, _ = cv2.calcOpticalFlowPyrLK(gray, prev, fwd, start.copy(), flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **self.lk)
-        good = (st_f[:, 0] == 1) & (st_b[:, 0] == 1) & (np.linalg.norm((back - start)[:, 0], axis=1) < self.fb)
-        start, fwd = start[:, 0], fwd[:, 0]
+        start = np.concatenate([bg, box_points]).astype(np.float32)
+        ahead = np.concatenate([bg, box_points + np.repeat(prior, self.k * self.k, axis=0)])
+        fwd, good, st_f = self._follow(prev, gray, start, ahead)
         textured = int((st_f[: len(bg), 0] == 1).sum())
         background = float(good[: len(bg)].sum() / textured) if textured >= CUT_TEXTURE else 1.0
         if camera is None:
             camera = self._camera_motion(start[: len(bg)], fwd[: len(bg)], good[: len(bg)])
         if not len(work):
-            return work, np.ones(0, dtype=bool), camera, background
-        n = self.k * self.k
-        disp = np.where(good[len(bg):, None], fwd[len(bg):] - start[len(bg):], np.nan).reshape(-1, n, 2)
-        n_good = good[len(bg):].reshape(-1, n).sum(1)
-        ok = n_good >= self.min_good
+            return work, np.ones(0, dtype=bool), np.zeros(0, dtype=bool), camera, background
+        own, ok = self._shifts(start[len(bg):], fwd[len(bg):], good[len(bg):])
+        lost, searched = np.flatnonzero(unknown & ~ok), np.zeros(len(work), dtype=bool)
+        if len(lost):
+            own[lost], searched[lost] = self._search(prev, gray, work[lost], box_points.reshape(len(work), -1, 2)[lost])
+            ok |= searched
         centres = self._centres(work)
         coast = self._carried(work, camera) - centres + prior  # where a box the flow lost goes
-        disp[n_good == 0] = 0.0  # all-NaN rows: replaced by the coast below anyway
-        own = _median_of_valid(disp)
         shift = np.where(ok[:, None], own, coast)
         zoom = float(np.sqrt(abs(np.linalg.det(camera[:, :2]))))
         half = (work[:, 2:] - work[:, :2]) / 2 * zoom
-        return np.concatenate([centres + shift - half, centres + shift + half], 1), ok, camera, background
+        return np.concatenate([centres + shift - half, centres + shift + half], 1), ok, searched, camera, background
+
+    def _follow(self, prev: np.ndarray, gray: np.ndarray, start: np.ndarray,
+                guess: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """LK from `prev` to `gray` of the (N, 2) points `start`, each first looked for at
+        `guess`: where they went, which passed the forward-backward check, LK's status."""
+        start, guess = start.astype(np.float32).reshape(-1, 1, 2), guess.astype(np.float32).reshape(-1, 1, 2)
+        fwd, st_f, _ = cv2.calcOpticalFlowPyrLK(prev, gray, start, guess, flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **self.lk)
+        back, st_b, _ = cv2.calcOpticalFlowPyrLK(gray, prev, fwd, start.copy(), flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **self.lk)
+        good = (st_f[:, 0] == 1) & (st_b[:, 0] == 1) & (np.linalg.norm((back - start)[:, 0], axis=1) < self.fb)
+        return fwd[:, 0], good, st_f
+
+    def _shifts(self, start: np.ndarray, fwd: np.ndarray, good: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per box (its k x k points in a row), the median shift of its points that passed,
+        and whether at least `min_good` did (else its shift is 0)."""
+        n = self.k * self.k
+        disp = np.where(good[:, None], fwd - start, np.nan).reshape(-1, n, 2)
+        n_good = good.reshape(-1, n).sum(1)
+        disp[n_good == 0] = 0.0  # all-NaN rows: replaced by the caller's coast anyway
+        return _median_of_valid(disp), n_good >= self.min_good
+
+    def _search(self, prev: np.ndarray, gray: np.ndarray, work: np.ndarray,
+                points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Boxes lost from "no motion", looked for at each of `SEARCH` (their longest side a
+        frame) in one LK call: the shift of the first the flow follows, and whether one did."""
+        side = (work[:, 2:] - work[:, :2]).max(1)
+        guesses = SEARCH[None, :, None] * side[:, None, None, None]  # (boxes, guesses, 1, 2)
+        start = np.broadcast_to(points[:, None], (len(work), len(SEARCH), *points.shape[1:])).reshape(-1, 2)
+        fwd, good, _ = self._follow(prev, gray, start, (points[:, None] + guesses).reshape(-1, 2))
+        own, ok = self._shifts(start, fwd, good)
+        own, ok = own.reshape(len(work), len(SEARCH), 2), ok.reshape(len(work), len(SEARCH))
+        first = ok.argmax(1)
+        return own[np.arange(len(work)), first], ok.any(1)
 
     @staticmethod
     def _camera_motion(src: np.ndarray, dst: np.ndarray, good: np.ndarray) -> np.ndarray:
