@@ -62,7 +62,7 @@ class Forecast:
     work: np.ndarray  # the boxes it moved, work pixels
     moved: np.ndarray
     ok: np.ndarray
-    searched: np.ndarray  # of those, the ones found only at SEARCH
+    found: np.ndarray  # of those, the ones found only at SEARCH
     camera: np.ndarray
     background: float
 
@@ -200,21 +200,21 @@ class FlowMotion:
             return xyxy, np.zeros(len(xyxy), dtype=bool)
         work, (prior, unknown) = xyxy * scale, self.velocity(ids)
         if forecast is None or forecast.prev is not prev or forecast.gray is not gray:
-            moved, ok, searched, self.camera, background = self._flow(prev, gray, work, prior, unknown)
+            moved, ok, found, self.camera, background = self._flow(prev, gray, work, prior, unknown)
         else:
-            moved, ok, searched = np.empty_like(work), np.zeros(len(work), dtype=bool), np.zeros(len(work), dtype=bool)
+            moved, ok, found = np.empty_like(work), np.zeros(len(work), dtype=bool), np.zeros(len(work), dtype=bool)
             self.camera, background = forecast.camera, forecast.background
             held = forecast.rows(ids, work)  # boxes this frame's update left as they were
             kept, at = held >= 0, held[held >= 0]
-            moved[kept], ok[kept], searched[kept] = forecast.moved[at], forecast.ok[at], forecast.searched[at]
+            moved[kept], ok[kept], found[kept] = forecast.moved[at], forecast.ok[at], forecast.found[at]
             if (~kept).any():  # new or re-detected boxes: their own flow, the same camera
-                moved[~kept], ok[~kept], searched[~kept], *_ = self._flow(
+                moved[~kept], ok[~kept], found[~kept], *_ = self._flow(
                     prev, gray, work[~kept], prior[~kept], unknown[~kept], self.camera)
         own = self._centres(moved) - self._carried(work, self.camera)
         self.velocity.learn(ids, own, ok, unknown)
         # a box found only by the search says nothing of whether this frame follows the last:
         # on a frame of another scene some spot near a box often looks like it
-        followed = ok & ~searched
+        followed = ok & ~found
         lost_ground = background < CUT_SHARE and (not len(ok) or followed.mean() < CUT_SHARE)
         self.cut = lost_ground or (len(ok) >= FOLLOW_TRACKS and followed.mean() < FOLLOW_SHARE)
         if not len(xyxy):
@@ -265,16 +265,16 @@ class FlowMotion:
         if not len(work):
             return work, np.ones(0, dtype=bool), np.zeros(0, dtype=bool), camera, background
         own, ok = self._shifts(start[len(bg):], fwd[len(bg):], good[len(bg):])
-        lost, searched = np.flatnonzero(unknown & ~ok), np.zeros(len(work), dtype=bool)
+        lost, found = np.flatnonzero(unknown & ~ok), np.zeros(len(work), dtype=bool)
         if len(lost):
-            own[lost], searched[lost] = self._search(prev, gray, work[lost], box_points.reshape(len(work), -1, 2)[lost])
-            ok |= searched
+            own[lost], found[lost] = self._search(prev, gray, work[lost], box_points.reshape(len(work), -1, 2)[lost])
+            ok |= found
         centres = self._centres(work)
         coast = self._carried(work, camera) - centres + prior  # where a box the flow lost goes
         shift = np.where(ok[:, None], own, coast)
         zoom = float(np.sqrt(abs(np.linalg.det(camera[:, :2]))))
         half = (work[:, 2:] - work[:, :2]) / 2 * zoom
-        return np.concatenate([centres + shift - half, centres + shift + half], 1), ok, searched, camera, background
+        return np.concatenate([centres + shift - half, centres + shift + half], 1), ok, found, camera, background
 
     def _follow(self, prev: np.ndarray, gray: np.ndarray, start: np.ndarray,
                 guess: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
