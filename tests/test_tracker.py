@@ -59,7 +59,8 @@ def test_flow_keeps_boxes_on_objects_and_ids_stable(clip):
 def test_flow_keeps_fast_vehicles_by_searching_where_their_own_motion_takes_them(tmp_path):
     # vehicles of 30-50 px at up to 20 px a frame, seen by the detector every 8th frame: searched
     # for where the camera alone would take them, 0.82 of the boxes between key-frames kept an
-    # IoU of 0.5 with their vehicle; searched for where their last motion takes them, 0.92
+    # IoU of 0.5 with their vehicle; searched for where their last motion takes them, 0.92, and
+    # with new tracks looked for at SEARCH too, 0.94
     path = tmp_path / "fast.mp4"
     scene = ProceduralScene(960, 540, n_objects=25, seed=7, size_range=(30, 50), speed=20.0, pan=(3.0, 1.5))
     overlaps, _ = follow((path, write_video(str(path), scene, FRAMES)), FlowMotion())
@@ -75,7 +76,7 @@ def test_flow_follows_the_fast_cars_of_real_aerial_video_from_their_first_frame(
     first, 0.48 and 0.45; at SEARCH as well on their first frame, 0.69 and 0.65."""
     seq = read_yolo(need(KIT_MOS))
     frames, truth = list(seq.frames), seq.truth
-    centres = [(t.xyxy[:, :2] + t.xyxy[:, 2:]) / 2 for t in truth]
+    centres = [t.center for t in truth]
     link = []
     for a, b in zip(centres, centres[1:]):
         d = np.linalg.norm(a[:, None] - b[None], axis=2)

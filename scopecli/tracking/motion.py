@@ -210,7 +210,7 @@ class FlowMotion:
             if (~kept).any():  # new or re-detected boxes: their own flow, the same camera
                 moved[~kept], ok[~kept], found[~kept], *_ = self._flow(
                     prev, gray, work[~kept], prior[~kept], unknown[~kept], self.camera)
-        own = self._centres(moved) - self._carried(work, self.camera)
+        own = self._centres(moved) - self._carried(self._centres(work), self.camera)
         self.velocity.learn(ids, own, ok, unknown)
         # a box found only by the search says nothing of whether this frame follows the last:
         # on a frame of another scene some spot near a box often looks like it
@@ -239,9 +239,8 @@ class FlowMotion:
         return (work[:, :2] + work[:, 2:]) / 2
 
     @staticmethod
-    def _carried(work: np.ndarray, camera: np.ndarray) -> np.ndarray:
-        """The boxes' centres where the camera's motion alone takes them."""
-        centres = FlowMotion._centres(work)
+    def _carried(centres: np.ndarray, camera: np.ndarray) -> np.ndarray:
+        """Where the camera's motion alone takes these points."""
         return centres @ camera[:, :2].T + camera[:, 2]
 
     def _flow(self, prev: np.ndarray, gray: np.ndarray, work: np.ndarray, prior: np.ndarray, unknown: np.ndarray,
@@ -270,7 +269,7 @@ class FlowMotion:
             own[lost], found[lost] = self._search(prev, gray, work[lost], box_points.reshape(len(work), -1, 2)[lost])
             ok |= found
         centres = self._centres(work)
-        coast = self._carried(work, camera) - centres + prior  # where a box the flow lost goes
+        coast = self._carried(centres, camera) - centres + prior  # where a box the flow lost goes
         shift = np.where(ok[:, None], own, coast)
         zoom = float(np.sqrt(abs(np.linalg.det(camera[:, :2]))))
         half = (work[:, 2:] - work[:, :2]) / 2 * zoom
