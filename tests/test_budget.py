@@ -69,8 +69,9 @@ def test_a_budget_holds_any_policy_to_its_calls_a_frame_and_no_tile_waits_past_t
     plans = _run(Floor(inner, None, budget=budget), grid, frames)
     calls = sum(len(p) for p in plans) / frames
     assert abs(calls - budget) <= 0.1 * budget
-    assert all(len(_tiles(p)) <= 1 for p in plans)
-    assert [i for i, p in enumerate(plans) if FULL_FRAME in p] == [0]  # the first frame also seen whole
+    head = plans[0]  # the first frame: its look and an extra call, the whole frame or, on two tiles, the other
+    assert sorted(head) == [0, 1] if n == 2 and _tiles(head) else FULL_FRAME in head and len(_tiles(head)) <= 1
+    assert all(len(_tiles(p)) <= 1 and FULL_FRAME not in p for p in plans[1:])
     gap = BUDGET_SLACK * n / budget
     assert max(_gaps(plans, n)) <= gap + n / budget + 1  # overdue tiles take the next paid looks, in turn
 
@@ -114,6 +115,16 @@ def test_at_a_cut_the_frame_is_seen_whole_and_every_tile_in_turn_within_the_budg
     after = [p[0] for p in tiles[100:] if p][:6]
     assert sorted(after) == list(range(6))  # every tile first, the policy's wish after
     assert abs(sum(len(p) for p in tiles) / 400 - 0.25) <= 0.025
+
+
+def test_on_two_tiles_the_extra_call_of_the_first_frame_and_a_cut_is_the_other_tile_at_full_resolution():
+    grid = TileGrid(1280, 720, 1, 2)
+    plans = _run(Floor(_Wants(0), None, budget=0.25), grid, 200, cut_at={100})
+    assert sorted(plans[0]) == [0, 1] and sorted(plans[100]) == [0, 1]  # all of the frame, as tile looks see it
+    assert all(FULL_FRAME not in p for p in plans)
+    assert sum(map(len, plans)) <= max(2, math.ceil(0.25 * 200)) + 1  # the cut's call outside the budget
+    silent = _run(Floor(_Wants(0, lambda i: False), None, budget=0.25), grid, 20)
+    assert silent[0] == (FULL_FRAME,)  # no tile look of its own: one call sees both tiles, downsampled
 
 
 @pytest.mark.parametrize("budget", [0.05, 0.25])
@@ -473,9 +484,12 @@ def test_a_zoom_detector_that_is_no_model_is_one_line_and_writes_nothing(clip, t
 def test_the_python_api_takes_a_budget(clip):
     import scopecli
 
-    looks = [len(r.regions) for r in scopecli.track(clip / "procedural-3.mp4", policy="round-robin", budget=0.2)]
-    # the first frame: a tile and the whole frame (owed); then a tile every 5 frames from frame 10
-    assert len(looks) == 60 and looks[0] == 2 and sum(looks) == 12 and looks[10::5] == [1] * 10
+    results = list(scopecli.track(clip / "procedural-3.mp4", policy="round-robin", budget=0.2))
+    looks = [len(r.regions) for r in results]
+    # the first frame: a tile and its extra call (owed), on 1x2 the other tile, so both at full
+    # resolution; then a tile every 5 frames from frame 10
+    assert sorted(results[0].regions) == [(0, 0, 720, 720), (560, 0, 1280, 720)]  # square tiles, overlapping
+    assert len(looks) == 60 and sum(looks) == 12 and looks[10::5] == [1] * 10
 
 
 @pytest.mark.parametrize("grid", [TileGrid(1920, 1080, 2, 3), TileGrid(3840, 2160, 4, 6), TileGrid(1024, 540, 1, 2)])

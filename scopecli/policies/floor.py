@@ -125,7 +125,12 @@ class Floor(Policy):
        once, as `full-frame` does (HIT-UAV's validation stills: README, "Budgets"). The learned
        policy is not told of either: at a third of the tile's resolution or less, the ground is
        not seen as a tile look sees it. On a grid of one tile that tile is the whole frame, so
-       the whole look is the tile's.
+       the whole look is the tile's. On two tiles (720p, 1024x540: 1x2) a frame whose paid look
+       took one tile spends its extra call on the other: the same two calls then see all of the
+       frame at the tiles' resolution, not half of it twice as coarse. Measured (AP@0.5, the
+       default at 0.25): on six 20-frame 720p validation scenes +0.017 on average (+0.045 to
+       -0.011); on KIT MunichStreet02 (1284x377, 20 frames, held out) 0.771 against 0.654 with
+       the whole look, round-robin:4 0.675.
     5. **Short turns** (`short_turn`, frames). Where round-robin at the budget comes back to
        every tile within `short_turn` frames (`SHORT_TURN` by default: 0.25 on 1080p's 2x3 is
        24), the floor asks round-robin (`LeastRecent`) in the learned policy's place, under the
@@ -246,15 +251,20 @@ class Floor(Policy):
             oldest = int(np.argmax(stale))
             if stale[oldest] >= self.effective_gap and oldest not in plan:
                 plan = (*plan, oldest)
+        whole = False
+        if self.budget is not None and (everywhere or first):
+            # the first frame's and a cut's extra call (4.): the whole frame, downsampled; where
+            # the frame's look left one tile, that tile, the same call at full resolution. On
+            # one tile (no `first`, no `everywhere` left) that tile was the whole look
+            left = [k for k in range(n) if k not in plan]
+            whole = len(left) != 1
+            plan = plan if whole else (*plan, *left)
         for k in plan:
             if k >= 0:
                 self.last_look[k] = frame_index
         if everywhere and self.budget is None:
             self.last_look = frame_index + (np.arange(n) + 1) * self.effective_gap // n - self.effective_gap
-        self.asked.looked(frame_index, plan)
-        # under a budget the first frame and a cut's are also looked at whole, and the policy is
-        # not told (4.); on one tile (no `first`, no `everywhere` left) that tile was the whole look
-        whole = self.budget is not None and (everywhere or first)
+        self.asked.looked(frame_index, plan)  # not told of a whole look (4.)
         return (FULL_FRAME, *plan) if whole else plan
 
     def _paid(self, frame_index: int, wanted: Plan, everywhere: bool) -> Plan:
