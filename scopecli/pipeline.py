@@ -21,7 +21,7 @@ from scopecli.core import boxes
 from scopecli.core.defaults import DETECTOR_INPUT, OBS_SIZE
 from scopecli.core.detections import Detections
 from scopecli.core.errors import ScopeError
-from scopecli.core.grid import Rect, TileGrid, grid_for, region
+from scopecli.core.grid import FULL_FRAME, Rect, TileGrid, grid_for, region
 from scopecli.core.result import FrameResult
 from scopecli.policies import observation
 from scopecli.policies.base import Policy
@@ -285,7 +285,7 @@ def results(
             rects = [region(grid, k) for k in plan]
             dets = detect_regions(frame, rects, detector) if rects else None
             clock.lap("detect")
-            tracks = tracker.update(dets, rects)
+            tracks = tracker.update(dets, rects, [r for k, r in zip(plan, rects) if k != FULL_FRAME])
             clock.lap("track")
             stats.frames += 1
             stats.keyframes += bool(rects)

@@ -6,6 +6,7 @@ import math
 import cv2
 import numpy as np
 import pytest
+from conftest import SHARED, need
 
 from scopecli.core.detections import Detections
 from scopecli.core.errors import ScopeError
@@ -137,6 +138,25 @@ def test_a_folder_of_unrelated_stills_sees_every_image_whole(budget):
     one = _run(Floor(_Wants(0, lambda i: False), None, budget=budget), TileGrid(640, 512, 1, 1), stills,
                cut_at=set(range(1, stills)))
     assert one[1:] == [(0,)] * (stills - 1)  # one tile: it is the whole frame, looked at once
+
+
+def test_the_default_on_a_real_time_lapse_scores_level_with_full_frame(tmp_path):
+    """DJI_0005: 26 frames of a hovering drone, seconds apart, the ground following from one
+    to the next. Looks that find its tracks' boxes empty make every frame a cut, seen whole
+    (`Tracker.stale`): left to the budget's turns, the cars arriving between frames waited
+    for their tile, and the default scored AP@0.5 0.12 against full-frame's 0.86."""
+    from click.testing import CliRunner
+
+    from scopecli.cli import main
+
+    data = need(SHARED / "data" / "aerial-cars" / "dji" / "DJI_0005")
+    out = tmp_path / "eval"
+    result = CliRunner().invoke(main, ["eval", "--data", str(data), "--policy", "scout", "--policy", "full-frame",
+                                       "--no-ideal-recall", "-q", "-o", str(out)])
+    assert result.exit_code == 0, result.output
+    rows = {r["policy"]: r for r in json.loads((out / "eval.json").read_text())["pipeline"]}
+    assert rows["scout"]["AP50"] >= rows["full-frame"]["AP50"] - 0.02 and rows["full-frame"]["AP50"] > 0.8, rows
+    assert rows["scout"]["detector_calls_per_frame"] < 1.5  # the whole look and a tile a frame at most
 
 
 @pytest.mark.parametrize("spec", ["tiles", "full-frame", "round-robin:4", "interval:5"])

@@ -3,12 +3,12 @@ True boxes are fed as detections on key-frames only; between them the tracker is
 
 import numpy as np
 import pytest
-from conftest import KIT_MOS, need
+from conftest import KIT_MOS, SHARED, need
 from scipy.optimize import linear_sum_assignment
 
 from scopecli.core import boxes
 from scopecli.core.detections import Detections
-from scopecli.data.datasets import read_yolo
+from scopecli.data.datasets import open_dataset, read_yolo
 from scopecli.data.synth import ProceduralScene, write_video
 from scopecli.sources.frames import VideoSource
 from scopecli.tracking.motion import FlowMotion, OpenCVMotion
@@ -164,6 +164,68 @@ def test_frames_too_far_apart_for_the_tracks_are_cuts_though_the_ground_follows(
     assert sum(sampled[1:]) >= 4 and min(ground) > 0.5, (sampled, ground)
 
 
+def test_boxes_a_look_finds_empty_make_every_frame_a_cut_until_a_look_finds_them_held():
+    """A hovering camera over ground that follows, five tracks (too few for the flow's own
+    rule): a tile look finding no vehicle under four of them says the boxes are stale, so the
+    next frame is a cut though the ground follows; a look finding vehicles under the boxes the
+    flow carried there ends it. The whole frame, shrunk into the detector, tells nothing."""
+    ground = ProceduralScene(960, 540, n_objects=0, seed=4).step().image
+    tracked = np.array([[100, 100, 140, 130], [300, 100, 340, 130], [100, 300, 140, 330],
+                        [300, 300, 340, 330], [700, 200, 740, 230]], np.float32)
+    left, whole = (0, 0, 480, 540), (0, 0, 960, 540)
+    elsewhere = Detections(np.array([[200, 450, 240, 480]], np.float32), np.ones(1), np.zeros(1))
+    tracker = Tracker(FlowMotion(), max_misses=5)  # the boxes stay to be judged
+    tracker.advance(ground)
+    tracker.update(Detections(tracked, np.ones(5), np.zeros(5)), [whole])
+    tracker.advance(ground)
+    tracker.update(elsewhere, [whole], tiles=[])  # the whole frame alone: no judgement
+    assert not tracker.stale and len(tracker.tracks) == 6
+    tracker.advance(ground)
+    assert not tracker.cut
+    tracker.update(elsewhere, [left])  # four boxes in the tile, none found: stale
+    assert tracker.stale
+    tracker.advance(ground)
+    assert tracker.cut and not tracker.motion.cut and len(tracker.tracks) == 0
+    tracker.update(Detections(tracked[:4], np.ones(4), np.zeros(4)), [whole, left], tiles=[left])
+    assert not tracker.stale and len(tracker.tracks) == 4  # 4 of the 5 carried boxes held (4 of 8 over two looks)
+    tracker.advance(ground)
+    assert not tracker.cut and len(tracker.tracks) == 4
+
+
+def test_after_frames_too_far_apart_for_the_tracks_every_frame_is_a_cut_until_looks_find_them_held():
+    """The time-lapse of the test above: the flow's own rule (`lapse`) makes the tracks stale,
+    so the following frames are cuts too, though from them on too few boxes are left to tell."""
+    scene = ProceduralScene(960, 540, n_objects=20, seed=5, size_range=(30, 50), speed=4.0, pan=(1.0, 0.5))
+    tracker, cuts = Tracker(FlowMotion()), []
+    for i in range(4 * 30):
+        frame = scene.step()
+        if i % 30 == 0:
+            tracker.advance(frame.image)
+            cuts.append((tracker.motion.cut, tracker.motion.lapse, tracker.cut))
+            tracker.update(truth_detections(frame.truth)[:3] if i else truth_detections(frame.truth), [])
+    assert cuts[1] == (True, True, True)  # twenty tracks lost while the ground follows
+    assert cuts[2:] == [(False, False, True)] * 2  # three boxes: the flow cannot tell; stale still
+
+
+def test_the_tracks_of_real_video_are_never_stale_and_those_of_a_real_time_lapse_are():
+    """KIT MOS (consecutive frames of real video) and DJI_0005 (frames of a hovering drone
+    seconds apart), their true boxes given on tile looks every fourth frame."""
+    def stale(folder: str) -> list[bool]:
+        seq = open_dataset(need(SHARED / "data" / "aerial-cars" / folder))[0]
+        tracker, out = Tracker(FlowMotion()), []
+        for i, (image, truth) in enumerate(zip(seq.frames, seq.truth)):
+            tracker.advance(image)
+            out.append(tracker.stale)
+            h, w = image.shape[:2]
+            tiles = [(0, 0, w // 2, h), (w // 2, 0, w, h)]
+            key = i % 4 == 0 or tracker.cut
+            tracker.update(truth_detections(truth) if key else None, tiles if key else [])
+        return out
+
+    assert not any(stale("kit-ais/MOS"))
+    assert sum(stale("dji/DJI_0005")) >= 10
+
+
 @pytest.mark.slow
 def test_csrt_follows_the_same_clip(clip):
     overlaps, _ = follow(clip, OpenCVMotion("csrt"), frames=2 * KEY_EVERY)  # ~20 ms per object per frame
@@ -247,7 +309,7 @@ class Scripted:
     """A motion model that moves every box by a set offset and reports what it is told it
     saw: the tracker's bookkeeping, apart from any optical flow."""
 
-    cut = False
+    cut = lapse = False
 
     def __init__(self) -> None:
         self.shift, self.seen, self.anchored = (0.0, 0.0), True, []

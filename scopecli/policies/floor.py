@@ -90,7 +90,8 @@ class Floor(Policy):
     3. **A new scene.** When a frame does not follow the one before (a cut in an edited
        video, a folder of unrelated stills: the tracker found almost none of the last
        frame's background in it; or frames seconds apart, where it could follow the ground
-       but not most of the tracks; either way it ended every track, `Tracker.cut`), nothing tracked
+       but not most of the tracks, or looks found the tracks' boxes empty, `Tracker.stale`;
+       either way it ended every track, `Tracker.cut`), nothing tracked
        carries over and the learned policy's memory is of another scene. The floor then
        looks at every tile of that frame and starts the policy afresh (`new_scene`); the
        tiles then fall due in turn again.

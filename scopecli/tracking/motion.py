@@ -28,6 +28,7 @@ from scopecli.core.errors import ScopeError
 
 class MotionModel(Protocol):
     cut: bool  # the frame `advance` last saw does not follow the one before (another scene, or too far on)
+    lapse: bool  # of those cuts, one where the ground followed but the tracks did not (too far on)
 
     def prepare(self, frame: np.ndarray) -> object:
         """The part of the work on `frame` that needs nothing but the frame (no state): the
@@ -137,7 +138,8 @@ CUT_SHARE, CUT_TEXTURE = 0.1, 8
 # procedural scenes 0.95); between drone frames sampled seconds apart, a median of 0.68
 # (DJI_0005) and 0.55 (DJI-00760) when the share was chosen, on DJI_0005, where the default
 # then scored AP@0.5 0.053 without this rule, 0.353 at a share of 0.5 and 0.583 at 0.6
-# (full-frame: 0.630). Fewer than FOLLOW_TRACKS tracks tell nothing either way.
+# (full-frame: 0.630). Fewer than FOLLOW_TRACKS tracks tell nothing either way; looks do
+# (the tracker's stale tracks, `tracker.py`).
 FOLLOW_SHARE, FOLLOW_TRACKS = 0.6, 8
 
 
@@ -158,7 +160,7 @@ class FlowMotion:
                        criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.03))
         self.prev: np.ndarray | None = None
         self.camera = np.eye(2, 3, dtype=np.float32)  # last frame-to-frame motion, work pixels
-        self.cut = False
+        self.cut = self.lapse = False
         self.velocity = Velocities()
 
     def _scale(self, width: int) -> float:
@@ -196,7 +198,7 @@ class FlowMotion:
         if prev is None:
             return xyxy, np.ones(len(xyxy), dtype=bool)
         if prev.shape != gray.shape:  # an image of another size: another scene
-            self.cut = True
+            self.cut, self.lapse = True, False
             return xyxy, np.zeros(len(xyxy), dtype=bool)
         work, (prior, unknown) = xyxy * scale, self.velocity(ids)
         if forecast is None or forecast.prev is not prev or forecast.gray is not gray:
@@ -216,7 +218,8 @@ class FlowMotion:
         # on a frame of another scene some spot near a box often looks like it
         followed = ok & ~found
         lost_ground = background < CUT_SHARE and (not len(ok) or followed.mean() < CUT_SHARE)
-        self.cut = lost_ground or (len(ok) >= FOLLOW_TRACKS and followed.mean() < FOLLOW_SHARE)
+        self.lapse = not lost_ground and len(ok) >= FOLLOW_TRACKS and followed.mean() < FOLLOW_SHARE
+        self.cut = lost_ground or self.lapse
         if not len(xyxy):
             return xyxy, ok
         return (moved / scale).astype(np.float32), ok
@@ -343,7 +346,7 @@ _OPENCV_TRACKERS = {
 class OpenCVMotion:
     """One OpenCV single-object tracker per box, re-initialised on every detection."""
 
-    cut = False  # each tracker follows its own box; none judges the whole frame
+    cut = lapse = False  # each tracker follows its own box; none judges the whole frame
 
     def __init__(self, kind: str) -> None:
         self.create = _OPENCV_TRACKERS[kind]

@@ -14,11 +14,28 @@ Lifecycle, in source frames:
 - a track whose centre leaves the frame ends;
 - every track ends at a cut: a frame that does not follow the one before (the motion
   model's `cut`: an edit, the next of a folder of unrelated stills, or a frame so far on in
-  time that most tracks cannot be followed to it).
+  time that most tracks cannot be followed to it);
+- while the tracks are stale, every frame is a cut (below).
+
+Stale tracks. The motion model tells a frame too far on in time only by the tracks it cannot
+follow, and only of 8 tracks or more (`motion.FOLLOW_TRACKS`). With fewer, or where the boxes
+follow because the ground under them does (a hovering camera over a time-lapse: a box left
+by its car still finds its patch of road), every box lies where its vehicle was, not where it
+is, and the vehicles that arrived wait for their tile's turn. Looks tell it: between frames
+of video a look at a tile finds a vehicle under most of the boxes it holds; between frames
+seconds apart, under few. So the tracks are stale when, of the boxes that the tile looks of
+the last STALE_LOOKS looks held (STALE_TRACKS or more), a detection matched fewer than
+STALE_SHARE, or when the motion model's last cut was such a frame (`lapse`); and while they
+are, every frame is a cut, looked at whole, and the boxes the flow carried to it are checked
+against its tile looks all the same, which ends it when they hold their vehicles again. On
+scout's validation sequences and KIT MOS (budgets 0.05 to 0.25) the lowest share over two
+looks is 0.44, on a 4K scene whose vehicles the detector finds least; on the time-lapse
+DJI_0005 it is 0 (0 of 4).
 """
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -27,6 +44,8 @@ from scopecli.core import boxes
 from scopecli.core.detections import Detections
 from scopecli.core.grid import Rect
 from scopecli.tracking.motion import MotionModel
+
+STALE_SHARE, STALE_TRACKS, STALE_LOOKS = 0.25, 4, 2
 
 
 class Tracker:
@@ -49,6 +68,9 @@ class Tracker:
         self.lost = np.zeros(0, dtype=np.int64)
         self.next_id = 1
         self.cut = False  # the last frame advanced to did not follow the one before; every track ended
+        self.stale = False  # boxes say nothing of where their vehicles are now: every frame is a cut
+        self.checks: deque[tuple[int, int]] = deque(maxlen=STALE_LOOKS)  # a look's boxes held, matched
+        self.carried = np.zeros((0, 4), np.float32)  # at a stale cut, where the flow took the boxes
         self.frame: np.ndarray | None = None
 
     def _keep(self, mask: np.ndarray) -> None:
@@ -63,8 +85,12 @@ class Tracker:
         moved, seen = self.motion.advance(frame, self.tracks.tracker_id, self.tracks.xyxy, prepared, forecast)
         self.tracks.xyxy = moved
         self.lost = np.where(seen, 0, self.lost + 1)
-        self.cut = self.motion.cut
-        if self.cut:  # a frame of another scene: no box of the last one says anything about it
+        if self.motion.lapse:  # too far on: what looks said of the tracks before is past
+            self.stale = True
+            self.checks.clear()
+        self.cut = self.motion.cut or self.stale
+        self.carried = moved if self.stale and not self.motion.cut else moved[:0]
+        if self.cut:  # another scene, or stale boxes: no box of the last frame says anything about it
             self._keep(np.zeros(len(self.tracks), dtype=bool))
         h, w = frame.shape[:2]
         c = self.tracks.center
@@ -79,15 +105,40 @@ class Tracker:
         update (on a frame without detections, all of it) and redoes the rest."""
         return self.motion.forecast(frame, self.tracks.tracker_id, self.tracks.xyxy, prepared)
 
-    def update(self, detections: Detections | None, regions: Sequence[Rect] = ()) -> Detections:
+    def update(self, detections: Detections | None, regions: Sequence[Rect] = (),
+               tiles: Sequence[Rect] | None = None) -> Detections:
         """Associate this frame's detections (frame pixels) with the tracks; `regions` are the
-        rectangles the detector looked at. Returns the tracks, boxes clipped to the frame."""
+        rectangles the detector looked at, `tiles` those of them it saw at its own scale (default:
+        all; a whole frame shrunk into it misses small vehicles, so it tells nothing of stale
+        boxes). Returns the tracks, boxes clipped to the frame."""
         if detections is not None:
+            tiles = regions if tiles is None else tiles
+            if self.cut and len(self.carried):
+                self._check(self.carried, detections, tiles)
+            elif not self.cut:
+                self._check(self.tracks.xyxy, detections, tiles)
             self._associate(detections, regions)
         h, w = self.frame.shape[:2]
         out = self.tracks[np.arange(len(self.tracks))]  # a copy: writers keep it after later updates
         out.xyxy = boxes.clip_xyxy(out.xyxy, w, h)
         return out
+
+    def _check(self, xyxy: np.ndarray, dets: Detections, tiles: Sequence[Rect]) -> None:
+        """Count the boxes `xyxy` that the `tiles` looked at hold, and those a detection matches."""
+        held = self._inside(xyxy, tiles)
+        if not held.any():
+            return
+        b, _ = boxes.match(xyxy[held], dets.xyxy, self.match_iou)
+        self.checks.append((int(held.sum()), len(b)))
+        seen, matched = np.sum(self.checks, axis=0)
+        if seen >= STALE_TRACKS:
+            self.stale = bool(matched < STALE_SHARE * seen)
+
+    def _inside(self, xyxy: np.ndarray, regions: Sequence[Rect]) -> np.ndarray:
+        inside = np.zeros(len(xyxy), dtype=bool)
+        for rect in regions:
+            inside |= boxes.containment(xyxy, rect) >= self.seen_containment
+        return inside
 
     def _associate(self, dets: Detections, regions: Sequence[Rect]) -> None:
         t, d = boxes.match(self.tracks.xyxy, dets.xyxy, self.match_iou)
@@ -99,9 +150,7 @@ class Tracker:
         self.misses[t], self.lost[t] = 0, 0
         self.motion.anchor(self.frame, self.tracks.tracker_id[t], dets.xyxy[d])
 
-        seen = np.zeros(len(self.tracks), dtype=bool)
-        for rect in regions:
-            seen |= boxes.containment(self.tracks.xyxy, rect) >= self.seen_containment
+        seen = self._inside(self.tracks.xyxy, regions)
         self.misses = np.where(seen & ~matched, self.misses + 1, self.misses)
         self._keep(self.misses < self.max_misses)
 
