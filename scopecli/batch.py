@@ -323,7 +323,9 @@ class Batch:
             bar.close()
         summary_line = stats.summary()
         log.info(f"{item.path}: {stats.frames} frames, {summary_line['fps']} fps, "
-                 f"key-frames {summary_line['keyframe_ratio']:.0%}")
+                 f"key-frames {summary_line['keyframe_ratio']:.0%}"
+                 + (f", {stats.cuts} cuts (another scene, or frames too far apart for the tracks: "
+                    "each seen whole, outside the budget)" if stats.cuts else ""))
         return record
 
 

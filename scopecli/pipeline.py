@@ -67,6 +67,7 @@ class RunStats:
     keyframes: int = 0
     detector_calls: int = 0  # images (tiles or whole frames) sent to the detector
     detector_pixels: int = 0  # full-resolution pixels those images covered
+    cuts: int = 0  # frames that did not follow the one before (`Tracker.cut`): each seen whole, outside a budget
     seconds: dict[str, float] = field(default_factory=lambda: dict.fromkeys(STAGES, 0.0))
     wall: float = 0.0
     grid: str = ""  # rows x cols the run zoomed on
@@ -74,7 +75,7 @@ class RunStats:
 
     def add(self, other: RunStats) -> None:
         """Accumulate another run's counts (several sequences scored as one)."""
-        for key in ("frames", "keyframes", "detector_calls", "detector_pixels", "wall"):
+        for key in ("frames", "keyframes", "detector_calls", "detector_pixels", "cuts", "wall"):
             setattr(self, key, getattr(self, key) + getattr(other, key))
         for stage, seconds in other.seconds.items():
             self.seconds[stage] += seconds
@@ -90,6 +91,7 @@ class RunStats:
             "detector_calls": self.detector_calls,
             "detector_calls_per_frame": round(self.detector_calls / n, 4),
             "megapixels_per_frame": round(self.detector_pixels / n / 1e6, 4),
+            "cuts": self.cuts,
             "ms_per_frame": {k: round(v / n * 1000, 3) for k, v in self.seconds.items()},
             "fps": round(self.frames / self.wall, 2) if self.wall else 0.0,
         }
@@ -267,6 +269,7 @@ def results(
                 policy.reset(grid)
             tracks = tracker.advance(frame, motion_input, forecast.result() if forecast else None)
             if tracker.cut:
+                stats.cuts += 1
                 policy.new_scene()
             # the tracks' flow to the next frame starts now, beside the policy: on a frame
             # without detections it is the next frame's flow, whole (`Tracker.forecast`)

@@ -157,6 +157,7 @@ def test_the_default_on_a_real_time_lapse_scores_level_with_full_frame(tmp_path)
     rows = {r["policy"]: r for r in json.loads((out / "eval.json").read_text())["pipeline"]}
     assert rows["scout"]["AP50"] >= rows["full-frame"]["AP50"] - 0.02 and rows["full-frame"]["AP50"] > 0.8, rows
     assert rows["scout"]["detector_calls_per_frame"] < 1.5  # the whole look and a tile a frame at most
+    assert rows["scout"]["cuts"] >= 20  # of 26: the first two frames follow, and the third is a cut of its own
 
 
 @pytest.mark.parametrize("spec", ["tiles", "full-frame", "round-robin:4", "interval:5"])
@@ -380,6 +381,7 @@ def test_scope_detect_holds_a_budget(clip, tmp_path, policy):
     summary = json.loads((tmp_path / "out" / "procedural-3.summary.json").read_text())
     assert summary["settings"]["budget"] == 0.2
     assert abs(summary["detector_calls_per_frame"] - 0.2) <= 0.02
+    assert summary["cuts"] == 0  # video: every frame follows the one before, no call outside the budget
 
 
 def test_the_summary_records_the_budget_the_default_ran_at(clip, tmp_path):

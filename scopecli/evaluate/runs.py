@@ -152,7 +152,7 @@ def score(run: PolicyRun, seqs: list[Sequence], names: list[str] | None = None) 
     return {**{k: v for k, v in row.items() if k != "pr"}, "fallback": run.stats.fallback,
             "keyframe_ratio": summary["keyframe_ratio"],
             "detector_calls_per_frame": summary["detector_calls_per_frame"],
-            "megapixels_per_frame": summary["megapixels_per_frame"], "fps": summary["fps"],
+            "megapixels_per_frame": summary["megapixels_per_frame"], "cuts": summary["cuts"], "fps": summary["fps"],
             **{f"ms_{k}": v for k, v in ms.items() if k != "observe"}, "pr": row["pr"]}
 
 
