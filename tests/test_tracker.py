@@ -167,8 +167,9 @@ def test_frames_too_far_apart_for_the_tracks_are_cuts_though_the_ground_follows(
 def test_boxes_a_look_finds_empty_make_every_frame_a_cut_until_a_look_finds_them_held():
     """A hovering camera over ground that follows, five tracks (too few for the flow's own
     rule): a tile look finding no vehicle under four of them says the boxes are stale, so the
-    next frame is a cut though the ground follows; a look finding vehicles under the boxes the
-    flow carried there ends it. The whole frame, shrunk into the detector, tells nothing."""
+    next frame is a cut though the ground follows; looks finding vehicles under three quarters
+    of the boxes the flow carried there end it. The whole frame, shrunk into the detector,
+    tells nothing."""
     ground = ProceduralScene(960, 540, n_objects=0, seed=4).step().image
     tracked = np.array([[100, 100, 140, 130], [300, 100, 340, 130], [100, 300, 140, 330],
                         [300, 300, 340, 330], [700, 200, 740, 230]], np.float32)
@@ -184,12 +185,14 @@ def test_boxes_a_look_finds_empty_make_every_frame_a_cut_until_a_look_finds_them
     assert not tracker.cut
     tracker.update(elsewhere, [left])  # four boxes in the tile, none found: stale
     assert tracker.stale
+    found = Detections(np.concatenate([tracked[:4], elsewhere.xyxy]), np.ones(5), np.zeros(5))
+    for look in range(2):  # held again: the share over two looks must pass a higher bar than stale's
+        tracker.advance(ground)
+        assert tracker.cut and not tracker.motion.cut and len(tracker.tracks) == 0
+        tracker.update(found, [whole, left], tiles=[left])  # every carried box in the tile found
+        assert tracker.stale == (look == 0)  # 5 of 9 over the last two looks, then 10 of 10
     tracker.advance(ground)
-    assert tracker.cut and not tracker.motion.cut and len(tracker.tracks) == 0
-    tracker.update(Detections(tracked[:4], np.ones(4), np.zeros(4)), [whole, left], tiles=[left])
-    assert not tracker.stale and len(tracker.tracks) == 4  # 4 of the 5 carried boxes held (4 of 8 over two looks)
-    tracker.advance(ground)
-    assert not tracker.cut and len(tracker.tracks) == 4
+    assert not tracker.cut and len(tracker.tracks) == 5
 
 
 def test_after_frames_too_far_apart_for_the_tracks_every_frame_is_a_cut_until_looks_find_them_held():

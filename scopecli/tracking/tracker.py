@@ -27,7 +27,10 @@ seconds apart, under few. So the tracks are stale when, of the boxes that the ti
 the last STALE_LOOKS looks held (STALE_TRACKS or more), a detection matched fewer than
 STALE_SHARE, or when the motion model's last cut was such a frame (`lapse`); and while they
 are, every frame is a cut, looked at whole, and the boxes the flow carried to it are checked
-against its tile looks all the same, which ends it when they hold their vehicles again. On
+against its tile looks all the same, which ends it when HELD_SHARE of them hold their
+vehicles again: a higher bar, since a parked car's box holds in a time-lapse too, while
+between frames of video nearly every box carried one frame does (0.88 to 1.0, stale forced
+on the validation sequences). On
 scout's validation sequences and KIT MOS (budgets 0.05 to 0.25) the lowest share over two
 looks is 0.44, on a 4K scene whose vehicles the detector finds least; on the time-lapse
 DJI_0005 it is 0 (0 of 4).
@@ -45,7 +48,7 @@ from scopecli.core.detections import Detections
 from scopecli.core.grid import Rect
 from scopecli.tracking.motion import MotionModel
 
-STALE_SHARE, STALE_TRACKS, STALE_LOOKS = 0.25, 4, 2
+STALE_SHARE, HELD_SHARE, STALE_TRACKS, STALE_LOOKS = 0.25, 0.75, 4, 2
 
 
 class Tracker:
@@ -131,8 +134,8 @@ class Tracker:
         b, _ = boxes.match(xyxy[held], dets.xyxy, self.match_iou)
         self.checks.append((int(held.sum()), len(b)))
         seen, matched = np.sum(self.checks, axis=0)
-        if seen >= STALE_TRACKS:
-            self.stale = bool(matched < STALE_SHARE * seen)
+        if seen >= STALE_TRACKS:  # stale below one share, held again only above a higher one
+            self.stale = bool(matched < (HELD_SHARE if self.stale else STALE_SHARE) * seen)
 
     def _inside(self, xyxy: np.ndarray, regions: Sequence[Rect]) -> np.ndarray:
         inside = np.zeros(len(xyxy), dtype=bool)
