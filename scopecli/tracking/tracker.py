@@ -30,10 +30,9 @@ are, every frame is a cut, looked at whole, and the boxes the flow carried to it
 against its tile looks all the same, which ends it when HELD_SHARE of them hold their
 vehicles again: a higher bar, since a parked car's box holds in a time-lapse too, while
 between frames of video nearly every box carried one frame does (0.88 to 1.0, stale forced
-on the validation sequences). On
-scout's validation sequences and KIT MOS (budgets 0.05 to 0.25) the lowest share over two
-looks is 0.44, on a 4K scene whose vehicles the detector finds least; on the time-lapse
-DJI_0005 it is 0 (0 of 4).
+on the validation sequences). On scout's validation sequences and KIT MOS (budgets 0.05 to
+0.25) the lowest share over two looks is 0.44, on a 4K scene whose vehicles the detector
+finds least; on the time-lapse DJI_0005 it is 0 (0 of 4).
 """
 
 from __future__ import annotations
@@ -115,11 +114,9 @@ class Tracker:
         all; a whole frame shrunk into it misses small vehicles, so it tells nothing of stale
         boxes). Returns the tracks, boxes clipped to the frame."""
         if detections is not None:
-            tiles = regions if tiles is None else tiles
-            if self.cut and len(self.carried):
-                self._check(self.carried, detections, tiles)
-            elif not self.cut:
-                self._check(self.tracks.xyxy, detections, tiles)
+            # the boxes judged: at a cut, those the flow carried to it while stale (none at another scene)
+            self._check(self.carried if self.cut else self.tracks.xyxy, detections,
+                        regions if tiles is None else tiles)
             self._associate(detections, regions)
         h, w = self.frame.shape[:2]
         out = self.tracks[np.arange(len(self.tracks))]  # a copy: writers keep it after later updates
