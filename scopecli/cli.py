@@ -438,6 +438,10 @@ Examples:
 @click.option("--altitude-change", type=click.FloatRange(0, 0.5), default=0.15, show_default=True,
               help="Zoom swing as the camera climbs and descends.")
 @click.option("--roll", type=click.FloatRange(0, 20), default=2.0, show_default=True, help="Camera roll, degrees.")
+@click.option("--pan", type=(float, float), default=(2.0, 1.0), show_default=True, metavar="DX DY",
+              help="Camera pan, px/frame (procedural; 0 0 hovers).")
+@click.option("--every", type=click.IntRange(1), default=1, show_default=True,
+              help="Keep one frame in N, from the first: a time-lapse, everything moving N times as far a frame.")
 @click.option("--background", type=click.Path(exists=True, dir_okay=False, path_type=Path), help="Aerial photo to fly over.")
 @click.option("--labels", type=click.Path(exists=True, dir_okay=False, path_type=Path),
               help="YOLO labels of the photo (without: a clip with no true boxes, to watch, not to score).")
@@ -446,8 +450,9 @@ Examples:
 @_with(ENCODING_OPTIONS)
 @click.option("--bitrate", type=click.IntRange(100), help="Average bit rate of the mp4 in kbit/s, in place of --crf.")
 def synth(output: Path, name: str | None, seed: int, frames: int, size: tuple[int, int], fps: float, objects: int, speed: float,
-          altitude_change: float, roll: float, background: Path | None, labels: Path | None, names: Path | None,
-          video: bool, codec: str, crf: int | None, preset: str | None, bitrate: int | None) -> None:
+          altitude_change: float, roll: float, pan: tuple[float, float], every: int, background: Path | None,
+          labels: Path | None, names: Path | None, video: bool, codec: str, crf: int | None, preset: str | None,
+          bitrate: int | None) -> None:
     """Render a synthetic aerial sequence with exact boxes, in VisDrone-VID layout.
 
     OUTPUT gets sequences/<name>/0000001.jpg..., annotations/<name>.txt and <name>.mp4;
@@ -458,16 +463,19 @@ def synth(output: Path, name: str | None, seed: int, frames: int, size: tuple[in
     _setup_logging(False)
     encoding = Encoding(codec, crf, preset, bitrate * 1000 if bitrate else None)
     width, height = size
+    span = (frames - 1) * every + 1  # the scene's own frames
     if background is not None:
-        scene = synthetic.fly_over_photo(background, labels, names, width, height, seed, frames, altitude_change, roll)
+        scene = synthetic.fly_over_photo(background, labels, names, width, height, seed, span, altitude_change, roll)
         name = name or f"flyover-{background.stem}-{seed}"
         if labels is None:
             log.warning("%s: no --labels, so annotations/%s.txt is empty: score nothing on it", background, name)
     elif labels is not None:
         raise ScopeError("--labels needs --background (the photo they label)")
     else:
-        scene = synthetic.roads(width, height, objects, seed, frames, speed, altitude_change, roll)
+        scene = synthetic.roads(width, height, objects, seed, span, speed, altitude_change, roll, pan)
         name = name or f"procedural-{seed}"
+    if every > 1:
+        scene = synthetic.TimeLapse(scene, every)
     _prepare_output(output)
     seq = synthetic.write_visdrone(output, name, scene, frames, fps, video, encoding=encoding)
     click.echo(json.dumps({"sequence": str(seq), "annotations": str(output / "annotations" / f"{name}.txt"),

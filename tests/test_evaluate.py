@@ -118,6 +118,33 @@ def test_scope_synth_writes_a_visdrone_sequence(tmp_path):
 
 
 
+def test_scope_synth_every_nth_frame_is_the_same_scene_sampled_and_pan_moves_the_camera(tmp_path):
+    """`--every 5 --frames 3` keeps frames 0, 5 and 10 of the scene `--frames 11` renders, boxes
+    and pixels; `--pan 6 0` moves the camera 6 px a frame further right than `--pan 0 0`."""
+    import cv2
+
+    from scopecli.data.datasets import open_dataset
+
+    scene = ["--size", "480x270", "--seed", "2", "--altitude-change", "0", "--roll", "0", "--no-video"]
+    for out, frames, every, pan in (("dense", "11", "1", "0"), ("sparse", "3", "5", "0"), ("panned", "11", "1", "6")):
+        result = CliRunner().invoke(main, ["synth", str(tmp_path / out), "--frames", frames, "--every", every,
+                                           "--pan", pan, "0", *scene])
+        assert result.exit_code == 0, result.output
+    dense, sparse, panned = (open_dataset(tmp_path / out)[0] for out in ("dense", "sparse", "panned"))
+    assert len(sparse.truth) == 3
+    for k, truth in enumerate(sparse.truth):
+        np.testing.assert_array_equal(truth.xyxy, dense.truth[5 * k].xyxy)
+        assert sparse.frames.files[k].read_bytes() == dense.frames.files[5 * k].read_bytes()
+
+    def ground_shift(seq) -> np.ndarray:  # how far the ground moved from frame 0 to frame 10
+        a, b = (cv2.imread(str(seq.frames.files[i]), cv2.IMREAD_GRAYSCALE).astype(np.float32) for i in (0, 10))
+        return np.array(cv2.phaseCorrelate(a, b)[0])
+
+    np.testing.assert_allclose(ground_shift(panned) - ground_shift(dense), [-60, 0], atol=3)
+    bad = CliRunner().invoke(main, ["synth", str(tmp_path / "x"), "--every", "0"])
+    assert bad.exit_code == 2 and "--every" in bad.stderr
+
+
 def test_scope_synth_flies_over_an_unlabelled_photo(tmp_path):
     """Without --labels a photo still gives a clip (to watch), its annotations empty, and says so."""
     import cv2

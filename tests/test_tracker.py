@@ -167,8 +167,8 @@ def test_frames_too_far_apart_for_the_tracks_are_cuts_though_the_ground_follows(
 def test_boxes_a_look_finds_empty_make_every_frame_a_cut_until_a_look_finds_them_held():
     """A hovering camera over ground that follows, five tracks (too few for the flow's own
     rule): a tile look finding no vehicle under four of them says the boxes are stale, so the
-    next frame is a cut though the ground follows; looks finding vehicles under three quarters
-    of the boxes the flow carried there end it. The whole frame, shrunk into the detector,
+    next frame is a cut though the ground follows; looks finding vehicles under nine in ten of
+    the boxes the flow carried there end it. The whole frame, shrunk into the detector,
     tells nothing."""
     ground = ProceduralScene(960, 540, n_objects=0, seed=4).step().image
     tracked = np.array([[100, 100, 140, 130], [300, 100, 340, 130], [100, 300, 140, 330],

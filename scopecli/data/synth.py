@@ -324,7 +324,7 @@ def write_video(path: str, scene: ProceduralScene | FlyOver, count: int, fps: fl
     return truth
 
 
-def write_visdrone(root: Path, name: str, scene: ProceduralScene | FlyOver, count: int, fps: float = 30.0,
+def write_visdrone(root: Path, name: str, scene: ProceduralScene | FlyOver | TimeLapse, count: int, fps: float = 30.0,
                    video: bool = True, quality: int = 95, encoding: Encoding = Encoding()) -> Path:
     """Save `count` frames as VisDrone-VID `sequences/<name>/0000001.jpg` plus
     `annotations/<name>.txt` (and `<name>.mp4`, encoded as `encoding` says). Written under
@@ -364,11 +364,26 @@ def write_visdrone(root: Path, name: str, scene: ProceduralScene | FlyOver, coun
 
 
 def roads(width: int, height: int, objects: int, seed: int, frames: int, speed: float = 3.0,
-          altitude_change: float = 0.15, roll: float = 2.0) -> ProceduralScene:
+          altitude_change: float = 0.15, roll: float = 2.0, pan: tuple[float, float] = (2.0, 1.0)) -> ProceduralScene:
     """The procedural scene `scope synth` renders: vehicles of 24-56 px on roads between trees,
     the camera panning and swinging in altitude and roll."""
-    return ProceduralScene(width, height, objects, seed, size_range=(24, 56), speed=speed, pan=(2.0, 1.0), roads=True,
+    return ProceduralScene(width, height, objects, seed, size_range=(24, 56), speed=speed, pan=pan, roads=True,
                            trees=4.0, altitude_change=altitude_change, roll_degrees=roll, frames_hint=frames)
+
+
+class TimeLapse:
+    """Every `every`-th frame of a scene, from its first: frames seconds apart (a time-lapse, a
+    video sampled sparsely), where each vehicle and the camera move `every` times as far from
+    one frame to the next as in the scene."""
+
+    def __init__(self, scene: ProceduralScene | FlyOver, every: int) -> None:
+        self.scene, self.every = scene, every
+        self.width, self.height = scene.width, scene.height
+
+    def frames(self, count: int) -> Iterator[Labelled]:
+        for i, frame in enumerate(self.scene.frames((count - 1) * self.every + 1)):
+            if i % self.every == 0:
+                yield frame
 
 
 def fly_over_photo(background: Path, labels: Path | None, names: Path | None, width: int, height: int, seed: int,

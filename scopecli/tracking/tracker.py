@@ -28,7 +28,8 @@ the last STALE_LOOKS looks held (STALE_TRACKS or more), a detection matched fewe
 STALE_SHARE, or when the motion model's last cut was such a frame (`lapse`); and while they
 are, every frame is a cut, looked at whole, and the boxes the flow carried to it are checked
 against its tile looks all the same, which ends it when HELD_SHARE of them hold their
-vehicles again: a higher bar, since a parked car's box holds in a time-lapse too, while
+vehicles again: a higher bar, since a parked car's box holds in a time-lapse too (with three
+quarters, a look at a tile of mostly parked cars ended it on synthetic time-lapses), while
 between frames of video nearly every box carried one frame does (0.88 to 1.0, stale forced
 on the validation sequences). On scout's validation sequences and KIT MOS (budgets 0.05 to
 0.25) the lowest share over two looks is 0.44, on a 4K scene whose vehicles the detector
@@ -47,7 +48,7 @@ from scopecli.core.detections import Detections
 from scopecli.core.grid import Rect
 from scopecli.tracking.motion import MotionModel
 
-STALE_SHARE, HELD_SHARE, STALE_TRACKS, STALE_LOOKS = 0.25, 0.75, 4, 2
+STALE_SHARE, HELD_SHARE, STALE_TRACKS, STALE_LOOKS = 0.25, 0.9, 4, 2
 
 
 class Tracker:
