@@ -463,7 +463,7 @@ def synth(output: Path, name: str | None, seed: int, frames: int, size: tuple[in
     _setup_logging(False)
     encoding = Encoding(codec, crf, preset, bitrate * 1000 if bitrate else None)
     width, height = size
-    span = (frames - 1) * every + 1  # the scene's own frames
+    span = synthetic.TimeLapse.span(frames, every)  # the scene's own frames
     if background is not None:
         scene = synthetic.fly_over_photo(background, labels, names, width, height, seed, span, altitude_change, roll)
         name = name or f"flyover-{background.stem}-{seed}"

@@ -380,8 +380,13 @@ class TimeLapse:
         self.scene, self.every = scene, every
         self.width, self.height = scene.width, scene.height
 
+    @staticmethod
+    def span(count: int, every: int) -> int:
+        """The scene's own frames that `count` frames, one in `every`, cover."""
+        return (count - 1) * every + 1
+
     def frames(self, count: int) -> Iterator[Labelled]:
-        for i, frame in enumerate(self.scene.frames((count - 1) * self.every + 1)):
+        for i, frame in enumerate(self.scene.frames(self.span(count, self.every))):
             if i % self.every == 0:
                 yield frame
 
