@@ -6,7 +6,7 @@ import math
 import cv2
 import numpy as np
 import pytest
-from conftest import SHARED, need
+from conftest import KIT_MOS, SHARED, need
 
 from scopecli.core.detections import Detections
 from scopecli.core.errors import ScopeError
@@ -158,6 +158,24 @@ def test_the_default_on_a_real_time_lapse_scores_level_with_full_frame(tmp_path)
     assert rows["scout"]["AP50"] >= rows["full-frame"]["AP50"] - 0.02 and rows["full-frame"]["AP50"] > 0.8, rows
     assert rows["scout"]["detector_calls_per_frame"] < 1.5  # the whole look and a tile a frame at most
     assert rows["scout"]["cuts"] >= 20  # of 26: the first two frames follow, and the third is a cut of its own
+
+
+def test_the_default_on_real_fast_traffic_scores_within_a_hundredth_of_full_frame(tmp_path):
+    """KIT MOS: one car in six moves 8 px a frame or more, many about their length. New tracks
+    the flow loses are looked for by their image (`FlowMotion._search`), so the default's four
+    frames between looks keep them: with 16 guesses for LK in its place the default scored
+    AP@0.5 0.909 against full-frame's 0.975, a quarter of the calls."""
+    from click.testing import CliRunner
+
+    from scopecli.cli import main
+
+    out = tmp_path / "eval"
+    result = CliRunner().invoke(main, ["eval", "--data", str(need(KIT_MOS)), "--policy", "scout",
+                                       "--policy", "full-frame", "--no-ideal-recall", "-q", "-o", str(out)])
+    assert result.exit_code == 0, result.output
+    rows = {r["policy"]: r for r in json.loads((out / "eval.json").read_text())["pipeline"]}
+    assert rows["scout"]["AP50"] >= rows["full-frame"]["AP50"] - 0.015 and rows["full-frame"]["AP50"] > 0.95, rows
+    assert rows["scout"]["detector_calls_per_frame"] <= 0.26
 
 
 @pytest.mark.parametrize("spec", ["tiles", "full-frame", "round-robin:4", "interval:5"])

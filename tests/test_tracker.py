@@ -60,7 +60,7 @@ def test_flow_keeps_fast_vehicles_by_searching_where_their_own_motion_takes_them
     # vehicles of 30-50 px at up to 20 px a frame, seen by the detector every 8th frame: searched
     # for where the camera alone would take them, 0.82 of the boxes between key-frames kept an
     # IoU of 0.5 with their vehicle; searched for where their last motion takes them, 0.92, and
-    # with new tracks looked for at SEARCH too, 0.94
+    # with new tracks looked for at 16 guesses for LK too, 0.94, and by their image, 0.97
     path = tmp_path / "fast.mp4"
     scene = ProceduralScene(960, 540, n_objects=25, seed=7, size_range=(30, 50), speed=20.0, pan=(3.0, 1.5))
     overlaps, _ = follow((path, write_video(str(path), scene, FRAMES)), FlowMotion())
@@ -73,7 +73,9 @@ def test_flow_follows_the_fast_cars_of_real_aerial_video_from_their_first_frame(
     followed while its box keeps an IoU of 0.5 with its label (labels linked frame to frame by
     their centres, within 60 px). Searched for where the camera alone takes them, 0.48 of the
     fast cars were followed one frame and 0.18 four; at their own last motion after the
-    first, 0.48 and 0.45; at SEARCH as well on their first frame, 0.69 and 0.65."""
+    first, 0.48 and 0.45; searched for as well on their first frame, at 16 guesses for LK
+    (8 headings, a third and two thirds of their length away), 0.69 and 0.65, by their image
+    (`motion.SEARCH_REACH`), 0.94 and 0.88."""
     seq = read_yolo(need(KIT_MOS))
     frames, truth = list(seq.frames), seq.truth
     centres = [t.center for t in truth]
@@ -98,7 +100,7 @@ def test_flow_follows_the_fast_cars_of_real_aerial_video_from_their_first_frame(
                 still = fast & (at >= 0)
                 kept[h] += list(np.diag(boxes.iou(xyxy[still], truth[k + h].xyxy[at[still]])) >= 0.5)
     assert len(kept[1]) > 50
-    assert np.mean(kept[1]) > 0.6 and np.mean(kept[4]) > 0.55, {h: np.mean(v) for h, v in kept.items()}
+    assert np.mean(kept[1]) > 0.85 and np.mean(kept[4]) > 0.8, {h: np.mean(v) for h, v in kept.items()}
 
 
 def test_flow_started_before_the_update_moves_every_box_as_flow_after_it(clip):
@@ -315,13 +317,15 @@ class Scripted:
     cut = lapse = False
 
     def __init__(self) -> None:
-        self.shift, self.seen, self.anchored = (0.0, 0.0), True, []
+        self.shift, self.seen, self.searching, self.anchored = (0.0, 0.0), True, False, []
+        self.found = np.zeros(0, dtype=bool)
 
     def prepare(self, frame):
         return None
 
     def advance(self, frame, ids, xyxy, prepared=None, forecast=None):
         dx, dy = self.shift
+        self.found = np.full(len(ids), self.searching)
         return xyxy + np.array([dx, dy, dx, dy], np.float32), np.full(len(ids), self.seen)
 
     def forecast(self, frame, ids, xyxy, prepared=None):
@@ -335,6 +339,23 @@ class Scripted:
 
 
 FRAME = np.zeros((200, 300, 3), np.uint8)
+
+
+@pytest.mark.parametrize("searched", [False, True])
+def test_a_box_found_by_a_search_is_judged_unmatched_where_it_was(searched):
+    """The search puts a box whose vehicle left on whatever looks like that vehicle (in a
+    time-lapse, often another car), so a look finding a vehicle there says nothing of the
+    boxes holding: four boxes moved onto detections, followed, hold; searched for, they are
+    stale."""
+    motion = Scripted()
+    t = Tracker(motion, max_misses=5)
+    t.advance(FRAME)
+    four = np.array([[10, 10, 30, 30], [10, 60, 30, 80], [60, 10, 80, 30], [60, 60, 80, 80]], np.float32)
+    t.update(Detections(four, np.ones(4), np.zeros(4)), [(0, 0, 300, 200)])
+    motion.shift, motion.searching = (40.0, 0.0), searched
+    t.advance(FRAME)
+    t.update(Detections(four + [40, 0, 40, 0], np.ones(4), np.zeros(4)), [(0, 0, 150, 200)])
+    assert t.stale == searched
 
 
 def test_a_track_seen_again_starts_its_lost_count_afresh():

@@ -7,8 +7,8 @@ The tracker (`tracker.py`) owns track identity and lifecycle; a motion model onl
   searched for first where the box's own last motion takes it (`Velocities`), with a
   forward-backward check, plus global camera motion from a sparse grid over the whole
   frame. All points of all boxes go through one LK call forwards and one backwards, so cost is
-  two pyramid builds plus a few microseconds per object. `forecast` hands that work to another
-  thread a frame early.
+  two pyramid builds plus a few microseconds per object; a new track the flow loses is looked
+  for once by its image. `forecast` hands that work to another thread a frame early.
 - `OpenCVMotion("csrt" | "kcf")`: one OpenCV single-object tracker per box, as in the thesis.
   CSRT is accurate but costs tens of milliseconds per object per 1080p frame.
 """
@@ -29,6 +29,7 @@ from scopecli.core.errors import ScopeError
 class MotionModel(Protocol):
     cut: bool  # the frame `advance` last saw does not follow the one before (another scene, or too far on)
     lapse: bool  # of those cuts, one where the ground followed but the tracks did not (too far on)
+    found: np.ndarray  # of the boxes `advance` last moved, those found only by a search: not followed
 
     def prepare(self, frame: np.ndarray) -> object:
         """The part of the work on `frame` that needs nothing but the frame (no state): the
@@ -63,7 +64,7 @@ class Forecast:
     work: np.ndarray  # the boxes it moved, work pixels
     moved: np.ndarray
     ok: np.ndarray
-    found: np.ndarray  # of those, the ones found only at SEARCH
+    found: np.ndarray  # of those, the ones found only by the search (`FlowMotion._search`)
     camera: np.ndarray
     background: float
 
@@ -90,11 +91,11 @@ class Velocities:
     motion, LK has only the change in speed to find. A box the flow loses coasts at it.
 
     A track whose motion is not known yet (`unknown`: new, and never followed) and that the
-    flow loses from "no motion" is searched for once more, at `SEARCH` (`FlowMotion._search`)."""
+    flow loses from "no motion" is searched for once more, by its image (`FlowMotion._search`)."""
 
     def __init__(self) -> None:
         self.of: dict[int, np.ndarray] = {}
-        self.searched: set[int] = set()  # ids searched for at SEARCH already: once a track
+        self.searched: set[int] = set()  # ids searched for already: once a track
 
     def __call__(self, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The tracks' motions (zero where unknown) and which are unknown and not searched for yet."""
@@ -114,13 +115,13 @@ class Velocities:
             self.searched.discard(int(i))
 
 
-# Where a vehicle lost from "no motion" is searched for next (`Velocities`): 8 headings at a
-# third and two thirds of its box's longest side a frame, slowest first; the first place the
-# flow follows it to wins. On KIT MOS, of the 45 true boxes lost from "no motion" over one
-# frame, 20 were found so, 19 of them on their vehicle (IoU 0.5); of its cars moving 8 px a
-# frame or more, 0.69 were followed over one frame against 0.48 (`test_tracker.py`).
-SEARCH = np.array([(s * np.cos(a), s * np.sin(a)) for s in (1 / 3, 2 / 3) for a in np.arange(8) * np.pi / 4],
-                  np.float32)
+# Where a vehicle lost from "no motion" is looked for next (`Velocities`, `FlowMotion._search`):
+# by its image, up to SEARCH_REACH of its box's longest side a frame away, where the
+# normalised cross-correlation of its box reaches SEARCH_MATCH. LK fails a fast vehicle even
+# from the right guess: on KIT MOS, of its cars moving 8 px a frame or more, LK started at
+# each car's true motion followed 0.70 over one frame, the image match 0.94 (to 5 px). Any
+# match scoring 0.6 or more follows as many as any match at all; 0.8 loses some (0.89).
+SEARCH_REACH, SEARCH_MATCH = 1.5, 0.6
 
 
 # A frame is a cut when, of the background points with texture enough for LK to follow (at
@@ -161,6 +162,7 @@ class FlowMotion:
         self.prev: np.ndarray | None = None
         self.camera = np.eye(2, 3, dtype=np.float32)  # last frame-to-frame motion, work pixels
         self.cut = self.lapse = False
+        self.found = np.zeros(0, dtype=bool)
         self.velocity = Velocities()
 
     def _scale(self, width: int) -> float:
@@ -195,6 +197,7 @@ class FlowMotion:
         gray = self.prepare(frame) if prepared is None else prepared
         scale = self._scale(frame.shape[1])
         prev, self.prev = self.prev, gray
+        self.found = np.zeros(len(xyxy), dtype=bool)
         if prev is None:
             return xyxy, np.ones(len(xyxy), dtype=bool)
         if prev.shape != gray.shape:  # an image of another size: another scene
@@ -216,7 +219,7 @@ class FlowMotion:
         self.velocity.learn(ids, own, ok, unknown)
         # a box found only by the search says nothing of whether this frame follows the last:
         # on a frame of another scene some spot near a box often looks like it
-        followed = ok & ~found
+        self.found, followed = found, ok & ~found
         lost_ground = background < CUT_SHARE and (not len(ok) or followed.mean() < CUT_SHARE)
         self.lapse = not lost_ground and len(ok) >= FOLLOW_TRACKS and followed.mean() < FOLLOW_SHARE
         self.cut = lost_ground or self.lapse
@@ -249,8 +252,8 @@ class FlowMotion:
     def _flow(self, prev: np.ndarray, gray: np.ndarray, work: np.ndarray, prior: np.ndarray, unknown: np.ndarray,
               camera: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
         """Boxes (work pixels) moved from `prev` to `gray`, each searched for first at its
-        own motion `prior` and, where `unknown` and lost there, at `SEARCH` (`Velocities`), a
-        mask of those still seen, a mask of those found only at SEARCH, the camera motion and
+        own motion `prior` and, where `unknown` and lost there, by their image (`_search`), a
+        mask of those still seen, a mask of those found only so, the camera motion and
         the share of textured background points that followed (1 where too few have texture
         to tell), both measured on the background points unless the camera is given (then the
         share is 1). LK follows every point on its own, so a box moves the same whichever other
@@ -269,7 +272,7 @@ class FlowMotion:
         own, ok = self._shifts(start[len(bg):], fwd[len(bg):], good[len(bg):])
         lost, found = np.flatnonzero(unknown & ~ok), np.zeros(len(work), dtype=bool)
         if len(lost):
-            own[lost], found[lost] = self._search(prev, gray, work[lost], box_points.reshape(len(work), -1, 2)[lost])
+            own[lost], found[lost] = self._search(prev, gray, work[lost])
             ok |= found
         centres = self._centres(work)
         coast = self._carried(centres, camera) - centres + prior  # where a box the flow lost goes
@@ -297,18 +300,25 @@ class FlowMotion:
         disp[n_good == 0] = 0.0  # all-NaN rows: replaced by the caller's coast anyway
         return _median_of_valid(disp), n_good >= self.min_good
 
-    def _search(self, prev: np.ndarray, gray: np.ndarray, work: np.ndarray,
-                points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Boxes lost from "no motion", looked for at each of `SEARCH` (their longest side a
-        frame) in one LK call: the shift of the first the flow follows, and whether one did."""
-        side = (work[:, 2:] - work[:, :2]).max(1)
-        guesses = SEARCH[None, :, None] * side[:, None, None, None]  # (boxes, guesses, 1, 2)
-        start = np.broadcast_to(points[:, None], (len(work), len(SEARCH), *points.shape[1:])).reshape(-1, 2)
-        fwd, good, _ = self._follow(prev, gray, start, (points[:, None] + guesses).reshape(-1, 2))
-        own, ok = self._shifts(start, fwd, good)
-        own, ok = own.reshape(len(work), len(SEARCH), 2), ok.reshape(len(work), len(SEARCH))
-        first = ok.argmax(1)
-        return own[np.arange(len(work)), first], ok.any(1)
+    @staticmethod
+    def _search(prev: np.ndarray, gray: np.ndarray, work: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Boxes lost from "no motion", looked for by their image: each box of `prev` matched
+        (normalised cross-correlation) over `gray` up to SEARCH_REACH of its longest side away
+        on every side. The shift of the best match, and whether it scores SEARCH_MATCH."""
+        h, w = gray.shape[:2]
+        own, ok = np.zeros((len(work), 2), np.float32), np.zeros(len(work), dtype=bool)
+        for i, (x0, y0, x1, y1) in enumerate(np.round(work).astype(int)):
+            x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+            reach = round(SEARCH_REACH * max(x1 - x0, y1 - y0))
+            template = prev[y0:y1, x0:x1]
+            if min(template.shape[:2]) < 4 or template.std() < 1:  # too small or flat to tell
+                continue
+            wx0, wy0 = max(x0 - reach, 0), max(y0 - reach, 0)
+            score = cv2.matchTemplate(gray[wy0:min(y1 + reach, h), wx0:min(x1 + reach, w)], template,
+                                      cv2.TM_CCOEFF_NORMED)
+            _, best, _, (bx, by) = cv2.minMaxLoc(score)
+            own[i], ok[i] = (wx0 + bx - x0, wy0 + by - y0), best >= SEARCH_MATCH
+        return own, ok
 
     @staticmethod
     def _camera_motion(src: np.ndarray, dst: np.ndarray, good: np.ndarray) -> np.ndarray:
@@ -351,6 +361,7 @@ class OpenCVMotion:
     def __init__(self, kind: str) -> None:
         self.create = _OPENCV_TRACKERS[kind]
         self.trackers: dict[int, cv2.Tracker] = {}
+        self.found = np.zeros(0, dtype=bool)  # no search: every box is followed or lost
 
     def prepare(self, frame: np.ndarray) -> None:
         """Nothing: each tracker reads the frame itself."""
@@ -361,7 +372,7 @@ class OpenCVMotion:
     def advance(self, frame: np.ndarray, ids: np.ndarray, xyxy: np.ndarray,
                 prepared: object = None, forecast: object = None) -> tuple[np.ndarray, np.ndarray]:
         out = xyxy.copy()
-        ok = np.ones(len(ids), dtype=bool)
+        ok, self.found = np.ones(len(ids), dtype=bool), np.zeros(len(ids), dtype=bool)
         for i, tid in enumerate(ids):
             found, (x, y, w, h) = self.trackers[int(tid)].update(frame)
             ok[i] = found

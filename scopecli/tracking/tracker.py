@@ -33,7 +33,10 @@ quarters, a look at a tile of mostly parked cars ended it on synthetic time-laps
 between frames of video nearly every box carried one frame does (0.88 to 1.0, stale forced
 on the validation sequences). On scout's validation sequences and KIT MOS (budgets 0.05 to
 0.25) the lowest share over two looks is 0.44, on a 4K scene whose vehicles the detector
-finds least; on the time-lapse DJI_0005 it is 0 (0 of 4).
+finds least; on the time-lapse DJI_0005 it is 0 (0 of 4). A box the motion model found
+only by a search (a new track lost from "no motion", `motion.FlowMotion._search`) is judged
+where it was, and as not matched: in a time-lapse the search puts it on another car, and
+counted where it went it ended stale tracks early (synthetic time-lapse, AP@0.5 0.708 to 0.494).
 """
 
 from __future__ import annotations
@@ -69,30 +72,37 @@ class Tracker:
         self.tracks = Detections.empty()
         self.misses = np.zeros(0, dtype=np.int64)
         self.lost = np.zeros(0, dtype=np.int64)
+        self.searched = np.zeros(0, dtype=bool)  # boxes the motion model found by a search this frame
+        self.judged = np.zeros((0, 4), np.float32)  # the boxes as looks judge them (`advance`)
         self.next_id = 1
         self.cut = False  # the last frame advanced to did not follow the one before; every track ended
         self.stale = False  # boxes say nothing of where their vehicles are now: every frame is a cut
         self.checks: deque[tuple[int, int]] = deque(maxlen=STALE_LOOKS)  # a look's boxes held, matched
-        self.carried = np.zeros((0, 4), np.float32)  # at a stale cut, where the flow took the boxes
+        self.carried = self.judged, self.searched  # at a stale cut, where the flow took the boxes
         self.frame: np.ndarray | None = None
 
     def _keep(self, mask: np.ndarray) -> None:
         self.motion.forget(self.tracks.tracker_id[~mask])
         self.tracks, self.misses, self.lost = self.tracks[mask], self.misses[mask], self.lost[mask]
+        self.searched, self.judged = self.searched[mask], self.judged[mask]
 
     def advance(self, frame: np.ndarray, prepared: object = None, forecast: object = None) -> Detections:
         """Move all tracks to `frame`; end those lost or gone out of view. Returns live tracks.
         `prepared`: the motion model's `prepare(frame)`, if it was done ahead; `forecast`: what
         the job `forecast(frame)` gave, if one ran."""
         self.frame = frame
-        moved, seen = self.motion.advance(frame, self.tracks.tracker_id, self.tracks.xyxy, prepared, forecast)
+        before = self.tracks.xyxy
+        moved, seen = self.motion.advance(frame, self.tracks.tracker_id, before, prepared, forecast)
         self.tracks.xyxy = moved
         self.lost = np.where(seen, 0, self.lost + 1)
+        # a box found by a search did not follow its patch of ground: looks judge it where it was
+        self.searched = self.motion.found
+        self.judged = np.where(self.searched[:, None], before, moved)
         if self.motion.lapse:  # too far on: what looks said of the tracks before is past
             self.stale = True
             self.checks.clear()
         self.cut = self.motion.cut or self.stale
-        self.carried = moved if self.stale and not self.motion.cut else moved[:0]
+        self.carried = (self.judged, self.searched) if self.stale and not self.motion.cut else (moved[:0], self.searched[:0])
         if self.cut:  # another scene, or stale boxes: no box of the last frame says anything about it
             self._keep(np.zeros(len(self.tracks), dtype=bool))
         h, w = frame.shape[:2]
@@ -116,7 +126,7 @@ class Tracker:
         boxes). Returns the tracks, boxes clipped to the frame."""
         if detections is not None:
             # the boxes judged: at a cut, those the flow carried to it while stale (none at another scene)
-            self._check(self.carried if self.cut else self.tracks.xyxy, detections,
+            self._check(*(self.carried if self.cut else (self.judged, self.searched)), detections,
                         regions if tiles is None else tiles)
             self._associate(detections, regions)
         h, w = self.frame.shape[:2]
@@ -124,12 +134,14 @@ class Tracker:
         out.xyxy = boxes.clip_xyxy(out.xyxy, w, h)
         return out
 
-    def _check(self, xyxy: np.ndarray, dets: Detections, tiles: Sequence[Rect]) -> None:
-        """Count the boxes `xyxy` that the `tiles` looked at hold, and those a detection matches."""
+    def _check(self, xyxy: np.ndarray, searched: np.ndarray, dets: Detections, tiles: Sequence[Rect]) -> None:
+        """Count the boxes `xyxy` that the `tiles` looked at hold, and those a detection matches.
+        A box `searched` for did not follow its patch of ground and counts as unmatched: the
+        search puts it on whatever looks like its vehicle, in a time-lapse often another car."""
         held = self._inside(xyxy, tiles)
         if not held.any():
             return
-        b, _ = boxes.match(xyxy[held], dets.xyxy, self.match_iou)
+        b, _ = boxes.match(xyxy[held & ~searched], dets.xyxy, self.match_iou)
         self.checks.append((int(held.sum()), len(b)))
         seen, matched = np.sum(self.checks, axis=0)
         if seen >= STALE_TRACKS:  # stale below one share, held again only above a higher one
@@ -164,3 +176,5 @@ class Tracker:
         self.tracks = Detections.merge([self.tracks, new])
         self.misses = np.concatenate([self.misses, np.zeros(len(new), dtype=np.int64)])
         self.lost = np.concatenate([self.lost, np.zeros(len(new), dtype=np.int64)])
+        self.searched = np.concatenate([self.searched, np.zeros(len(new), dtype=bool)])
+        self.judged = np.concatenate([self.judged, new.xyxy])
