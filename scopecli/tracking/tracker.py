@@ -78,7 +78,7 @@ class Tracker:
         self.cut = False  # the last frame advanced to did not follow the one before; every track ended
         self.stale = False  # boxes say nothing of where their vehicles are now: every frame is a cut
         self.checks: deque[tuple[int, int]] = deque(maxlen=STALE_LOOKS)  # a look's boxes held, matched
-        self.carried = self.judged, self.searched  # at a stale cut, where the flow took the boxes
+        self.carried = self.judged, self.searched  # at a stale cut, the boxes as judged and those searched for
         self.frame: np.ndarray | None = None
 
     def _keep(self, mask: np.ndarray) -> None:
