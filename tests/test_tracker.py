@@ -12,7 +12,7 @@ from scopecli.data.datasets import open_dataset, read_yolo
 from scopecli.data.synth import ProceduralScene, write_video
 from scopecli.sources.frames import VideoSource
 from scopecli.tracking.motion import FlowMotion, OpenCVMotion
-from scopecli.tracking.tracker import Tracker
+from scopecli.tracking.tracker import FRESH, Tracker
 
 FRAMES, KEY_EVERY = 40, 8
 
@@ -339,6 +339,24 @@ class Scripted:
 
 
 FRAME = np.zeros((200, 300, 3), np.uint8)
+
+
+@pytest.mark.parametrize("frames, stale", [(2, True), (FRESH, True), (FRESH + 1, False)])
+def test_only_boxes_a_detection_set_lately_tell_a_look_the_tracks_are_stale(frames, stale):
+    """Boxes carried long since a detection set them drift off their vehicles in video too
+    (scout at 0.1 on its procedural validation scenes: a look found a vehicle under 0.94-1.0
+    of the boxes set within 30 frames, under 0.55 and 0.68 of those older than 60), so a look finding old boxes
+    empty says nothing of frames too far apart: four boxes found empty are stale after
+    FRESH frames, not after one more."""
+    t = Tracker(Scripted(), max_misses=5)
+    t.advance(FRAME)
+    four = np.array([[10, 10, 30, 30], [10, 60, 30, 80], [60, 10, 80, 30], [60, 60, 80, 80]], np.float32)
+    t.update(Detections(four, np.ones(4), np.zeros(4)), [(0, 0, 300, 200)])
+    for _ in range(frames):
+        t.advance(FRAME)
+        t.update(None)
+    t.update(Detections(np.array([[200, 150, 220, 170]], np.float32), np.ones(1), np.zeros(1)), [(0, 0, 150, 200)])
+    assert t.stale == stale
 
 
 @pytest.mark.parametrize("searched", [False, True])

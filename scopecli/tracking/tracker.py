@@ -37,6 +37,12 @@ finds least; on the time-lapse DJI_0005 it is 0 (0 of 4). A box the motion model
 only by a search (a new track lost from "no motion", `motion.FlowMotion._search`) is judged
 where it was, and as not matched: in a time-lapse the search puts it on another car, and
 counted where it went it ended stale tracks early (synthetic time-lapse, AP@0.5 0.708 to 0.494).
+Only boxes a detection set within FRESH frames are judged: carried longer, boxes drift off
+their vehicles in video too (scout at 0.1 on its procedural validation scenes: a look found a
+vehicle under 0.94-1.0 of the boxes set within 30 frames, under 0.55 and 0.68 of those set
+more than 60 frames before), and with the ideal detector on the held-out 4K scene at 0.1 calls
+a frame, four such boxes found empty beside two others made round-robin's tracks stale for
+119 of its 200 frames. The boxes checked at a stale cut were all set a frame before.
 """
 
 from __future__ import annotations
@@ -51,7 +57,7 @@ from scopecli.core.detections import Detections
 from scopecli.core.grid import Rect
 from scopecli.tracking.motion import MotionModel
 
-STALE_SHARE, HELD_SHARE, STALE_TRACKS, STALE_LOOKS = 0.25, 0.9, 4, 2
+STALE_SHARE, HELD_SHARE, STALE_TRACKS, STALE_LOOKS, FRESH = 0.25, 0.9, 4, 2, 30
 
 
 class Tracker:
@@ -72,6 +78,7 @@ class Tracker:
         self.tracks = Detections.empty()
         self.misses = np.zeros(0, dtype=np.int64)
         self.lost = np.zeros(0, dtype=np.int64)
+        self.since = np.zeros(0, dtype=np.int64)  # frames since a detection set each box
         self.searched = np.zeros(0, dtype=bool)  # boxes the motion model found by a search this frame
         self.judged = np.zeros((0, 4), np.float32)  # the boxes as looks judge them (`advance`)
         self.next_id = 1
@@ -84,7 +91,7 @@ class Tracker:
     def _keep(self, mask: np.ndarray) -> None:
         self.motion.forget(self.tracks.tracker_id[~mask])
         self.tracks, self.misses, self.lost = self.tracks[mask], self.misses[mask], self.lost[mask]
-        self.searched, self.judged = self.searched[mask], self.judged[mask]
+        self.since, self.searched, self.judged = self.since[mask], self.searched[mask], self.judged[mask]
 
     def advance(self, frame: np.ndarray, prepared: object = None, forecast: object = None) -> Detections:
         """Move all tracks to `frame`; end those lost or gone out of view. Returns live tracks.
@@ -95,6 +102,7 @@ class Tracker:
         moved, seen = self.motion.advance(frame, self.tracks.tracker_id, before, prepared, forecast)
         self.tracks.xyxy = moved
         self.lost = np.where(seen, 0, self.lost + 1)
+        self.since += 1
         # a box found by a search did not follow its patch of ground: looks judge it where it was
         self.searched = self.motion.found
         self.judged = np.where(self.searched[:, None], before, moved)
@@ -126,8 +134,10 @@ class Tracker:
         boxes). Returns the tracks, boxes clipped to the frame."""
         if detections is not None:
             # the boxes judged: at a cut, those the flow carried to it while stale (none at another scene)
-            self._check(*(self.carried if self.cut else (self.judged, self.searched)), detections,
-                        regions if tiles is None else tiles)
+            # boxes carried long since a detection set them drift off their vehicles in video too
+            boxes_, searched = self.carried if self.cut else (self.judged, self.searched)
+            fresh = slice(None) if self.cut else self.since <= FRESH
+            self._check(boxes_[fresh], searched[fresh], detections, regions if tiles is None else tiles)
             self._associate(detections, regions)
         h, w = self.frame.shape[:2]
         out = self.tracks[np.arange(len(self.tracks))]  # a copy: writers keep it after later updates
@@ -160,7 +170,7 @@ class Tracker:
         self.tracks.xyxy[t] = dets.xyxy[d]
         self.tracks.class_id[t] = dets.class_id[d]
         self.tracks.confidence[t] = dets.confidence[d]
-        self.misses[t], self.lost[t] = 0, 0
+        self.misses[t], self.lost[t], self.since[t] = 0, 0, 0
         self.motion.anchor(self.frame, self.tracks.tracker_id[t], dets.xyxy[d])
 
         seen = self._inside(self.tracks.xyxy, regions)
@@ -176,5 +186,6 @@ class Tracker:
         self.tracks = Detections.merge([self.tracks, new])
         self.misses = np.concatenate([self.misses, np.zeros(len(new), dtype=np.int64)])
         self.lost = np.concatenate([self.lost, np.zeros(len(new), dtype=np.int64)])
+        self.since = np.concatenate([self.since, np.zeros(len(new), dtype=np.int64)])
         self.searched = np.concatenate([self.searched, np.zeros(len(new), dtype=bool)])
         self.judged = np.concatenate([self.judged, new.xyxy])
