@@ -75,7 +75,7 @@ def policy_options(d: DetectorOptions, v: ViewOptions, tile: tuple[int, int], vi
 
 def tracker_of(o: TrackerOptions) -> Tracker:
     """A fresh tracker of these options (it holds one video's tracks)."""
-    return Tracker(make_motion(o.tracker), o.match_iou, o.max_misses, o.max_lost)
+    return Tracker(make_motion(o.tracker), o.match_iou, o.max_misses, o.max_lost, o.score_half_life)
 
 
 def view(policy: Policy, grid: tuple[int, int] = AUTO, overlap: float = 0.0, tile: tuple[int, int] = DETECTOR_INPUT,

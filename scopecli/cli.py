@@ -239,6 +239,9 @@ TRACKER_OPTIONS = [
                  help="Looks in a row that miss a track before it ends."),
     click.option("--max-lost", type=click.IntRange(0), default=Tracker.MAX_LOST, show_default=True,
                  help="Frames in a row the tracker may lose an object before its track ends."),
+    click.option("--score-half-life", type=click.FloatRange(0), default=Tracker.SCORE_HALF_LIFE, show_default=True,
+                 help="Frames over which a carried box's score halves since a detection last set it, so that the "
+                      "box files rank boxes as sure as they are (0: it keeps the detection's score)."),
 ]
 
 

@@ -83,6 +83,7 @@ class TrackerOptions:
     match_iou: float = Tracker.MATCH_IOU
     max_misses: int = Tracker.MAX_MISSES
     max_lost: int = Tracker.MAX_LOST
+    score_half_life: float = Tracker.SCORE_HALF_LIFE  # frames; 0: a carried box keeps its detection's score
 
 
 @dataclass(frozen=True)

@@ -7,6 +7,7 @@ from pathlib import Path
 import pytest
 
 from scopecli import cli
+from scopecli.api import tracker_of
 from scopecli.options import DetectOptions, DetectorOptions, OutputOptions, ViewOptions
 
 
@@ -53,3 +54,8 @@ def test_flat_has_one_value_per_option_of_every_stage():
     assert sorted(flat) == sorted(names) and len(names) == len(set(names))  # no name in two stages
     assert flat["outputs"] == OutputOptions().outputs
     assert DetectOptions.from_flat({k: v for k, v in flat.items() if k != "outputs"}) == DetectOptions()
+
+
+def test_the_score_half_life_reaches_the_tracker_from_the_command_line():
+    assert tracker_of(options_of([]).tracking).score_half_life == 120
+    assert tracker_of(options_of(["--score-half-life", "0"]).tracking).score_half_life == 0

@@ -427,6 +427,36 @@ def test_a_match_takes_the_detections_box_class_and_score_and_clears_its_misses(
     assert len(t.tracks) == 1  # one miss after the match: still there
 
 
+@pytest.mark.parametrize("half_life", [Tracker.SCORE_HALF_LIFE, 10.0, 0.0])
+def test_a_carried_box_reports_its_score_halved_every_half_life_until_a_detection_sets_it(half_life):
+    t = Tracker(Scripted(), score_half_life=half_life)
+    t.advance(FRAME)
+    scores = [t.update(Detections([[10, 10, 40, 40]], [0.8], [0]), []).confidence[0]]
+    for _ in range(30):
+        t.advance(FRAME)
+        scores.append(t.update(None).confidence[0])
+    t.advance(FRAME)
+    again = t.update(Detections([[10, 10, 40, 40]], [0.7], [0]), [(0, 0, 100, 100)])
+    expected = [0.8 * (0.5 ** (n / half_life) if half_life else 1.0) for n in range(31)]
+    np.testing.assert_allclose(scores, expected, rtol=1e-5)
+    assert again.confidence.tolist() == [pytest.approx(0.7)] and t.tracks.confidence.tolist() == [pytest.approx(0.7)]
+
+
+def test_carried_boxes_that_hold_their_vehicle_report_higher_scores_than_those_that_lost_it(clip):
+    # true boxes as detections every 20th frame, all scoring 1: between them boxes drift off
+    # their vehicles the longer they are carried, and their scores fall with the frames carried
+    path, truth = clip
+    tracker, held, scores = Tracker(FlowMotion(), score_half_life=20.0), [], []
+    for i, image in zip(range(FRAMES), VideoSource(path)):
+        tracker.advance(image)
+        out = tracker.update(truth_detections(truth[i]) if i % 20 == 0 else None, [(0, 0, 960, 540)] if i % 20 == 0 else [])
+        held += (boxes.iou(out.xyxy, truth[i].xyxy).max(1) >= 0.5).tolist()
+        scores += out.confidence.tolist()
+    held, scores = np.array(held), np.array(scores)
+    assert 0 < held.mean() < 1 and scores.max() == pytest.approx(1.0)
+    assert scores[held].mean() > scores[~held].mean()
+
+
 def test_a_detection_overlapping_a_track_by_the_match_threshold_joins_it():
     motion = Scripted()
     t = Tracker(motion, match_iou=0.5)

@@ -7,7 +7,8 @@ detection is the common case here (the policy skips most frames), so it is simpl
 
 Lifecycle, in source frames:
 - a detection that matches no track starts one with a new id;
-- a track matched by a detection takes the detection's box, class and score;
+- a track matched by a detection takes the detection's box, class and score; the score it
+  reports halves every `score_half_life` frames the flow carries it without one (below);
 - a track lying inside a region the detector just looked at, that no detection matched, is
   counted a miss; `max_misses` misses in a row end it (the detector should have seen it);
 - a track the motion model cannot see for `max_lost` frames in a row ends (tracker failure);
@@ -43,6 +44,16 @@ vehicle under 0.94-1.0 of the boxes set within 30 frames, under 0.55 and 0.68 of
 more than 60 frames before), and with the ideal detector on the held-out 4K scene at 0.1 calls
 a frame, four such boxes found empty beside two others made round-robin's tracks stale for
 119 of its 200 frames. The boxes checked at a stale cut were all set a frame before.
+
+Scores of carried boxes. A box the flow carried since a detection set it is less sure to lie
+on its vehicle the longer it was carried: under scout at 0.1 calls a frame on its training and
+validation sequences, of the boxes set 0-10 frames before 0.92 held a true vehicle (IoU >= 0.5),
+of those set 30-60 before 0.75, 60-90 before 0.59, 120 or more 0.33. The score a track reports
+is its detection's times 0.5 ** (frames since / SCORE_HALF_LIFE), so that the box files rank
+boxes as sure as they are; boxes, tracks and their life do not change. A half-life of 120
+frames was chosen on scout's validation sequences against 30, 60 and 240 (AP@0.5 pooled at
+0.05, 0.1 and 0.25 calls a frame, `scope eval --budgets`). Over parked cars (fly-overs) boxes
+hold for longer and the order of sureness counts less there (README, Trackers).
 """
 
 from __future__ import annotations
@@ -61,8 +72,8 @@ STALE_SHARE, HELD_SHARE, STALE_TRACKS, STALE_LOOKS, FRESH = 0.25, 0.9, 4, 2, 30
 
 
 class Tracker:
-    # defaults, here and for the command line's --match-iou, --max-misses and --max-lost
-    MATCH_IOU, MAX_MISSES, MAX_LOST = 0.3, 2, 30
+    # defaults, here and for the command line's --match-iou, --max-misses, --max-lost and --score-half-life
+    MATCH_IOU, MAX_MISSES, MAX_LOST, SCORE_HALF_LIFE = 0.3, 2, 30, 120.0
 
     def __init__(
         self,
@@ -70,10 +81,12 @@ class Tracker:
         match_iou: float = MATCH_IOU,
         max_misses: int = MAX_MISSES,
         max_lost: int = MAX_LOST,
+        score_half_life: float = SCORE_HALF_LIFE,
         seen_containment: float = 0.9,
     ) -> None:
         self.motion = motion
         self.match_iou, self.max_misses, self.max_lost = match_iou, max_misses, max_lost
+        self.score_half_life = score_half_life  # frames; 0: scores stay the detection's
         self.seen_containment = seen_containment
         self.tracks = Detections.empty()
         self.misses = np.zeros(0, dtype=np.int64)
@@ -131,7 +144,8 @@ class Tracker:
         """Associate this frame's detections (frame pixels) with the tracks; `regions` are the
         rectangles the detector looked at, `tiles` those of them it saw at its own scale (default:
         all; a whole frame shrunk into it misses small vehicles, so it tells nothing of stale
-        boxes). Returns the tracks, boxes clipped to the frame."""
+        boxes). Returns the tracks, boxes clipped to the frame, scores halved every
+        `score_half_life` frames since a detection set them."""
         if detections is not None:
             # the boxes judged: at a cut, those the flow carried to it while stale (none at another scene)
             # boxes carried long since a detection set them drift off their vehicles in video too
@@ -142,6 +156,8 @@ class Tracker:
         h, w = self.frame.shape[:2]
         out = self.tracks[np.arange(len(self.tracks))]  # a copy: writers keep it after later updates
         out.xyxy = boxes.clip_xyxy(out.xyxy, w, h)
+        if self.score_half_life > 0:
+            out.confidence = (out.confidence * 0.5 ** (self.since / self.score_half_life)).astype(np.float32)
         return out
 
     def _check(self, xyxy: np.ndarray, searched: np.ndarray, dets: Detections, tiles: Sequence[Rect]) -> None:
