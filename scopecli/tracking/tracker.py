@@ -53,7 +53,7 @@ is its detection's times 0.5 ** (frames since / SCORE_HALF_LIFE), so that the bo
 boxes as sure as they are; boxes, tracks and their life do not change. A half-life of 120
 frames was chosen on scout's validation sequences against 30, 60 and 240 (AP@0.5 pooled at
 0.05, 0.1 and 0.25 calls a frame, `scope eval --budgets`). Over parked cars (fly-overs) boxes
-hold for longer and the order of sureness counts less there (README, Trackers).
+hold far longer, and there it costs a little: up to 0.012 AP@0.5 (README, Trackers).
 """
 
 from __future__ import annotations
