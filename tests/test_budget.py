@@ -160,7 +160,7 @@ def test_the_default_on_a_real_time_lapse_scores_level_with_full_frame(tmp_path)
     assert rows["scout"]["cuts"] >= 20  # of 26: the first two frames follow, and the third is a cut of its own
 
 
-def test_the_default_on_real_fast_traffic_scores_within_a_hundredth_of_full_frame(tmp_path):
+def test_the_default_on_real_fast_traffic_scores_within_0_015_of_full_frame(tmp_path):
     """KIT MOS: one car in six moves 8 px a frame or more, many about their length. New tracks
     the flow loses are looked for by their image (`FlowMotion._search`), so the default's four
     frames between looks keep them: with 16 guesses for LK in its place the default scored
