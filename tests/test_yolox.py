@@ -163,11 +163,16 @@ def test_each_box_is_learnt_at_the_stride_that_suits_its_size():
 
 
 @pytest.mark.slow
+def small_scene(folder, frames: int):
+    """A few 320x256 frames of a rendered scene with ten vehicles of 16-30 px: data for a run of a few steps."""
+    write_visdrone(folder, "a", ProceduralScene(320, 256, 10, seed=4, size_range=(16, 30), roads=True,
+                                                frames_hint=frames), frames, video=False)
+    return folder
+
+
 def test_fine_tuning_from_coco_through_the_cli_exports_a_one_class_detector(tmp_path):
     pretrained = need(YOLOX)
-    data = tmp_path / "data"
-    write_visdrone(data, "a", ProceduralScene(320, 256, 10, seed=4, size_range=(16, 30), roads=True, frames_hint=3), 3,
-                   video=False)
+    data = small_scene(tmp_path / "data", 3)
     out = tmp_path / "run"
     result = CliRunner().invoke(main, ["train", "--target", "detector", "--arch", "yolox-nano", "--pretrained",
                                        str(pretrained), "--classes", "vehicle", "--data", str(data), "--output", str(out),
@@ -195,9 +200,7 @@ def test_distilling_through_the_cli_logs_what_matching_the_teacher_costs(tmp_pat
     from scopecli.core.shipped import shipped_model
     from scopecli.training.checkpoints import load_checkpoint
 
-    data = tmp_path / "data"
-    write_visdrone(data, "a", ProceduralScene(320, 256, 10, seed=4, size_range=(16, 30), roads=True, frames_hint=2), 2,
-                   video=False)
+    data = small_scene(tmp_path / "data", 2)
     out = tmp_path / "run"
     result = CliRunner().invoke(main, ["train", "--target", "detector", "--arch", "yolox-nano-relu", "--pretrained",
                                        str(shipped_model()), "--teacher", str(shipped_model()), "--classes", "vehicle",
@@ -260,3 +263,38 @@ def test_only_a_yolox_nano_detector_is_exported_for_another_input(tmp_path):
         out = tmp_path / "out.onnx"
         result = CliRunner().invoke(main, ["export-onnx", str(source), "-o", str(out), "--input-size", "320"])
         assert result.exit_code == 2 and why in result.output and not out.exists(), result.output
+
+
+def test_blend_mixes_the_last_epoch_with_the_start_and_keeps_the_mix_validation_prefers(tmp_path):
+    from scopecli.training.checkpoints import load_checkpoint
+    from scopecli.training.detector_net import build_detector
+
+    pretrained = need(YOLOX)
+    data = small_scene(tmp_path / "data", 2)
+    out = tmp_path / "run"
+    args = ["train", "--target", "detector", "--arch", "yolox-nano", "--pretrained", str(pretrained), "--classes",
+            "vehicle", "--data", str(data), "--output", str(out), "--epochs", "1", "--steps-per-epoch", "2", "--batch",
+            "2", "--view", "96", "--input-size", "160", "--lr", "1e-3", "-q"]
+    result = CliRunner().invoke(main, [*args, "--val", str(data), "--blend", "0.5"])
+    assert result.exit_code == 0, result.output
+    assert json.loads(result.stdout.strip().splitlines()[-1])["checkpoint"] == str(out / "checkpoints" / "blend.pt")
+    start = build_detector("yolox-nano", ("vehicle",), 0, pretrained).state_dict()
+    tuned = load_checkpoint(out / "checkpoints" / "epoch-0001.pt", "checkpoint", ("detector",))
+    mixed = load_checkpoint(out / "checkpoints" / "blend-0.5.pt", "checkpoint", ("detector",))
+    moved = [k for k in start if not torch.equal(start[k], tuned["model"][k])]
+    assert moved  # the epoch trained
+    for k in start:
+        torch.testing.assert_close(mixed["model"][k], (start[k] + tuned["model"][k]) / 2)
+    rows = [line.split(",") for line in (out / "blend.csv").read_text().split()[1:]]
+    scores = {float(share): float(ap) for share, ap, _ in rows}
+    assert scores == {1.0: tuned["validation"]["val_ap50"], 0.5: mixed["validation"]["val_ap50"]}
+    chosen = [float(share) for share, _, flag in rows if flag == "1"]
+    assert chosen == [max(scores, key=scores.get)]
+    kept = load_checkpoint(out / "checkpoints" / "blend.pt", "checkpoint", ("detector",))
+    assert kept.get("blend", 1.0) == chosen[0] and torch.equal(kept["model"][moved[0]],
+                                                               (mixed if chosen[0] == 0.5 else tuned)["model"][moved[0]])
+    assert json.loads((out / "last.json").read_text())["checkpoint"].endswith("epoch-0001.pt")  # resume goes on from it
+    for extra, why in ((["--blend", "0.5"], "give both"), (["--val", str(data), "--blend", "1.5"], "each in (0, 1)")):
+        refused = CliRunner().invoke(main, [*args[:-1], "--output", str(tmp_path / "bad"), *extra, "-q"])
+        assert refused.exit_code == 2 and why in refused.stderr and refused.stderr.count("\n") == 1
+        assert not (tmp_path / "bad").exists()

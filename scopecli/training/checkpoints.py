@@ -15,21 +15,23 @@ from scopecli.core.errors import ScopeError
 from scopecli.core.files import replacing
 
 
-def save_checkpoint(out: Path, name: str, ckpt: dict, progress: dict[str, int]) -> Path:
-    """Write `out/checkpoints/<name>.pt` under a temporary name, then point last.json at it."""
+def save_checkpoint(out: Path, name: str, ckpt: dict, progress: dict[str, int] | None) -> Path:
+    """Write `out/checkpoints/<name>.pt` under a temporary name, then point last.json at it
+    (unless `progress` is None: a checkpoint a run does not go on from)."""
     path = out / "checkpoints" / f"{name}.pt"
     path.parent.mkdir(parents=True, exist_ok=True)
     with replacing(path) as tmp:
         torch.save(ckpt, tmp)
-    (out / "last.json").write_text(json.dumps({"checkpoint": str(path), **progress}) + "\n")
+    if progress is not None:
+        (out / "last.json").write_text(json.dumps({"checkpoint": str(path), **progress}) + "\n")
     return path
 
 
-def keep_best(out: Path, path: Path, score: float, best: float) -> float:
-    """Copy the checkpoint at `path` to `out/checkpoints/best.pt` when its validation `score`
+def keep_best(out: Path, path: Path, score: float, best: float, name: str = "best.pt") -> float:
+    """Copy the checkpoint at `path` to `out/checkpoints/<name>` when its validation `score`
     beats `best` (the first of equals stays); returns the best score so far."""
     if score > best:
-        shutil.copyfile(path, out / "checkpoints" / "best.pt")
+        shutil.copyfile(path, out / "checkpoints" / name)
     return max(best, score)
 
 

@@ -10,7 +10,8 @@ ONNX file. Each box is learnt at the stride that suits its size (`level_of`); th
 whose centre lies near the centre of a box and inside it are its positives (FCOS centre
 sampling), and a box too small to hold one gets the nearest point. With `--teacher`, each
 step also matches a frozen detector's outputs on the same views (`distill_loss`). Writes
-`metrics.csv`, `training.png` and a checkpoint per epoch.
+`metrics.csv`, `training.png` and a checkpoint per epoch. With `--blend`, the last epoch's
+weights are then mixed with the start's (`blend`).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import math
+import shutil
 import tempfile
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -224,11 +226,13 @@ def _tensor(views: list[Labelled]) -> torch.Tensor:
 def train(cfg: DetectorConfig, quiet: bool = False) -> Path:
     """Train; returns the final checkpoint's path."""
     out = Path(cfg.output)
+    shares = blend_shares(cfg)
     torch.manual_seed(cfg.seed)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     classes = tuple(cfg.classes)
     model = build_detector(cfg.arch, classes, cfg.width, Path(cfg.pretrained) if cfg.pretrained else None)
+    start_weights = {k: v.detach().clone() for k, v in model.state_dict().items()}  # what --blend mixes back in
     teacher = load_teacher(Path(cfg.teacher), model) if cfg.teacher else None
     sequences = load(cfg.data, cfg.megapixels_per_sequence, classes)
     if not sequences:
@@ -307,17 +311,68 @@ def train(cfg: DetectorConfig, quiet: bool = False) -> Path:
             log.flush()
         bar.close()
     plot(metrics_file, out / "training.png")
+    if shares:
+        return blend(out, model, start_weights, path, shares, val, tile_of(cfg),
+                     lambda name, validation, share: _save(out, model, optimizer, schedule, cfg, cfg.epochs, wall, seen,
+                                                           best, validation, name, {"blend": share}))
     return path
 
 
+def blend_shares(cfg: DetectorConfig) -> list[float]:
+    """`--blend 0.25,0.5,0.75` as shares in (0, 1), checked before any work: a mix needs the
+    start it mixes in (`--pretrained`) and the frames that choose it (`--val`)."""
+    if not cfg.blend:
+        return []
+    try:
+        shares = [float(v) for v in cfg.blend.split(",") if v.strip()]
+    except ValueError:
+        shares = []
+    if not shares or not all(0 < v < 1 for v in shares):
+        raise ScopeError(f"--blend {cfg.blend}: comma-separated shares of the fine-tuned weights, each in (0, 1), "
+                         "e.g. 0.25,0.5,0.75")
+    if not cfg.pretrained or not cfg.val:
+        raise ScopeError("--blend mixes the fine-tuned weights with the --pretrained start's and chooses the mix on "
+                         "--val: give both")
+    return shares
+
+
+def blend(out: Path, model: torch.nn.Module, start: dict[str, torch.Tensor], last: Path, shares: list[float],
+          val: list[tuple[np.ndarray, FrameTruth]], tile: int, save) -> Path:
+    """WiSE-FT (Wortsman et al., 2022): the last epoch's weights w mixed with the start's w0 as
+    w0 + share x (w - w0), each mix scored on the validation frames like an epoch; the best,
+    the unmixed last epoch among them (the first of equals stays), copied to
+    checkpoints/blend.pt, the scores to blend.csv. A fine-tune and its start lie in one basin
+    of the loss (no ridge between them), so the mixes are working networks too, and a mix
+    keeps some of what the start knew and the fine-tune forgot. Measured on the shipped detector fine-tuned
+    with pasted vehicles and twice the thermal frames (README, "Detectors"): the last epoch
+    alone loses 3x vehicles (0.783 against 0.800) where the 0.75 mix keeps them (0.801) and
+    keeps most of the fine-tune's gain on half-size ones (0.818 against 0.822; the start
+    0.789). Its buses and whole frames of real 1080p footage were still lost, so it did
+    not ship."""
+    tuned = load_checkpoint(last, "checkpoint", ("detector",))
+    scores, paths = {1.0: tuned["validation"]["val_ap50"]}, {1.0: last}
+    for share in shares:
+        model.load_state_dict({k: torch.lerp(start[k], w, share) if w.is_floating_point() else w
+                               for k, w in tuned["model"].items()})
+        measured = validate(save(f"blend-{share:g}", None, share), val, tile)
+        paths[share], scores[share] = save(f"blend-{share:g}", measured, share), measured["val_ap50"]
+    chosen = max(scores, key=scores.get)
+    shutil.copyfile(paths[chosen], out / "checkpoints" / "blend.pt")
+    with open(out / "blend.csv", "w", newline="") as f:
+        csv.writer(f).writerows([("share", "val_ap50", "chosen"), *((s, scores[s], int(s == chosen)) for s in scores)])
+    return out / "checkpoints" / "blend.pt"
+
+
 def _save(out: Path, model: torch.nn.Module, optimizer, schedule, cfg: DetectorConfig, epoch: int, wall: float,
-          seen: dict[str, int], best: float, validation: dict | None = None) -> Path:
+          seen: dict[str, int], best: float, validation: dict | None = None, name: str = "",
+          extra: dict | None = None) -> Path:
+    """An epoch's checkpoint, which last.json points at; or, `name`d, another (a --blend mix)."""
     ckpt = {"kind": "detector", "model": model.state_dict(), "optimizer": optimizer.state_dict(),
             "schedule": schedule.state_dict(), "epoch": epoch, "wall": wall, **seen, "config": dataclasses.asdict(cfg),
             "best_val_ap50": best, "validation": validation or {},
             "arch": cfg.arch, "classes": list(model.classes), "width": cfg.width, "input_size": cfg.input_size,
-            "tile": tile_of(cfg), "date": time.strftime("%Y-%m-%d")}
-    return save_checkpoint(out, f"epoch-{epoch:04d}", ckpt, {"epoch": epoch})
+            "tile": tile_of(cfg), "date": time.strftime("%Y-%m-%d"), **(extra or {})}
+    return save_checkpoint(out, name or f"epoch-{epoch:04d}", ckpt, None if name else {"epoch": epoch})
 
 
 def plot(metrics: Path, target: Path) -> None:
