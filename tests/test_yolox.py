@@ -162,7 +162,6 @@ def test_each_box_is_learnt_at_the_stride_that_suits_its_size():
     assert set(strides[match == 0].tolist()) == {8.0} and set(strides[match == 1].tolist()) == {16.0}
 
 
-@pytest.mark.slow
 def small_scene(folder, frames: int):
     """A few 320x256 frames of a rendered scene with ten vehicles of 16-30 px: data for a run of a few steps."""
     write_visdrone(folder, "a", ProceduralScene(320, 256, 10, seed=4, size_range=(16, 30), roads=True,
@@ -170,6 +169,7 @@ def small_scene(folder, frames: int):
     return folder
 
 
+@pytest.mark.slow
 def test_fine_tuning_from_coco_through_the_cli_exports_a_one_class_detector(tmp_path):
     pretrained = need(YOLOX)
     data = small_scene(tmp_path / "data", 3)

@@ -27,11 +27,11 @@ def save_checkpoint(out: Path, name: str, ckpt: dict, progress: dict[str, int] |
     return path
 
 
-def keep_best(out: Path, path: Path, score: float, best: float, name: str = "best.pt") -> float:
-    """Copy the checkpoint at `path` to `out/checkpoints/<name>` when its validation `score`
+def keep_best(out: Path, path: Path, score: float, best: float) -> float:
+    """Copy the checkpoint at `path` to `out/checkpoints/best.pt` when its validation `score`
     beats `best` (the first of equals stays); returns the best score so far."""
     if score > best:
-        shutil.copyfile(path, out / "checkpoints" / name)
+        shutil.copyfile(path, out / "checkpoints" / "best.pt")
     return max(best, score)
 
 

@@ -107,8 +107,8 @@ class DetectorConfig:
     distill: float = _h("weight of matching --teacher, beside the loss on the labels", 1.0, least=0)
     blend: str = _h("shares of the fine-tuned weights, comma-separated (e.g. 0.25,0.5,0.75): after the last epoch, its "
                     "weights mixed with the --pretrained start's at each share, each scored on --val; the best of "
-                    "them and of the last epoch unmixed is written as checkpoints/blend.pt. A mix keeps what the "
-                    "start knew and the fine-tune forgot (weight-space ensembling, WiSE-FT)", "")
+                    "them and of the last epoch unmixed is written as checkpoints/blend.pt. A mix keeps some of what "
+                    "the start knew and the fine-tune forgot (weight-space ensembling, WiSE-FT)", "")
     batch: int = _h("views per optimiser step", 32, least=1)
     epochs: int = _h("number of epochs", 30, least=1)
     steps_per_epoch: int = _h("optimiser steps per epoch (views are drawn at random, so an epoch is a budget)", 100, least=1)

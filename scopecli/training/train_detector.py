@@ -224,7 +224,7 @@ def _tensor(views: list[Labelled]) -> torch.Tensor:
 
 
 def train(cfg: DetectorConfig, quiet: bool = False) -> Path:
-    """Train; returns the final checkpoint's path."""
+    """Train; returns the final checkpoint's path (with --blend, checkpoints/blend.pt)."""
     out = Path(cfg.output)
     shares = blend_shares(cfg)
     torch.manual_seed(cfg.seed)
@@ -343,12 +343,12 @@ def blend(out: Path, model: torch.nn.Module, start: dict[str, torch.Tensor], las
     the unmixed last epoch among them (the first of equals stays), copied to
     checkpoints/blend.pt, the scores to blend.csv. A fine-tune and its start lie in one basin
     of the loss (no ridge between them), so the mixes are working networks too, and a mix
-    keeps some of what the start knew and the fine-tune forgot. Measured on the shipped detector fine-tuned
-    with pasted vehicles and twice the thermal frames (README, "Detectors"): the last epoch
-    alone loses 3x vehicles (0.783 against 0.800) where the 0.75 mix keeps them (0.801) and
-    keeps most of the fine-tune's gain on half-size ones (0.818 against 0.822; the start
-    0.789). Its buses and whole frames of real 1080p footage were still lost, so it did
-    not ship."""
+    keeps some of what the start knew and the fine-tune forgot. Measured on the shipped
+    detector fine-tuned with pasted vehicles and twice the thermal frames (README,
+    "Detectors"): the last epoch alone loses 3x vehicles (0.783 against 0.800) where the
+    0.75 mix keeps them (0.801) and keeps most of the fine-tune's gain on half-size ones
+    (0.818 against 0.822; the start 0.789). Its buses and whole frames of real 1080p
+    footage were still lost, so it did not ship."""
     tuned = load_checkpoint(last, "checkpoint", ("detector",))
     scores, paths = {1.0: tuned["validation"]["val_ap50"]}, {1.0: last}
     for share in shares:
