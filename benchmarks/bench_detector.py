@@ -48,6 +48,7 @@ from scopecli.core.truth import FrameTruth
 from scopecli.data.datasets import open_dataset
 from scopecli.detectors.onnx import OnnxDetector
 from scopecli.evaluate.metrics import coco_ap, tiled_detections
+from scopecli.sources.frames import read_image
 from scopecli.training.augment import STREET_LIGHT_TINT, darken, view_matrix, warp_boxes
 
 REPO = Path(__file__).resolve().parents[1]
@@ -75,7 +76,7 @@ def load(folder: Path) -> Frames:
         for file, truth in zip(seq.frames.files, seq.truth):
             if folder.name == "stills" and not file.stem.startswith(STILLS):
                 continue
-            out.append((cv2.imread(str(file), cv2.IMREAD_COLOR), truth))
+            out.append((read_image(file), truth))
     return out
 
 

@@ -302,7 +302,8 @@ def _unused_policy_model(v: ViewOptions, learned: bool) -> None:
 def detect(ctx: click.Context, inputs: tuple[str, ...], output: Path, quiet: bool, **o: object) -> None:
     """Track objects in aerial videos or image-sequence folders.
 
-    INPUTS are video files, image folders, globs, stream URLs (rtsp, rtmp, http(s), udp, srt),
+    INPUTS are video files, image folders, images (a still is one frame; 16-bit and float
+    thermal frames are stretched to 8 bits), globs, stream URLs (rtsp, rtmp, http(s), udp, srt),
     camera:N, or - to read them from stdin (one a line; # starts a comment line). Per input,
     OUTPUT gets MOT, VisDrone and COCO box files, an annotated video and a summary; stdout
     gets one JSON line per input. Exit code 0: all inputs done; 1: some failed; 2: bad usage;

@@ -120,6 +120,20 @@ def test_grayscale_inputs_are_read_as_colour(tmp_path, detector):
     assert [r["frames"] for r in records(result)] == [3, 12]
 
 
+def test_an_image_file_is_an_input_of_one_frame_named_after_it(tmp_path, detector):
+    still, deep = tmp_path / "still.jpg", tmp_path / "thermal.tif"
+    cv2.imwrite(str(still), np.full((240, 320, 3), 90, np.uint8))
+    cv2.imwrite(str(deep), np.tile(np.linspace(20, 30, 320, dtype=np.float32), (240, 1)))
+    (tmp_path / "broken.png").write_bytes(b"\x89PNG not really")
+    out = tmp_path / "out"
+    result = run([still, deep, tmp_path / "broken.png", "-o", out, "--policy", "full-frame"], detector)
+    assert result.exit_code == 1
+    assert [(r["status"], r.get("frames")) for r in records(result)] == [("ok", 1), ("ok", 1), ("failed", None)]
+    assert error_lines(result) == [f"scope: {tmp_path / 'broken.png'}: not a readable image"]
+    assert [len(json.loads((out / f"{n}.coco.json").read_text())["annotations"]) for n in ("still", "thermal")] == [1, 1]
+    assert sorted(p.name for p in out.iterdir() if p.name.startswith("broken")) == []
+
+
 def test_image_folder_with_mixed_sizes_names_the_odd_file(tmp_path, detector):
     seq = tmp_path / "seq"
     seq.mkdir()

@@ -27,9 +27,9 @@ import cv2
 import numpy as np
 
 from scopecli.core import boxes
-from scopecli.core.errors import ScopeError
 from scopecli.core.files import publish, temporary_name
 from scopecli.core.truth import FrameTruth, Labelled
+from scopecli.sources.frames import read_image
 from scopecli.writers.encoder import Encoding, Mp4Encoder
 from scopecli.writers.visdrone import VISDRONE_CATEGORIES, VISDRONE_OTHERS
 
@@ -398,9 +398,7 @@ def fly_over_photo(background: Path, labels: Path | None, names: Path | None, wi
     or to run `scope detect` on, not one to score."""
     from scopecli.data.datasets import find_names, read_labels_file
 
-    image = cv2.imread(str(background), cv2.IMREAD_COLOR)
-    if image is None:
-        raise ScopeError(f"{background}: not a readable image")
+    image = read_image(background)
     if labels is None:
         return FlyOver(image, np.zeros((0, 4)), [], width, height, seed, frames, altitude_change, roll)
     class_names = [n.strip() for n in names.read_text().splitlines() if n.strip()] if names else find_names(labels.parent)

@@ -29,6 +29,9 @@ from scopecli.core.errors import DecodeError, ScopeError
 VIDEO_SUFFIXES = {".mp4", ".avi", ".mov", ".mkv", ".m4v", ".mpg", ".mpeg", ".webm", ".ts"}
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
 DEFAULT_FPS = 30.0
+# a grey frame of more than 8 bits: these percentiles become these 8-bit levels (`to_8bit`),
+# those of the HIT-UAV thermal frames the shipped detector was trained on (medians per frame)
+STRETCH, LEVELS = (1.0, 99.0), (43.0, 196.5)
 # what FFmpeg opens as a network input; "camera:N" is an OpenCV camera
 STREAM_SCHEMES = ("rtsp", "rtsps", "rtmp", "rtmps", "http", "https", "udp", "tcp", "srt", "rtp")
 STREAM_TIMEOUT = 10.0  # seconds to connect, and to wait for data, before a stream counts as lost
@@ -44,6 +47,32 @@ def as_bgr(frame: np.ndarray) -> np.ndarray:
     if frame.shape[2] == 4:
         return cv2.cvtColor(frame, cv2.COLOR_BGRA2BGR)
     return frame
+
+
+def to_8bit(image: np.ndarray, stretch: tuple[float, float] = STRETCH,
+            levels: tuple[float, float] = LEVELS) -> np.ndarray:
+    """A grey frame of more than 8 bits (a radiometric thermal camera's 16-bit counts, or its
+    temperatures as float) to 8 bits, the way the camera's gain makes its own 8-bit video: the
+    frame's `stretch` percentiles become `levels`, linearly, frame by frame. Cut to its top
+    byte instead (OpenCV's 16 to 8 bit read), a scene spanning a few hundred counts of the
+    16-bit range is one flat grey, and the detector finds nothing in it."""
+    values = image[::4, ::4].astype(np.float32)  # a sample is enough for percentiles
+    values = values[np.isfinite(values)]
+    lo, hi = np.percentile(values, stretch) if values.size else (0.0, 1.0)
+    scale = (levels[1] - levels[0]) / max(float(hi - lo), 1e-6)
+    out = (image.astype(np.float32) - lo) * scale + levels[0] + 0.5
+    return np.clip(np.nan_to_num(out), 0, 255).astype(np.uint8)
+
+
+def read_image(file: Path) -> np.ndarray:
+    """An image file as 8-bit BGR, the way every stage reads frames. Grey frames of more than
+    8 bits go through `to_8bit`; 16-bit colour (full-range linear) keeps its top byte."""
+    image = cv2.imread(str(file), cv2.IMREAD_ANYDEPTH | cv2.IMREAD_ANYCOLOR)
+    if image is None or image.size == 0:
+        raise ScopeError(f"{file}: not a readable image")
+    if image.dtype != np.uint8:
+        image = (image >> 8).astype(np.uint8) if image.ndim == 3 and image.dtype == np.uint16 else to_8bit(image)
+    return as_bgr(image)
 
 
 def is_stream(text: str) -> bool:
@@ -236,27 +265,22 @@ class CameraSource(FrameSource):
 
 
 class ImageFolderSource(FrameSource):
-    """A folder of frames (VisDrone `sequences/<seq>/0000001.jpg`), in file-name order."""
+    """A folder of frames (VisDrone `sequences/<seq>/0000001.jpg`), in file-name order, or one
+    image file: a still is a sequence of one frame."""
 
     def __init__(self, path: Path, fps: float = DEFAULT_FPS) -> None:
         self.path, self.fps = path, fps
-        self.files = sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        self.files = [path] if path.is_file() else sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
         if not self.files:
             raise ScopeError(f"{path}: folder holds no images ({', '.join(sorted(IMAGE_SUFFIXES))})")
-        first = self._read(self.files[0])
+        first = read_image(self.files[0])
         self.height, self.width = first.shape[:2]
         self.count = len(self.files)
-
-    def _read(self, file: Path) -> np.ndarray:
-        image = cv2.imread(str(file), cv2.IMREAD_COLOR)
-        if image is None:
-            raise ScopeError(f"{file}: not a readable image")
-        return image
 
     def __iter__(self) -> Iterator[np.ndarray]:
         for file in self.files[self.first:self.stop]:
             try:
-                image = self._read(file)
+                image = read_image(file)
             except ScopeError as exc:
                 raise DecodeError(str(exc)) from None
             if image.shape[:2] != (self.height, self.width):
@@ -335,7 +359,7 @@ def source_name(path: Path | str) -> str:
 
 
 def open_source(path: str | Path, fps: float | None = None, reconnect: int = 0) -> FrameSource:
-    """The source for an input: `camera:N`, a stream URL, a folder of frames, or a video."""
+    """The source for an input: `camera:N`, a stream URL, a folder of frames, an image, or a video."""
     if isinstance(path, str) and (index := camera_index(path)) is not None:
         return CameraSource(index, fps)
     if isinstance(path, str) and is_stream(path):
@@ -346,7 +370,7 @@ def open_source(path: str | Path, fps: float | None = None, reconnect: int = 0) 
     path = Path(path)
     if not path.exists():
         raise ScopeError(f"{path}: no such file or folder")
-    if path.is_dir():
+    if path.is_dir() or path.suffix.lower() in IMAGE_SUFFIXES:
         return ImageFolderSource(path, fps or DEFAULT_FPS)
     source = VideoSource(path)
     if fps:

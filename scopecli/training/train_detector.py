@@ -25,7 +25,6 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 from torch.nn import functional as F
@@ -34,6 +33,7 @@ from tqdm import tqdm
 from scopecli.core.errors import ScopeError
 from scopecli.core.truth import FrameTruth, Labelled
 from scopecli.data.datasets import open_dataset
+from scopecli.sources.frames import read_image
 from scopecli.training.augment import Cutout, cut_vehicles, random_view
 from scopecli.training.checkpoints import keep_best, load_checkpoint, metrics_and_pyplot, save_checkpoint
 from scopecli.training.detector_net import build_detector, load_teacher
@@ -71,9 +71,7 @@ def load(data: tuple[str, ...], megapixels: float, classes: tuple[str, ...]) -> 
             picks = np.unique(np.linspace(0, len(seq.truth) - 1, count).round().astype(int))
             frames = []
             for i in picks:
-                image = cv2.imread(str(seq.frames.files[i]), cv2.IMREAD_COLOR)
-                if image is None:
-                    raise ScopeError(f"{seq.frames.files[i]}: not a readable image")
+                image = read_image(seq.frames.files[i])
                 t = seq.truth[i]
                 ids = np.array([class_of(str(c), classes) for c in t.category], np.int64)
                 vehicle = ids != IGNORE

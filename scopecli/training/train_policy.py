@@ -23,7 +23,6 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import cv2
 import gymnasium as gym
 import numpy as np
 import torch
@@ -36,6 +35,7 @@ from scopecli.core.shipped import TRUNK, shipped_model
 from scopecli.data.datasets import open_dataset
 from scopecli.data.ideal import SizeRecall, tile_counts
 from scopecli.policies import observation
+from scopecli.sources.frames import read_image
 from scopecli.training.checkpoints import keep_best, load_checkpoint, metrics_and_pyplot, save_checkpoint
 from scopecli.training.env import ScopeEnv, build_stages
 from scopecli.training.hyperparameters import TrainConfig
@@ -72,7 +72,7 @@ def zoom_recall(choice: str, seqs: list) -> SizeRecall | None:
     truth, found, scales = [], [], []
     for seq in seqs:
         for i in np.unique(np.linspace(0, len(seq.truth) - 1, ZOOM_RECALL_FRAMES).round().astype(int)):
-            image = cv2.imread(str(seq.frames.files[i]), cv2.IMREAD_COLOR)
+            image = read_image(seq.frames.files[i])
             grid = GridSpec(tile=detector.tile).build(image.shape[1], image.shape[0], seq.name, check=False)
             truth.append(seq.truth[i])
             found += tiled_detections(detector, [image], detector.tile)

@@ -26,7 +26,6 @@ import json
 import time
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 from scipy.linalg import block_diag
@@ -48,6 +47,7 @@ from scopecli.policies.floor import Floor
 from scopecli.policies.observation import Glance
 from scopecli.policies.registry import make_policy
 from scopecli.policies.scout import FEATURES, ScoutModel, ScoutPolicy, TileFeatures
+from scopecli.sources.frames import read_image
 from scopecli.tracking.motion import FlowMotion
 from scopecli.tracking.tracker import Tracker
 from scopecli.training.hyperparameters import ScoutConfig
@@ -74,7 +74,7 @@ class RealZooms:
         missing = [j for j, k in enumerate(ks) if (index, k) not in self.found]
         if missing:
             if crops is None:
-                image = cv2.imread(str(self.files[index]), cv2.IMREAD_COLOR)
+                image = read_image(self.files[index])
                 crops = [image[y0:y1, x0:x1] for x0, y0, x1, y1 in (region(grid, k) for k in ks)]
             for j, found in zip(missing, self.detector([crops[j] for j in missing])):
                 x0, y0, _, _ = region(grid, ks[j])
