@@ -12,7 +12,7 @@ from conftest import SHARED, need
 
 from scopecli.cli import main
 from scopecli.core.errors import ScopeError
-from scopecli.sources.frames import LEVELS, STRETCH, ImageFolderSource, read_image, to_8bit
+from scopecli.sources.frames import LEVELS, STRETCH, ImageFolderSource, open_source, read_image, to_8bit
 
 
 def counts(grey: np.ndarray, base: float = 30000, span: float = 600, hot: bool = True) -> np.ndarray:
@@ -79,3 +79,25 @@ def test_a_folder_of_16_bit_thermal_frames_scores_near_its_8_bit_frames(tmp_path
         assert result.exit_code == 0, result.output
         ap[name] = json.loads((out / "eval.json").read_text())["pipeline"][0]["AP50"]
     assert ap["top-byte"] < 0.05 and ap["deep"] >= ap["eight"] - 0.05 and ap["eight"] > 0.5, ap
+
+
+def test_a_16_bit_grey_video_is_stretched_as_its_frames_would_be_as_files(tmp_path):
+    """FFV1 keeps a thermal camera's 16-bit grey (gray16le): decoded to BGR by FFmpeg it keeps
+    the top byte, one flat grey; the source stretches each frame as `read_image` stretches the
+    same counts saved as a 16-bit PNG, pixel for pixel."""
+    import av
+
+    ramp = np.tile(np.arange(256, dtype=np.uint8), (64, 1))
+    frames = [counts(np.roll(ramp, 8 * i, axis=1)) for i in range(3)]
+    with av.open(str(tmp_path / "thermal.mkv"), "w") as out:
+        stream = out.add_stream("ffv1", rate=25)
+        stream.width, stream.height, stream.pix_fmt = 256, 64, "gray16le"
+        for f in frames:
+            out.mux(stream.encode(av.VideoFrame.from_ndarray(f, format="gray16le")))
+        out.mux(stream.encode())
+    decoded = list(open_source(tmp_path / "thermal.mkv"))
+    assert len(decoded) == 3
+    for i, (f, got) in enumerate(zip(frames, decoded)):
+        cv2.imwrite(str(tmp_path / f"{i}.png"), f)
+        np.testing.assert_array_equal(got, read_image(tmp_path / f"{i}.png"))
+    assert np.diff(np.percentile(decoded[0], STRETCH))[0] > 100

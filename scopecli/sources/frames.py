@@ -183,9 +183,12 @@ class VideoSource(FrameSource):
         with container:
             stream = container.streams.video[0]
             stream.thread_type = "AUTO"  # decode on every core, frames still in order
+            # grey of more than 8 bits (FFV1 or raw gray16 from a thermal camera): its top byte
+            # is one flat grey, so it is stretched as a deep image file is (`to_8bit`)
+            deep = (stream.codec_context.pix_fmt or "").startswith("gray") and stream.codec_context.pix_fmt != "gray"
             for i, frame in enumerate(container.decode(stream)):
                 if i >= skip:
-                    yield frame.to_ndarray(format="bgr24")
+                    yield as_bgr(to_8bit(frame.to_ndarray(format="gray16le"))) if deep else frame.to_ndarray(format="bgr24")
 
     def __iter__(self) -> Iterator[np.ndarray]:
         done, dropped, tries = 0, 0, 0  # frames given, frames a live part dropped, reconnects in a row
