@@ -20,7 +20,9 @@ Sweeps, on the RGB sets (MunichStreet02 and DJI-00760), tiles, AP@0.5:
 - light: grey, dark (a night-like gamma and gain) and dark under street light (orange).
 "worst / upright" is the worst rotation or scale cell against the 0 degree, 1x figure.
 Real viewpoints and night: HIT-UAV val by light (day, night) and camera pitch off the horizon
-(30-40, 50-60, 70-90 degrees; 90 is straight down), read off its file names.
+(30-40, 50-60, 70-90 degrees; 90 is straight down), read off its file names; and in the
+palettes a thermal camera records besides white-hot grey: black-hot, and false colour
+(OpenCV's inferno, hot and jet maps for the ironbow and rainbow ones).
 
 Cost: median ms of a whole call (resize, network, decoding, NMS) on one core, the detectors
 interleaved tile by tile, and per frame at the default schedule's detector budget
@@ -65,6 +67,10 @@ STILLS = ("DJI_0019", "DJI_0020")  # the stills held out; DJI_0010 and DJI_0012 
 YOLOX = SHARED / "models" / "yolox_nano" / "yolox_nano.onnx"
 ROTATIONS, SCALES, TILTS = (0, 30, 45, 60, 90), (0.5, 0.75, 1.0, 1.5, 2.0, 3.0), (30, 45, 60)
 LIGHTS = ("grey", "dark", "street light")
+# thermal cameras record white-hot grey (HIT-UAV's), black-hot, or a false-colour palette;
+# OpenCV's colour maps stand in for the ironbow and rainbow ones
+PALETTES = {"white-hot": None, "black-hot": -1, "inferno": cv2.COLORMAP_INFERNO, "hot": cv2.COLORMAP_HOT,
+            "jet": cv2.COLORMAP_JET}
 CLASSES = ("car", "minibus", "van", "bus", "truck", "other_vehicle")
 
 Frames = list[tuple[np.ndarray, FrameTruth]]
@@ -123,6 +129,13 @@ def lit(image: np.ndarray, kind: str) -> np.ndarray:
     return dark if kind == "dark" else np.clip(dark * STREET_LIGHT_TINT, 0, 255).astype(np.uint8)
 
 
+def in_palette(image: np.ndarray, palette: int | None) -> np.ndarray:
+    """A white-hot thermal frame as a camera set to another palette records it."""
+    if palette is None:
+        return image
+    return 255 - image if palette == -1 else cv2.applyColorMap(image[..., 0], palette)
+
+
 def of_class(truth: FrameTruth, name: str) -> FrameTruth:
     """The boxes labelled `name`; every other box an ignore region."""
     mine = np.array([str(c).lower() == name for c in truth.category], bool)
@@ -162,6 +175,8 @@ def evaluate(name: str, detector: OnnxDetector, sets: dict[str, Frames], views: 
         found = tiled_detections(detector, [i for i, _ in frames], detector.tile)
         if set_name == THERMAL:
             row["views"] = {v: round(ap50([truth[i] for i in at], [found[i] for i in at]), 4) for v, at in views.items()}
+            row["palettes"] = {k: round(tiles_ap(detector, [(in_palette(i, p), t) for i, t in frames]), 4)
+                               for k, p in PALETTES.items()}
         whole = [detector([i])[0] for i, _ in frames]
         present = [c for c in CLASSES if any(str(x).lower() == c for t in truth for x in t.category)]
         row["sets"][set_name] = {
@@ -222,6 +237,10 @@ def main() -> None:
     print("|---|" + "---|" * len(views))
     for r in rows:
         print(f"| {r['detector']} | " + " | ".join(f"{ap:.3f}" for ap in r["views"].values()) + " |")
+    print(f"\n{THERMAL} in other thermal palettes (tiles, AP@0.5)\n")
+    print("| detector | " + " | ".join(PALETTES) + " |\n|---|" + "---|" * len(PALETTES))
+    for r in rows:
+        print(f"| {r['detector']} | " + " | ".join(f"{ap:.3f}" for ap in r["palettes"].values()) + " |")
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1) + "\n")
 

@@ -185,7 +185,8 @@ class VideoSource(FrameSource):
             stream.thread_type = "AUTO"  # decode on every core, frames still in order
             # grey of more than 8 bits (FFV1 or raw gray16 from a thermal camera): its top byte
             # is one flat grey, so it is stretched as a deep image file is (`to_8bit`)
-            deep = (stream.codec_context.pix_fmt or "").startswith("gray") and stream.codec_context.pix_fmt != "gray"
+            pixels = stream.codec_context.pix_fmt or ""
+            deep = pixels.startswith("gray") and pixels != "gray"
             for i, frame in enumerate(container.decode(stream)):
                 if i >= skip:
                     yield as_bgr(to_8bit(frame.to_ndarray(format="gray16le"))) if deep else frame.to_ndarray(format="bgr24")
