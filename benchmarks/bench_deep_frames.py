@@ -52,11 +52,12 @@ def radiometric(grey: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray,
     return np.clip(counts, 0, 65535).astype(np.uint16), shown
 
 
-def frames(folder: str, validation: bool):
-    """(file, truth) of the HIT-UAV frames of `folder` in (or out of) the validation split."""
+def frames(folder: str, validation: bool | None = None):
+    """(file, truth) of the HIT-UAV frames of `folder`: all, or those in (or out of) the
+    validation split."""
     for seq in open_dataset(HIT_UAV / folder):
         for file, t in zip(seq.frames.files, seq.truth):
-            if (VALIDATION in file.name) == validation:
+            if validation is None or (VALIDATION in file.name) == validation:
                 yield file, t
 
 
@@ -75,7 +76,7 @@ def main() -> None:
         levels = training_levels(pair)
         mappings[f"16-bit, percentiles {pair[0]:g}-{pair[1]:g} to {levels[0]:g}-{levels[1]:g}"] = (pair, levels)
     detector = OnnxDetector(shipped_model(), conf=0.01)
-    sets = {"validation (HIT-UAV train, 110 m)": ("train", True), "held out (HIT-UAV val)": ("val", False)}
+    sets = {"validation (HIT-UAV train, 110 m)": ("train", True), "held out (HIT-UAV val)": ("val", None)}
     rows: dict[str, dict[str, float]] = {}
     rng = np.random.default_rng(args.seed)
     with tempfile.TemporaryDirectory() as tmp:
