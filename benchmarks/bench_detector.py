@@ -22,7 +22,8 @@ Sweeps, on the RGB sets (MunichStreet02 and DJI-00760), tiles, AP@0.5:
 Real viewpoints and night: HIT-UAV val by light (day, night) and camera pitch off the horizon
 (30-40, 50-60, 70-90 degrees; 90 is straight down), read off its file names; and in the
 palettes a thermal camera records besides white-hot grey: black-hot, and false colour
-(OpenCV's inferno, hot and jet maps for the ironbow and rainbow ones).
+(OpenCV's inferno and hot maps for the ironbow ones, jet and turbo for the rainbow ones), as
+recorded and as `scope detect --palette` reads them back.
 
 Cost: median ms of a whole call (resize, network, decoding, NMS) on one core, the detectors
 interleaved tile by tile, and per frame at the default schedule's detector budget
@@ -51,6 +52,7 @@ from scopecli.data.datasets import open_dataset
 from scopecli.detectors.onnx import OnnxDetector
 from scopecli.evaluate.metrics import coco_ap, tiled_detections
 from scopecli.sources.frames import read_image
+from scopecli.sources.palettes import reader
 from scopecli.training.augment import STREET_LIGHT_TINT, darken, view_matrix, warp_boxes
 
 REPO = Path(__file__).resolve().parents[1]
@@ -68,9 +70,11 @@ YOLOX = SHARED / "models" / "yolox_nano" / "yolox_nano.onnx"
 ROTATIONS, SCALES, TILTS = (0, 30, 45, 60, 90), (0.5, 0.75, 1.0, 1.5, 2.0, 3.0), (30, 45, 60)
 LIGHTS = ("grey", "dark", "street light")
 # thermal cameras record white-hot grey (HIT-UAV's), black-hot, or a false-colour palette;
-# OpenCV's colour maps stand in for the ironbow and rainbow ones
-PALETTES = {"white-hot": None, "black-hot": -1, "inferno": cv2.COLORMAP_INFERNO, "hot": cv2.COLORMAP_HOT,
-            "jet": cv2.COLORMAP_JET}
+# OpenCV's colour maps stand in for the ironbow and rainbow ones: each with the `--palette`
+# that reads it back (`sources.palettes`)
+PALETTES = {"white-hot": (None, "none"), "black-hot": (-1, "black-hot"), "inferno": (cv2.COLORMAP_INFERNO, "ironbow"),
+            "hot": (cv2.COLORMAP_HOT, "ironbow"), "jet": (cv2.COLORMAP_JET, "rainbow"),
+            "turbo": (cv2.COLORMAP_TURBO, "rainbow")}
 CLASSES = ("car", "minibus", "van", "bus", "truck", "other_vehicle")
 
 Frames = list[tuple[np.ndarray, FrameTruth]]
@@ -175,8 +179,12 @@ def evaluate(name: str, detector: OnnxDetector, sets: dict[str, Frames], views: 
         found = tiled_detections(detector, [i for i, _ in frames], detector.tile)
         if set_name == THERMAL:
             row["views"] = {v: round(ap50([truth[i] for i in at], [found[i] for i in at]), 4) for v, at in views.items()}
-            row["palettes"] = {k: round(tiles_ap(detector, [(in_palette(i, p), t) for i, t in frames]), 4)
-                               for k, p in PALETTES.items()}
+            row["palettes"] = {}
+            for k, (colour_map, palette) in PALETTES.items():
+                recorded = [(in_palette(i, colour_map), t) for i, t in frames]
+                read = reader(palette) or (lambda image: image)
+                row["palettes"][k] = [round(tiles_ap(detector, recorded), 4),
+                                      round(tiles_ap(detector, [(read(i), t) for i, t in recorded]), 4)]
         whole = [detector([i])[0] for i, _ in frames]
         present = [c for c in CLASSES if any(str(x).lower() == c for t in truth for x in t.category)]
         row["sets"][set_name] = {
@@ -237,10 +245,11 @@ def main() -> None:
     print("|---|" + "---|" * len(views))
     for r in rows:
         print(f"| {r['detector']} | " + " | ".join(f"{ap:.3f}" for ap in r["views"].values()) + " |")
-    print(f"\n{THERMAL} in other thermal palettes (tiles, AP@0.5)\n")
-    print("| detector | " + " | ".join(PALETTES) + " |\n|---|" + "---|" * len(PALETTES))
+    print(f"\n{THERMAL} in other thermal palettes (tiles, AP@0.5: as recorded / read back by --palette)\n")
+    print("| detector | " + " | ".join(f"{k} (--palette {p})" for k, (_, p) in PALETTES.items()) + " |\n|---|"
+          + "---|" * len(PALETTES))
     for r in rows:
-        print(f"| {r['detector']} | " + " | ".join(f"{ap:.3f}" for ap in r["palettes"].values()) + " |")
+        print(f"| {r['detector']} | " + " | ".join(f"{a:.3f} / {b:.3f}" for a, b in r["palettes"].values()) + " |")
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1) + "\n")
 

@@ -37,6 +37,7 @@ from scopecli.policies.base import Policy
 from scopecli.policies.registry import make_policy
 from scopecli.policies.scopenet import policy_threads
 from scopecli.sources.frames import ArraySource, frame_span, open_source
+from scopecli.sources.palettes import NONE
 from scopecli.tracking.motion import make_motion
 from scopecli.tracking.tracker import Tracker
 
@@ -108,7 +109,7 @@ def track(source: str | Path | Iterable[np.ndarray], *, detector: str | Path | O
           overlap: float = 0.0, max_look_gap: int | None = None, budget: float | None = None,
           policy_model: str | Path | None = None,
           fps: float | None = None, start: float = 0.0, end: float | None = None, max_frames: int | None = None,
-          reconnect: int = 3, options: DetectOptions | None = None) -> Iterator[FrameResult]:
+          reconnect: int = 3, palette: str = NONE, options: DetectOptions | None = None) -> Iterator[FrameResult]:
     """Track the objects of a video, image folder, stream URL or camera (`camera:0`), or of
     frames the caller has (an iterable of uint8 BGR arrays, H x W x 3, at `fps`), one
     `FrameResult` per frame as it is done:
@@ -116,7 +117,8 @@ def track(source: str | Path | Iterable[np.ndarray], *, detector: str | Path | O
     `class_id`; class names in `detector.names`) and `regions` (the rectangles the detector looked
     at; none on a skipped frame). Defaults are `scope detect`'s: the shipped detector and
     policy, the optical-flow tracker, the auto grid. `budget` holds the policy to that many
-    detector calls a frame. Stop iterating to stop the run.
+    detector calls a frame. `palette` names the thermal palette the frames were recorded in
+    (black-hot, ironbow, rainbow): they are read back as white-hot grey. Stop iterating to stop the run.
 
     `options` (a `DetectOptions`, as `scope detect` builds from its command line) sets every
     option at once, in place of the keywords; a detector, policy or tracker object passed
@@ -129,13 +131,18 @@ def track(source: str | Path | Iterable[np.ndarray], *, detector: str | Path | O
             "policy_model": Path(policy_model) if policy_model else None, "max_look_gap": max_look_gap, "budget": budget,
             "grid": tuple(grid) if grid else AUTO, "overlap": overlap,
             "tracker": tracker if isinstance(tracker, str) else "flow",
-            "fps": fps, "start": start, "end": end, "max_frames": max_frames, "reconnect": reconnect, "outputs": ()})
+            "fps": fps, "start": start, "end": end, "max_frames": max_frames, "reconnect": reconnect, "palette": palette,
+            "outputs": ()})
     d, v, src = options.detection, options.view, options.source
     det = detector if isinstance(detector, OnnxDetector) else detector_of(d)
     chosen = policy if isinstance(policy, Policy) else make_policy(v.policy, **policy_options(d, v, det.tile, False))
     given = frozenset({"grid"} if v.grid != AUTO else ())
     spec, obs_size = view(chosen, v.grid, v.overlap, det.tile, v.obs_size, given)
-    frames = open_source(source, src.fps, src.reconnect) if isinstance(source, (str, Path)) else ArraySource(source, src.fps)
+    if isinstance(source, (str, Path)):
+        frames = open_source(source, src.fps, src.reconnect, src.palette)
+    else:
+        frames = ArraySource(source, src.fps)
+        frames.palette = src.palette
     frames.part(*frame_span(frames.fps, src.start, src.end, src.max_frames))
     tracking = tracker if isinstance(tracker, Tracker) else tracker_of(options.tracking)
     yield from pipeline.results(frames, frames.name, chosen, det, tracking, spec, obs_size, first=frames.first)

@@ -48,6 +48,7 @@ from scopecli.core.redact import redact, redact_all
 from scopecli.options import SUMMARY
 from scopecli.policies.base import Policy
 from scopecli.sources.frames import FrameSource, frame_span, is_stream, open_source, source_name
+from scopecli.sources.palettes import NONE
 from scopecli.tracking.tracker import Tracker
 from scopecli.writers import WRITERS, Clip, open_writers
 from scopecli.writers.encoder import Encoding
@@ -74,6 +75,7 @@ class Stages:
     span: tuple[float, float | None, int | None] = (0.0, None, None)  # --start, --end (s), --max-frames
     encoding: Encoding = Encoding()  # the annotated video's codec, quality and speed
     reconnect: int = 0  # times a stream that fails is opened again before it counts as lost
+    palette: str = NONE  # the thermal palette of the inputs (`sources.palettes`)
 
     def clip(self, source: FrameSource) -> Clip:
         """What the writers of this source's outputs need to know of it."""
@@ -272,7 +274,7 @@ class Batch:
         self.interrupt.check()
         record: dict[str, object] = {"input": item.path, "status": "ok"}
         try:
-            source = open_source(item.path, self.stages.fps, self.stages.reconnect)
+            source = open_source(item.path, self.stages.fps, self.stages.reconnect, self.stages.palette)
             source.part(*frame_span(source.fps, *self.stages.span))
         except ScopeError as exc:
             log.error(str(exc))

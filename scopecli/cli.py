@@ -29,6 +29,7 @@ from scopecli.policies.registry import POLICY_NAMES, Spec, make_policy
 from scopecli.policies.scopenet import shipped_policy
 from scopecli.policies.scout import shipped_scout
 from scopecli.sources.frames import expand_inputs
+from scopecli.sources.palettes import NONE, PALETTES
 from scopecli.tracking.motion import TRACKERS, check_opencv
 from scopecli.tracking.tracker import Tracker
 from scopecli.training import hyperparameters
@@ -159,6 +160,7 @@ Examples:
   find footage -name '*.mp4' | scope detect - -o out/ --skip-existing --config detect.yaml
   scope detect rtsp://192.168.1.10:8554/live -o out/ --reconnect 10    # a drone's feed, until Ctrl-C
   scope detect --camera 0 -o out/ --max-frames 900
+  scope detect night-ironbow.mp4 -o out/ --palette ironbow             # thermal video in a false-colour palette
   find archive -name '*.mp4' | scope detect - -o out/ --workers 8 --segment-seconds 60   # on a local Ray
 """
 
@@ -219,6 +221,11 @@ VIEW_OPTIONS = [
     click.option("--obs-size", type=SIZE, default=OBS_SIZE_TEXT, show_default=True,
                  help="Policy observation size, WIDTHxHEIGHT."),
 ]
+PALETTE = click.option(
+    "--palette", type=click.Choice(list(PALETTES)), default=NONE, show_default=True,
+    help="Thermal footage: the palette the camera recorded in, read back as the white-hot grey the detector knows "
+         "(black-hot; ironbow: brightness rises with heat, also inferno, hot iron; rainbow: blue cold to red hot, "
+         "also jet). The annotated video shows the frames so read. none: the frames as they are.")
 ENCODING_OPTIONS = [
     click.option("--codec", type=click.Choice(list(CODECS)), default="h264", show_default=True,
                  help="Video codec: h264 plays everywhere, av1 is smallest and slowest, mpeg4 for old players."),
@@ -268,6 +275,7 @@ def _unused_policy_model(v: ViewOptions, learned: bool) -> None:
 @_with(VIEW_OPTIONS)
 @_with(TRACKER_OPTIONS)
 @click.option("--fps", type=click.FloatRange(min=0, min_open=True), help="Frame rate of image folders (default 30).")
+@PALETTE
 @click.option("--camera", type=click.IntRange(0), multiple=True, help="Also read this camera (repeatable; as the input "
               "camera:N). Live: Ctrl-C ends it, keeping its outputs.")
 @click.option("--reconnect", type=click.IntRange(0), default=3, show_default=True,
@@ -391,7 +399,7 @@ class DetectJob:
         encoding = Encoding(out.codec, out.crf, out.preset)
         return batch.Stages(detector, detector.names, fresh_policy, lambda: api.tracker_of(self.options.tracking), grid,
                             obs_size, src.fps, out.video_width, (src.start, src.end, src.max_frames), encoding,
-                            src.reconnect), settings
+                            src.reconnect, src.palette), settings
 
     def runner(self, stages: batch.Stages, settings: dict[str, object], interrupt: batch.Interrupt | None = None,
                sweep: bool = True) -> batch.Batch:
@@ -494,6 +502,7 @@ Examples:
   scope eval --data data/ --detector model.onnx -o results/ --policy tiles --policy interval:5
   scope eval --data data/ --results out/               # score files scope detect (or another tracker) wrote
   scope eval --data data/ --budgets 0.05,0.1,0.25      # scout against round-robin at each budget
+  scope eval --data thermal/ --palette black-hot --policy tiles
 """
 IDEAL_TILE = DETECTOR_INPUT  # the ideal detector has no input size: tiles sized as for the shipped one
 DEFAULT_EVAL_POLICIES = ("full-frame", "tiles", "interval:5", "round-robin:4", *(["scout"] if shipped_scout() else []),
@@ -511,6 +520,7 @@ DEFAULT_EVAL_POLICIES = ("full-frame", "tiles", "interval:5", "round-robin:4", *
               f"Default: {', '.join(DEFAULT_EVAL_POLICIES)}.")
 @_with(VIEW_OPTIONS)
 @_with(TRACKER_OPTIONS)
+@PALETTE
 @click.option("--results", type=click.Path(exists=True, file_okay=False, path_type=Path),
               help="Score the result files in this folder (<sequence>.mot.txt, .visdrone.txt or .txt: from scope "
                    "detect or another tracker) instead of running policies.")
@@ -555,6 +565,8 @@ def evaluate(ctx: click.Context, data: tuple[Path, ...], detector: str, policies
     specs = list(policies or (["scout"] if budget_list else DEFAULT_EVAL_POLICIES))
     options = DetectOptions.from_flat({**o, "detector": Path(detector) if detector and detector != "ideal" else None})
     d, v = options.detection, options.view
+    for seq in seqs:
+        seq.frames.palette = options.source.palette
     det = None if detector == "ideal" else api.detector_of(d)
     tile = det.tile if det is not None else IDEAL_TILE
     policy_options = api.policy_options(d, v, tile, video=False)

@@ -123,7 +123,7 @@ def _task(job: object, item: batch.Item, return_outputs: bool) -> tuple[dict, di
 def _track_part(job: object, path: str, first: int, stop: int) -> tuple[segments.Part, pipeline.RunStats]:
     """One segment of a long video through the whole pipeline, from a fresh policy and tracker."""
     stages = _runner(job).stages
-    source = open_source(path, stages.fps, stages.reconnect).part(first, stop)
+    source = open_source(path, stages.fps, stages.reconnect, stages.palette).part(first, stop)
     part, stats = segments.Part(first, stop), pipeline.RunStats()
     for result in pipeline.results(source, source.name, stages.make_policy(), stages.detector, stages.make_tracker(),
                                    stages.grid, stages.obs_size, stats, first=first):
@@ -134,7 +134,7 @@ def _track_part(job: object, path: str, first: int, stop: int) -> tuple[segments
 def _render_part(job: object, path: str, clip: Clip, frames: list) -> bytes:
     """The annotated video of one segment's frames, with the stitched ids: an mp4's bytes."""
     stages = _runner(job).stages
-    source = open_source(path, stages.fps, stages.reconnect).part(frames[0][0], frames[-1][0] + 1)
+    source = open_source(path, stages.fps, stages.reconnect, stages.palette).part(frames[0][0], frames[-1][0] + 1)
     scratch = Path(tempfile.mkdtemp(prefix="scope-part-"))
     try:
         writer = VideoWriter.open(scratch / "part.mp4", clip)

@@ -17,6 +17,7 @@ from scopecli.core.defaults import OBS_SIZE
 from scopecli.core.errors import ScopeError
 from scopecli.core.grid import AUTO
 from scopecli.policies.scout import shipped_scout
+from scopecli.sources.palettes import NONE
 from scopecli.tracking.tracker import Tracker
 from scopecli.writers import WRITERS
 
@@ -93,6 +94,7 @@ class SourceOptions:
     fps: float | None = None  # frame rate of image folders and caller's frames (None: 30)
     camera: tuple[int, ...] = ()  # also read these cameras, as inputs camera:N
     reconnect: int = 3  # reconnections in a row of a lost stream before its outputs are kept as partial
+    palette: str = NONE  # the thermal palette the inputs were recorded in, read back as white-hot grey
     start: float = 0.0  # seconds in
     end: float | None = None  # stop at this many seconds in
     max_frames: int | None = None

@@ -10,13 +10,14 @@ A live source (a stream or camera with no frame count) runs until it ends, the c
 
 from __future__ import annotations
 
+import contextlib
 import glob
 import itertools
 import logging
 import re
 import sys
 import time
-from collections.abc import Iterable, Iterator, Sized
+from collections.abc import Callable, Iterable, Iterator, Sized
 from pathlib import Path
 from typing import TextIO
 
@@ -25,6 +26,7 @@ import cv2
 import numpy as np
 
 from scopecli.core.errors import DecodeError, ScopeError
+from scopecli.sources.palettes import NONE, reader
 
 VIDEO_SUFFIXES = {".mp4", ".avi", ".mov", ".mkv", ".m4v", ".mpg", ".mpeg", ".webm", ".ts"}
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
@@ -86,6 +88,11 @@ def camera_index(text: str) -> int | None:
     return int(found.group(1)) if found else None
 
 
+def _read_through(frames: Iterator[np.ndarray], read: Callable[[np.ndarray], np.ndarray]) -> Iterator[np.ndarray]:
+    with contextlib.closing(frames):  # closed with this one: a decoder is let go at once
+        yield from map(read, frames)
+
+
 class FrameSource:
     """Common shape of a source: name, frame size, fps, expected count, and iteration."""
 
@@ -99,6 +106,7 @@ class FrameSource:
 
     first: int = 0  # the index of the first frame iterated: a part of the source starts later
     stop: int | None = None  # the index iteration stops before (None: the end)
+    palette: str = NONE  # the thermal palette the frames were recorded in (`palettes.PALETTES`)
 
     def part(self, start: int, stop: int | None) -> FrameSource:
         """Iterate frames `start` to `stop` (exclusive, None: the end) only; frame indices stay
@@ -127,6 +135,12 @@ class FrameSource:
         """Let go of what opening it holds, for a source read for its size and count only."""
 
     def __iter__(self) -> Iterator[np.ndarray]:
+        """The frames, as 8-bit BGR; those of a thermal palette other than white-hot are read
+        back as white-hot grey (`palettes`)."""
+        read = reader(self.palette)
+        return self._frames() if read is None else _read_through(self._frames(), read)
+
+    def _frames(self) -> Iterator[np.ndarray]:
         raise NotImplementedError
 
 
@@ -191,7 +205,7 @@ class VideoSource(FrameSource):
                 if i >= skip:
                     yield as_bgr(to_8bit(frame.to_ndarray(format="gray16le"))) if deep else frame.to_ndarray(format="bgr24")
 
-    def __iter__(self) -> Iterator[np.ndarray]:
+    def _frames(self) -> Iterator[np.ndarray]:
         done, dropped, tries = 0, 0, 0  # frames given, frames a live part dropped, reconnects in a row
         while True:
             error = ""
@@ -249,7 +263,7 @@ class CameraSource(FrameSource):
         finally:
             cap.release()
 
-    def __iter__(self) -> Iterator[np.ndarray]:
+    def _frames(self) -> Iterator[np.ndarray]:
         cap = cv2.VideoCapture(self.index)
         done = 0
         try:
@@ -281,7 +295,7 @@ class ImageFolderSource(FrameSource):
         self.height, self.width = first.shape[:2]
         self.count = len(self.files)
 
-    def __iter__(self) -> Iterator[np.ndarray]:
+    def _frames(self) -> Iterator[np.ndarray]:
         for file in self.files[self.first:self.stop]:
             try:
                 image = read_image(file)
@@ -323,7 +337,7 @@ class ArraySource(FrameSource):
             raise ScopeError(f"frames: frame {index + 1} is {w}x{h}, the first was {self.width}x{self.height}")
         return frame
 
-    def __iter__(self) -> Iterator[np.ndarray]:
+    def _frames(self) -> Iterator[np.ndarray]:
         frames = itertools.chain([self.head], self.frames)
         for index, frame in enumerate(frames):
             if self.stop is not None and index >= self.stop:
@@ -362,8 +376,16 @@ def source_name(path: Path | str) -> str:
     return path.stem
 
 
-def open_source(path: str | Path, fps: float | None = None, reconnect: int = 0) -> FrameSource:
-    """The source for an input: `camera:N`, a stream URL, a folder of frames, an image, or a video."""
+def open_source(path: str | Path, fps: float | None = None, reconnect: int = 0, palette: str = NONE) -> FrameSource:
+    """The source for an input: `camera:N`, a stream URL, a folder of frames, an image, or a
+    video; its frames read as recorded in `palette`."""
+    reader(palette)  # an unknown palette fails before the input is opened
+    source = _open(path, fps, reconnect)
+    source.palette = palette
+    return source
+
+
+def _open(path: str | Path, fps: float | None, reconnect: int) -> FrameSource:
     if isinstance(path, str) and (index := camera_index(path)) is not None:
         return CameraSource(index, fps)
     if isinstance(path, str) and is_stream(path):
