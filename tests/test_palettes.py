@@ -14,7 +14,7 @@ from scopecli import api
 from scopecli.cli import main
 from scopecli.core.errors import ScopeError
 from scopecli.sources.frames import ArraySource, open_source
-from scopecli.sources.palettes import PALETTES, reader
+from scopecli.sources.palettes import PALETTES, guess, reader
 
 RAMP = np.tile(np.arange(256, dtype=np.uint8), (8, 1))  # white-hot: cold on the left, hot on the right
 # OpenCV's colour maps as palettes of each kind, none of them a table the readings were made from
@@ -47,6 +47,30 @@ def test_a_rainbow_with_black_and_white_ends_keeps_them_cold_and_hot():
     assert heat[0] < 30 and heat[1] < 30 and heat[2] > 225 and heat[3] > 225
 
 
+def test_a_frame_in_a_false_colour_palette_is_named_and_day_video_never_is():
+    """Real frames: every RGB frame of the shared sets (day, and made dark or street-lit) and
+    the thermal frames in white-hot look like no palette; the thermal frames in OpenCV's
+    ironbow-like and rainbow-like maps, saved as JPEG, look like theirs."""
+    from scopecli.sources.frames import read_image
+
+    data = need(SHARED / "data")
+    day = sorted(p for p in (data / "aerial-cars").rglob("*") if p.suffix.lower() in (".jpg", ".png"))[::2]
+    thermal = sorted((data / "hit-uav" / "val").rglob("*.jpg"))[::10]
+    assert len(day) > 20 and len(thermal) > 10
+    for f in day:
+        image = read_image(f)
+        dark = (image * 0.3).astype(np.uint8)
+        street_lit = np.clip(dark * np.array([0.55, 0.85, 1.3]), 0, 255).astype(np.uint8)
+        assert guess(image) is None and guess(dark) is None and guess(street_lit) is None, f
+    for f in thermal:
+        grey = read_image(f)
+        assert guess(grey) is None
+        for palette, maps in KINDS.items():
+            for colour_map in maps:
+                _, jpeg = cv2.imencode(".jpg", cv2.applyColorMap(grey[..., 0], colour_map), [cv2.IMWRITE_JPEG_QUALITY, 85])
+                assert guess(cv2.imdecode(jpeg, cv2.IMREAD_COLOR)) == palette, (f, colour_map)
+
+
 def test_an_unknown_palette_is_refused_by_name_before_the_input_is_opened(tmp_path):
     with pytest.raises(ScopeError, match="palette 'arctic': not one of none, black-hot, ironbow, rainbow"):
         open_source(tmp_path / "missing.mp4", palette="arctic")
@@ -76,8 +100,10 @@ def test_detect_reads_an_ironbow_video_as_grey_and_records_the_palette(tmp_path)
     for f in frames:
         writer.write(f)
     writer.release()
-    result = CliRunner().invoke(main, ["detect", str(video), "-o", str(tmp_path / "out"), "--palette", "ironbow", "-q"])
-    assert result.exit_code == 0, result.output
+    unread = CliRunner().invoke(main, ["detect", str(video), "-o", str(tmp_path / "as-recorded"), "--no-video"])
+    assert unread.exit_code == 0 and "look like a thermal camera's ironbow palette; --palette ironbow" in unread.output
+    result = CliRunner().invoke(main, ["detect", str(video), "-o", str(tmp_path / "out"), "--palette", "ironbow"])
+    assert result.exit_code == 0 and "palette;" not in result.output, result.output
     summary = json.loads((tmp_path / "out" / "ironbow.summary.json").read_text())
     assert summary["settings"]["palette"] == "ironbow"
     with av.open(str(tmp_path / "out" / "ironbow.mp4")) as out:

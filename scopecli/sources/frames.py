@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 
 from scopecli.core.errors import DecodeError, ScopeError
-from scopecli.sources.palettes import NONE, reader
+from scopecli.sources.palettes import NONE, guess, reader
 
 VIDEO_SUFFIXES = {".mp4", ".avi", ".mov", ".mkv", ".m4v", ".mpg", ".mpeg", ".webm", ".ts"}
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
@@ -88,9 +88,16 @@ def camera_index(text: str) -> int | None:
     return int(found.group(1)) if found else None
 
 
-def _read_through(frames: Iterator[np.ndarray], read: Callable[[np.ndarray], np.ndarray]) -> Iterator[np.ndarray]:
+def _read_through(frames: Iterator[np.ndarray], read: Callable[[np.ndarray], np.ndarray] | None,
+                  path: Path | str) -> Iterator[np.ndarray]:
+    """`frames` through `read`; with none, a first frame that looks like a thermal palette is
+    named in a warning."""
     with contextlib.closing(frames):  # closed with this one: a decoder is let go at once
-        yield from map(read, frames)
+        for i, frame in enumerate(frames):
+            if read is None and i == 0 and (palette := guess(frame)) is not None:
+                log.warning(f"{path}: its frames look like a thermal camera's {palette} palette; --palette {palette} "
+                            "reads them as the white-hot grey the detector knows")
+            yield frame if read is None else read(frame)
 
 
 class FrameSource:
@@ -137,8 +144,7 @@ class FrameSource:
     def __iter__(self) -> Iterator[np.ndarray]:
         """The frames, as 8-bit BGR; those of a thermal palette other than white-hot are read
         back as white-hot grey (`palettes`)."""
-        read = reader(self.palette)
-        return self._frames() if read is None else _read_through(self._frames(), read)
+        return _read_through(self._frames(), reader(self.palette), self.path)
 
     def _frames(self) -> Iterator[np.ndarray]:
         raise NotImplementedError

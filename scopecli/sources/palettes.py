@@ -15,6 +15,9 @@ table, so it holds for palettes of its kind it has never met:
   rainbows have, where hue means nothing), luma. A blend by saturation scored lower on
   validation (jet 0.627 against 0.648): jet's greens are only half saturated;
 - black-hot: luma, inverted.
+
+The palette is not applied by a guess, but a frame that looks like a false-colour palette is
+named in a warning (`guess`).
 """
 
 from __future__ import annotations
@@ -64,6 +67,37 @@ def rainbow(frame: np.ndarray) -> np.ndarray:
 
 PALETTES: dict[str, Callable[[np.ndarray], np.ndarray] | None] = {
     NONE: None, "black-hot": black_hot, "ironbow": ironbow, "rainbow": rainbow}
+
+
+# a false-colour palette is vivid and one-dimensional: its colour follows from one number. Day
+# video (real frames of every shared set: mean chroma 4-10, even under a street-light tint 6-19)
+# keeps most of its colour's variance at any one lightness or hue (0.25-0.95 of it); OpenCV's
+# ironbow-like maps keep 0.004-0.035 at one lightness, jet and turbo 0.014-0.086 of lightness at one hue
+VIVID, ONE_DIMENSIONAL = 30.0, (0.05, 0.15)  # mean CIELAB chroma; variance left (ironbow, rainbow)
+
+
+def _left(values: np.ndarray, key: np.ndarray, bins: int) -> float:
+    """The share of `values`' variance left once `key` (0-255) is known to 1/`bins` of its range."""
+    groups = (key.astype(np.int32) * bins) >> 8
+    total = float(values.var(axis=0).sum()) * len(values)
+    left = sum(float(values[groups == g].var(axis=0).sum()) * int((groups == g).sum()) for g in np.unique(groups))
+    return left / max(total, 1e-9)
+
+
+def guess(frame: np.ndarray) -> str | None:
+    """The palette a frame looks recorded in (ironbow, rainbow), or None: colour video, grey
+    (white-hot or black-hot look alike) or anything else."""
+    small = cv2.resize(frame, (160, max(1, round(160 * frame.shape[0] / frame.shape[1]))), interpolation=cv2.INTER_AREA)
+    lab = cv2.cvtColor(small, cv2.COLOR_BGR2Lab).reshape(-1, 3).astype(np.float32)
+    if np.hypot(lab[:, 1] - 128, lab[:, 2] - 128).mean() < VIVID:
+        return None
+    if _left(lab[:, 1:], lab[:, 0], 32) <= ONE_DIMENSIONAL[0]:
+        return "ironbow"
+    hsv = cv2.cvtColor(small, cv2.COLOR_BGR2HSV_FULL).reshape(-1, 3)
+    coloured = hsv[:, 1] >= COLOURED
+    if coloured.sum() > len(hsv) // 2 and _left(lab[coloured, :1], hsv[coloured, 0], 36) <= ONE_DIMENSIONAL[1]:
+        return "rainbow"
+    return None
 
 
 def reader(palette: str) -> Callable[[np.ndarray], np.ndarray] | None:
