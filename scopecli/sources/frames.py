@@ -88,13 +88,17 @@ def camera_index(text: str) -> int | None:
     return int(found.group(1)) if found else None
 
 
+_HINTED: set[str] = set()  # inputs already named in a palette warning
+
+
 def _read_through(frames: Iterator[np.ndarray], read: Callable[[np.ndarray], np.ndarray] | None,
                   path: Path | str) -> Iterator[np.ndarray]:
     """`frames` through `read`; with none, a first frame that looks like a thermal palette is
-    named in a warning."""
+    named in a warning, once an input (`scope eval` reads each sequence once a policy)."""
     with contextlib.closing(frames):  # closed with this one: a decoder is let go at once
         for i, frame in enumerate(frames):
-            if read is None and i == 0 and (palette := guess(frame)) is not None:
+            if read is None and i == 0 and str(path) not in _HINTED and (palette := guess(frame)) is not None:
+                _HINTED.add(str(path))
                 log.warning(f"{path}: its frames look like a thermal camera's {palette} palette; --palette {palette} "
                             "reads them as the white-hot grey the detector knows")
             yield frame if read is None else read(frame)

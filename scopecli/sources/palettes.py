@@ -16,8 +16,9 @@ table, so it holds for palettes of its kind it has never met:
   validation (jet 0.627 against 0.648): jet's greens are only half saturated;
 - black-hot: luma, inverted.
 
-The palette is not applied by a guess, but a frame that looks like a false-colour palette is
-named in a warning (`guess`).
+The palette is not applied by a guess: a colour frame read as grey loses its colour, and a
+wrong guess would cost a user's day video that without a word. A frame that looks like a
+false-colour palette is named in a warning instead (`guess`).
 """
 
 from __future__ import annotations
