@@ -62,6 +62,9 @@ def test_a_frame_in_a_false_colour_palette_is_named_and_day_video_never_is():
         dark = (image * 0.3).astype(np.uint8)
         street_lit = np.clip(dark * np.array([0.55, 0.85, 1.3]), 0, 255).astype(np.uint8)
         assert guess(image) is None and guess(dark) is None and guess(street_lit) is None, f
+    heat = read_image(thermal[0])[..., :1] / 255.0
+    for tint in ((40, 140, 60), (20, 120, 255), (128, 178, 194)):  # one colour in many strengths: grass, sodium, sand
+        assert guess((heat * np.array(tint)).astype(np.uint8)) is None, tint
     for f in thermal:
         grey = read_image(f)
         assert guess(grey) is None

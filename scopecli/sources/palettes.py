@@ -73,8 +73,11 @@ PALETTES: dict[str, Callable[[np.ndarray], np.ndarray] | None] = {
 # a false-colour palette is vivid and one-dimensional: its colour follows from one number. Day
 # video (real frames of every shared set: mean chroma 4-10, even under a street-light tint 6-19)
 # keeps most of its colour's variance at any one lightness or hue (0.25-0.95 of it); OpenCV's
-# ironbow-like maps keep 0.004-0.035 at one lightness, jet and turbo 0.014-0.086 of lightness at one hue
-VIVID, ONE_DIMENSIONAL = 30.0, (0.05, 0.15)  # mean CIELAB chroma; variance left (ironbow, rainbow)
+# ironbow-like maps keep 0.004-0.035 at one lightness, jet and turbo 0.014-0.086 of lightness at one hue. One
+# colour in many strengths (a field of grass, a sodium-lit street, sand) is one-dimensional too,
+# but keeps its hue: from dark to bright its colour turns 2-11 degrees, an ironbow-like map's
+# 25 or more (held-out thermal frames: medians 64-114, the least 25, OpenCV's "hot")
+VIVID, ONE_DIMENSIONAL, TURN = 30.0, (0.05, 0.15), 20.0  # mean CIELAB chroma; variance left; degrees
 
 
 def _left(values: np.ndarray, key: np.ndarray, bins: int) -> float:
@@ -85,6 +88,20 @@ def _left(values: np.ndarray, key: np.ndarray, bins: int) -> float:
     return left / max(total, 1e-9)
 
 
+def _turn(lab: np.ndarray, bins: int = 32) -> float:
+    """Degrees the colour's hue turns from the darkest to the brightest of `lab`'s pixels
+    (CIELAB, 8-bit): of the mean colour at each lightness, where it is a colour."""
+    groups = (lab[:, 0].astype(np.int32) * bins) >> 8
+    angles = []
+    for g in np.unique(groups):
+        here = groups == g
+        a, b = lab[here, 1].mean() - 128, lab[here, 2].mean() - 128
+        if here.sum() >= len(lab) // 100 and np.hypot(a, b) >= 10:
+            angles.append(np.arctan2(b, a))
+    turned = np.unwrap(np.array(angles)) if len(angles) > 1 else np.zeros(1)
+    return float(np.degrees(turned.max() - turned.min()))
+
+
 def guess(frame: np.ndarray) -> str | None:
     """The palette a frame looks recorded in (ironbow, rainbow), or None: colour video, grey
     (white-hot or black-hot look alike) or anything else."""
@@ -93,7 +110,7 @@ def guess(frame: np.ndarray) -> str | None:
     if np.hypot(lab[:, 1] - 128, lab[:, 2] - 128).mean() < VIVID:
         return None
     if _left(lab[:, 1:], lab[:, 0], 32) <= ONE_DIMENSIONAL[0]:
-        return "ironbow"
+        return "ironbow" if _turn(lab) >= TURN else None
     hsv = cv2.cvtColor(small, cv2.COLOR_BGR2HSV_FULL).reshape(-1, 3)
     coloured = hsv[:, 1] >= COLOURED
     if coloured.sum() > len(hsv) // 2 and _left(lab[coloured, :1], hsv[coloured, 0], 36) <= ONE_DIMENSIONAL[1]:
