@@ -34,9 +34,12 @@ def _check(path: Path, key: object, param: click.Parameter, value: object) -> No
     if not all(isinstance(v, SCALARS) for v in values):
         raise ScopeError(f"{path}: {key}: a value or a list of values, not {type(value).__name__} of nested entries")
     whole = isinstance(param.type, click.types.IntParamType)
+    choices = [str(c) for c in param.type.choices] if isinstance(param.type, click.Choice) else None
     for v in values:
         if whole and (isinstance(v, bool) or (isinstance(v, float) and not v.is_integer())):
             raise ScopeError(f"{path}: {key}: {v!r} is not a whole number")
+        if choices is not None and str(v) not in choices:
+            raise ScopeError(f"{path}: {key}: {v!r} is not one of {', '.join(choices)}")
 
 
 def load(path: Path, command: click.Command) -> dict[str, object]:

@@ -44,7 +44,9 @@ def test_a_yaml_alias_bomb_is_refused_at_once_in_one_line(tmp_path, detector):
 
 @pytest.mark.parametrize("text,message", [("max_frames: 2.7\n", "max_frames: 2.7 is not a whole number"),
                                           ("max_frames: true\n", "max_frames: True is not a whole number"),
-                                          ("classes: [[car]]\n", "classes: a value or a list of values")])
+                                          ("classes: [[car]]\n", "classes: a value or a list of values"),
+                                          ("palette: arctic\n", "c.yaml: palette: 'arctic' is not one of none, black-hot"),
+                                          ("tracker: sort\n", "c.yaml: tracker: 'sort' is not one of flow, csrt, kcf")])
 def test_a_config_value_the_command_line_would_refuse_is_refused(tmp_path, detector, text, message):
     clip = write_video(tmp_path / "a.mp4", frames=2)
     cfg = tmp_path / "c.yaml"
