@@ -82,6 +82,15 @@ class Stages:
         return Clip(source.name, self.names, source.width, source.height, source.fps, self.video_width, self.encoding)
 
 
+def _hint_still(path: str, stats: pipeline.RunStats) -> None:
+    """A lone image sees what its one frame's budget pays for (one tile and the whole frame,
+    downsampled): there are no frames after it to spread looks over, so say how to see it all."""
+    rows, cols = (int(n) for n in stats.grid.split("x")) if stats.grid else (1, 1)
+    if stats.frames == 1 and stats.detector_calls < rows * cols:
+        log.warning(f"{path}: one frame, looked at with {stats.detector_calls} of its {rows * cols} tiles' calls; "
+                    "--policy tiles looks at every tile")
+
+
 @dataclass
 class Item:
     """One input of the batch and the files it will write."""
@@ -300,8 +309,9 @@ class Batch:
                 if s.frames % 10 == 0:
                     bar.set_postfix(fps=f"{s.frames / max(s.wall, 1e-9):.1f}", key=f"{s.keyframes / s.frames:.2f}")
 
+            policy = self.stages.make_policy()
             try:
-                pipeline.run(source, source.name, self.stages.make_policy(), self.stages.detector,
+                pipeline.run(source, source.name, policy, self.stages.detector,
                              self.stages.make_tracker(), writers, self.stages.grid, self.stages.obs_size, progress, stats,
                              first=source.first)
             except DecodeError as exc:
@@ -311,6 +321,8 @@ class Batch:
                 log.error(f"{exc}; kept the {stats.frames} frames done")
             if source.ended:
                 record["ended"] = "interrupted"  # by Ctrl-C or SIGTERM, as a live input ends
+            if policy.uses_tiles:
+                _hint_still(item.path, stats)
             record.update(self.done_record(targets, fingerprint, stats))
             writers.commit(summary_file(targets, record))
         except BaseException as exc:

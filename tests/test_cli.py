@@ -134,6 +134,18 @@ def test_an_image_file_is_an_input_of_one_frame_named_after_it(tmp_path, detecto
     assert sorted(p.name for p in out.iterdir() if p.name.startswith("broken")) == []
 
 
+def test_a_lone_still_seen_through_fewer_calls_than_tiles_says_how_to_see_every_tile(tmp_path, detector):
+    still = tmp_path / "still.jpg"
+    cv2.imwrite(str(still), np.full((1080, 1920, 3), 90, np.uint8))
+    hint = "one frame, looked at with 2 of its 6 tiles' calls; --policy tiles looks at every tile"
+    default = run([still, "-o", tmp_path / "default", "--policy", "scout", "--grid", "2x3", "--no-video"], detector)
+    assert default.exit_code == 0 and f"{still}: {hint}" in default.stderr, default.stderr
+    tiles = run([still, "-o", tmp_path / "tiles", "--policy", "tiles", "--grid", "2x3", "--no-video"], detector)
+    assert tiles.exit_code == 0 and "one frame" not in tiles.stderr and records(tiles)[0]["detector_calls"] == 6
+    video = run([write_video(tmp_path / "a.mp4", frames=2), "-o", tmp_path / "video", "--no-video"], detector)
+    assert "one frame" not in video.stderr
+
+
 def test_image_folder_with_mixed_sizes_names_the_odd_file(tmp_path, detector):
     seq = tmp_path / "seq"
     seq.mkdir()
