@@ -42,9 +42,10 @@ def test_a_palette_read_back_rises_with_heat_as_white_hot_does(palette):
 def test_a_rainbow_with_black_and_white_ends_keeps_them_cold_and_hot():
     """Where hue means nothing (black, white), brightness says the heat: OpenCV reads black's
     hue as red, which would make the coldest pixels the hottest."""
-    ends = np.array([[[0, 0, 0], [255, 0, 0], [0, 0, 255], [255, 255, 255]]], np.uint8)  # black, blue, red, white (BGR)
-    heat = reader("rainbow")(ends)[0, :, 0]
-    assert heat[0] < 30 and heat[1] < 30 and heat[2] > 225 and heat[3] > 225
+    # black, dark blue, blue, red, dark red, white (BGR)
+    ends = np.array([[[0, 0, 0], [128, 0, 0], [255, 0, 0], [0, 0, 255], [0, 0, 128], [255, 255, 255]]], np.uint8)
+    black, dark_blue, blue, red, dark_red, white = reader("rainbow")(ends)[0, :, 0].astype(int)
+    assert black < 30 and dark_blue < blue < 64 and 192 < red < dark_red and white > 225
 
 
 def test_a_frame_in_a_false_colour_palette_is_named_and_day_video_never_is():

@@ -11,8 +11,9 @@ table, so it holds for palettes of its kind it has never met:
   the frame's luma (on the detector's validation frames luma beat CIELAB lightness: 0.745
   against 0.735 in inferno, 0.747 against 0.617 in OpenCV's "hot");
 - rainbow (also jet, turbo, rainbow HC): hue runs from blue (cold) to red (hot), so grey is
-  the hue's place on that run; where there is little colour (the black and white ends some
-  rainbows have, where hue means nothing), luma. A blend by saturation scored lower on
+  the hue's place on that run, carried on by darkness at its ends (dark blue is colder than
+  blue, dark red hotter than red); where there is little colour (the black and white ends
+  some rainbows have, where hue means nothing), luma. A blend by saturation scored lower on
   validation (jet 0.627 against 0.648): jet's greens are only half saturated;
 - black-hot: luma, inverted.
 
@@ -33,16 +34,26 @@ from scopecli.core.errors import ScopeError
 NONE = "none"  # the frames as they are: colour video, or white-hot thermal
 COLD_HUE, WRAP_HUE = 240.0, 330.0  # degrees: blue is the cold end; hues past WRAP_HUE are reds, the hot end
 COLOURED = 64  # saturation (of 255) from which a rainbow pixel's hue is read, below it its luma
+# a rainbow's ends run on in darkness: in the last tenth of the hue run, full darkness adds a
+# third of the run (chosen on the detector's validation frames saved as JPEG: jet 0.648, 0.704,
+# 0.717 and 0.716, turbo 0.664, 0.691, 0.690 and 0.652 for none, 0.15, a third and 0.6)
+END, DARK_END = 0.1, 1.0 / 3.0
 
 
-def _hue_heat() -> np.ndarray:
-    """Heat 0-255 of each OpenCV full-range hue (0-255 for 0-360 degrees), blue 0 to red 255."""
+def _rainbow_heat() -> np.ndarray:
+    """Heat 0-255 of each OpenCV full-range hue (0-255 for 0-360 degrees) and value: the hue's
+    place on the run from blue to red, carried on by darkness in the run's last tenth at either
+    end (jet runs from dark blue, colder than blue, to dark red, hotter than red)."""
     hue = np.arange(256) * (360.0 / 256.0)
     hue = np.where(hue > WRAP_HUE, hue - 360.0, hue)  # magenta-reds next to red, violets next to blue
-    return (np.clip((COLD_HUE - hue) / COLD_HUE, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+    heat = np.clip((COLD_HUE - hue) / COLD_HUE, 0.0, 1.0)[:, None]
+    dark = 1.0 - np.arange(256)[None, :] / 255.0
+    ends = np.clip((heat - (1.0 - END)) / END, 0.0, 1.0) - np.clip((END - heat) / END, 0.0, 1.0)
+    heat = (heat + DARK_END * dark * ends + DARK_END) / (1.0 + 2.0 * DARK_END)
+    return (heat * 255.0 + 0.5).astype(np.uint8)
 
 
-HUE_HEAT = _hue_heat()
+RAINBOW_HEAT = _rainbow_heat()  # [hue, value]
 
 
 def _luma(frame: np.ndarray) -> np.ndarray:
@@ -62,8 +73,10 @@ def ironbow(frame: np.ndarray) -> np.ndarray:
 
 
 def rainbow(frame: np.ndarray) -> np.ndarray:
-    hsv = cv2.cvtColor(frame, cv2.COLOR_BGR2HSV_FULL)
-    return _bgr(np.where(hsv[..., 1] >= COLOURED, cv2.LUT(hsv[..., 0], HUE_HEAT), _luma(frame)))
+    hue, saturation, value = cv2.split(cv2.cvtColor(frame, cv2.COLOR_BGR2HSV_FULL))
+    # the table at each pixel's (value, hue): remap is a 2-D lookup, 4x faster than numpy's indexing
+    heat = cv2.remap(RAINBOW_HEAT, value.astype(np.float32), hue.astype(np.float32), cv2.INTER_NEAREST)
+    return _bgr(np.where(saturation >= COLOURED, heat, _luma(frame)))
 
 
 PALETTES: dict[str, Callable[[np.ndarray], np.ndarray] | None] = {
