@@ -48,7 +48,7 @@ from scopecli.core.redact import redact, redact_all
 from scopecli.options import SUMMARY
 from scopecli.policies.base import Policy
 from scopecli.sources.frames import FrameSource, frame_span, is_stream, open_source, source_name
-from scopecli.sources.palettes import NONE
+from scopecli.sources.palettes import AUTO, NONE
 from scopecli.tracking.tracker import Tracker
 from scopecli.writers import WRITERS, Clip, open_writers
 from scopecli.writers.encoder import Encoding
@@ -323,6 +323,8 @@ class Batch:
                 record["ended"] = "interrupted"  # by Ctrl-C or SIGTERM, as a live input ends
             if policy.uses_tiles:
                 _hint_still(item.path, stats)
+            if source.palette == AUTO:
+                record["palette"] = source.read_as  # what the first frame looked recorded in
             record.update(self.done_record(targets, fingerprint, stats))
             writers.commit(summary_file(targets, record))
         except BaseException as exc:

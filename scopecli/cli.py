@@ -29,7 +29,8 @@ from scopecli.policies.registry import POLICY_NAMES, Spec, make_policy
 from scopecli.policies.scopenet import shipped_policy
 from scopecli.policies.scout import shipped_scout
 from scopecli.sources.frames import expand_inputs
-from scopecli.sources.palettes import NONE, PALETTES
+from scopecli.sources.palettes import NAMES as PALETTE_NAMES
+from scopecli.sources.palettes import NONE
 from scopecli.tracking.motion import TRACKERS, check_opencv
 from scopecli.tracking.tracker import Tracker
 from scopecli.training import hyperparameters
@@ -222,10 +223,11 @@ VIEW_OPTIONS = [
                  help="Policy observation size, WIDTHxHEIGHT."),
 ]
 PALETTE = click.option(
-    "--palette", type=click.Choice(list(PALETTES)), default=NONE, show_default=True,
+    "--palette", type=click.Choice(list(PALETTE_NAMES)), default=NONE, show_default=True,
     help="Thermal footage: the palette the camera recorded in, read back as the white-hot grey the detector knows "
          "(black-hot; ironbow: brightness rises with heat, also inferno, hot iron; rainbow: blue cold to red hot, "
-         "also jet). The annotated video shows the frames so read. none: the frames as they are.")
+         "also jet). The annotated video shows the frames so read. none: the frames as they are; auto: each input "
+         "as its first frame looks (ironbow, rainbow or none), for a batch of mixed footage.")
 ENCODING_OPTIONS = [
     click.option("--codec", type=click.Choice(list(CODECS)), default="h264", show_default=True,
                  help="Video codec: h264 plays everywhere, av1 is smallest and slowest, mpeg4 for old players."),

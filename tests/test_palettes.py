@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from conftest import SHARED, need
+from conftest import SHARED, need, write_video
 
 from scopecli import api
 from scopecli.cli import main
@@ -76,7 +76,7 @@ def test_a_frame_in_a_false_colour_palette_is_named_and_day_video_never_is():
 
 
 def test_an_unknown_palette_is_refused_by_name_before_the_input_is_opened(tmp_path):
-    with pytest.raises(ScopeError, match="palette 'arctic': not one of none, black-hot, ironbow, rainbow"):
+    with pytest.raises(ScopeError, match="palette 'arctic': not one of none, black-hot, ironbow, rainbow, auto"):
         open_source(tmp_path / "missing.mp4", palette="arctic")
     assert reader("none") is None and set(PALETTES) == {"none", "black-hot", "ironbow", "rainbow"}
 
@@ -92,18 +92,38 @@ def test_every_source_reads_its_frames_through_its_palette(tmp_path):
     np.testing.assert_array_equal(next(iter(open_source(tmp_path / "still.png"))), frame)  # none: as recorded
 
 
+def ironbow_video(path):
+    """A thermal camera's video in an ironbow-like palette (OpenCV's inferno), 6 frames."""
+    frames = [cv2.applyColorMap(np.roll(np.tile(RAMP, (48, 1)), 8 * i, axis=1), cv2.COLORMAP_INFERNO) for i in range(6)]
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 10, (256, 384))
+    for f in frames:
+        writer.write(f)
+    writer.release()
+    return frames, path
+
+
+def test_auto_reads_each_input_of_a_batch_as_its_first_frame_looks(tmp_path):
+    _, thermal = ironbow_video(tmp_path / "ironbow.mp4")
+    day = write_video(tmp_path / "day.mp4", frames=6)
+    result = CliRunner().invoke(main, ["detect", str(thermal), str(day), "-o", str(tmp_path / "out"), "--palette", "auto",
+                                       "--save-frames", "--no-video"])
+    assert result.exit_code == 0, result.output
+    records = [json.loads(line) for line in result.stdout.splitlines()]
+    assert [(r["input"], r["palette"]) for r in records] == [(str(thermal), "ironbow"), (str(day), "none")]
+    assert "ironbow.mp4: read as ironbow (--palette auto)" in result.stderr and "look like" not in result.stderr
+    grey = cv2.imread(str(tmp_path / "out" / "ironbow" / "0000001.jpg")).astype(int)
+    colour = cv2.imread(str(tmp_path / "out" / "day" / "0000001.jpg")).astype(int)
+    assert np.abs(grey[..., 0] - grey[..., 2]).max() <= 8 and np.abs(colour[..., 0] - colour[..., 2]).mean() > 5
+    assert json.loads((tmp_path / "out" / "day.summary.json").read_text())["settings"]["palette"] == "auto"
+
+
 def test_detect_reads_an_ironbow_video_as_grey_and_records_the_palette(tmp_path):
     """A thermal video in a false-colour palette, through the whole of `scope detect` and the
     Python API: the annotated video shows the frames as the detector saw them, white-hot grey,
     and the summary records the palette, so outputs of another reading are not taken as these."""
     import av
 
-    frames = [cv2.applyColorMap(np.roll(np.tile(RAMP, (48, 1)), 8 * i, axis=1), cv2.COLORMAP_INFERNO) for i in range(6)]
-    video = tmp_path / "ironbow.mp4"
-    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"mp4v"), 10, (256, 384))
-    for f in frames:
-        writer.write(f)
-    writer.release()
+    frames, video = ironbow_video(tmp_path / "ironbow.mp4")
     unread = CliRunner().invoke(main, ["detect", str(video), "-o", str(tmp_path / "as-recorded"), "--no-video"])
     assert unread.exit_code == 0 and "look like a thermal camera's ironbow palette; --palette ironbow" in unread.output
     result = CliRunner().invoke(main, ["detect", str(video), "-o", str(tmp_path / "out"), "--palette", "ironbow"])

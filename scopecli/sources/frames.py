@@ -17,7 +17,7 @@ import logging
 import re
 import sys
 import time
-from collections.abc import Callable, Iterable, Iterator, Sized
+from collections.abc import Iterable, Iterator, Sized
 from pathlib import Path
 from typing import TextIO
 
@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 
 from scopecli.core.errors import DecodeError, ScopeError
-from scopecli.sources.palettes import NONE, guess, reader
+from scopecli.sources.palettes import AUTO, NONE, check, guess, reader
 
 VIDEO_SUFFIXES = {".mp4", ".avi", ".mov", ".mkv", ".m4v", ".mpg", ".mpeg", ".webm", ".ts"}
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
@@ -88,20 +88,7 @@ def camera_index(text: str) -> int | None:
     return int(found.group(1)) if found else None
 
 
-_HINTED: set[str] = set()  # inputs already named in a palette warning
-
-
-def _read_through(frames: Iterator[np.ndarray], read: Callable[[np.ndarray], np.ndarray] | None,
-                  path: Path | str) -> Iterator[np.ndarray]:
-    """`frames` through `read`; with none, a first frame that looks like a thermal palette is
-    named in a warning, once an input (`scope eval` reads each sequence once a policy)."""
-    with contextlib.closing(frames):  # closed with this one: a decoder is let go at once
-        for i, frame in enumerate(frames):
-            if read is None and i == 0 and str(path) not in _HINTED and (palette := guess(frame)) is not None:
-                _HINTED.add(str(path))
-                log.warning(f"{path}: its frames look like a thermal camera's {palette} palette; --palette {palette} "
-                            "reads them as the white-hot grey the detector knows")
-            yield frame if read is None else read(frame)
+_TOLD: set[str] = set()  # inputs whose palette a log line has named (`scope eval` reads each once a policy)
 
 
 class FrameSource:
@@ -117,7 +104,8 @@ class FrameSource:
 
     first: int = 0  # the index of the first frame iterated: a part of the source starts later
     stop: int | None = None  # the index iteration stops before (None: the end)
-    palette: str = NONE  # the thermal palette the frames were recorded in (`palettes.PALETTES`)
+    palette: str = NONE  # the thermal palette the frames were recorded in (`palettes.NAMES`), or auto
+    read_as: str = NONE  # the palette they are read as: auto's guess once the first frame is read
 
     def part(self, start: int, stop: int | None) -> FrameSource:
         """Iterate frames `start` to `stop` (exclusive, None: the end) only; frame indices stay
@@ -148,7 +136,25 @@ class FrameSource:
     def __iter__(self) -> Iterator[np.ndarray]:
         """The frames, as 8-bit BGR; those of a thermal palette other than white-hot are read
         back as white-hot grey (`palettes`)."""
-        return _read_through(self._frames(), reader(self.palette), self.path)
+        return self._read(self._frames())
+
+    def _read(self, frames: Iterator[np.ndarray]) -> Iterator[np.ndarray]:
+        """`frames` through the palette's reading. The first frame's look decides it under
+        auto; without a palette, a first frame that looks like one is named in a warning."""
+        read, self.read_as = reader(self.palette), self.palette if self.palette != AUTO else NONE
+        with contextlib.closing(frames):  # closed with this one: a decoder is let go at once
+            for i, frame in enumerate(frames):
+                if i == 0 and read is None and (looks := guess(frame)) is not None:
+                    if self.palette == AUTO:
+                        read, self.read_as = reader(looks), looks
+                    if str(self.path) not in _TOLD:
+                        _TOLD.add(str(self.path))
+                        if self.palette == AUTO:
+                            log.info(f"{self.path}: read as {looks} (--palette auto)")
+                        else:
+                            log.warning(f"{self.path}: its frames look like a thermal camera's {looks} palette; "
+                                        f"--palette {looks} reads them as the white-hot grey the detector knows")
+                yield frame if read is None else read(frame)
 
     def _frames(self) -> Iterator[np.ndarray]:
         raise NotImplementedError
@@ -389,7 +395,7 @@ def source_name(path: Path | str) -> str:
 def open_source(path: str | Path, fps: float | None = None, reconnect: int = 0, palette: str = NONE) -> FrameSource:
     """The source for an input: `camera:N`, a stream URL, a folder of frames, an image, or a
     video; its frames read as recorded in `palette`."""
-    reader(palette)  # an unknown palette fails before the input is opened
+    check(palette)  # an unknown palette fails before the input is opened
     source = _open(path, fps, reconnect)
     source.palette = palette
     return source

@@ -17,9 +17,10 @@ table, so it holds for palettes of its kind it has never met:
   validation (jet 0.627 against 0.648): jet's greens are only half saturated;
 - black-hot: luma, inverted.
 
-The palette is not applied by a guess: a colour frame read as grey loses its colour, and a
-wrong guess would cost a user's day video that without a word. A frame that looks like a
-false-colour palette is named in a warning instead (`guess`).
+The palette is not applied by a guess unless asked (`auto`, for a batch of mixed footage): a
+colour frame read as grey loses its colour, and a wrong guess would cost a user's day video
+that without a word. Without it, a frame that looks like a false-colour palette is named in a
+warning (`guess`).
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ import numpy as np
 from scopecli.core.errors import ScopeError
 
 NONE = "none"  # the frames as they are: colour video, or white-hot thermal
+AUTO = "auto"  # each input read as the palette its first frame looks recorded in (`guess`), else as it is
 COLD_HUE, WRAP_HUE = 240.0, 330.0  # degrees: blue is the cold end; hues past WRAP_HUE are reds, the hot end
 COLOURED = 64  # saturation (of 255) from which a rainbow pixel's hue is read, below it its luma
 # a rainbow's ends run on in darkness: in the last tenth of the hue run, full darkness adds a
@@ -131,8 +133,15 @@ def guess(frame: np.ndarray) -> str | None:
     return None
 
 
+NAMES = (*PALETTES, AUTO)
+
+
+def check(palette: str) -> str:
+    if palette not in NAMES:
+        raise ScopeError(f"palette {palette!r}: not one of {', '.join(NAMES)}")
+    return palette
+
+
 def reader(palette: str) -> Callable[[np.ndarray], np.ndarray] | None:
     """The function that turns a frame recorded in `palette` into white-hot grey (None: none)."""
-    if palette not in PALETTES:
-        raise ScopeError(f"palette {palette!r}: not one of {', '.join(PALETTES)}")
-    return PALETTES[palette]
+    return PALETTES[check(palette)] if palette != AUTO else None
