@@ -51,7 +51,7 @@ from scopecli.core.truth import FrameTruth
 from scopecli.data.datasets import open_dataset
 from scopecli.detectors.onnx import OnnxDetector
 from scopecli.evaluate.metrics import coco_ap, tiled_detections
-from scopecli.sources.frames import read_image
+from scopecli.sources.frames import as_bgr, read_image
 from scopecli.sources.palettes import reader
 from scopecli.training.augment import STREET_LIGHT_TINT, darken, view_matrix, warp_boxes
 
@@ -182,9 +182,9 @@ def evaluate(name: str, detector: OnnxDetector, sets: dict[str, Frames], views: 
             row["palettes"] = {}
             for k, (colour_map, palette) in PALETTES.items():
                 recorded = [(in_palette(i, colour_map), t) for i, t in frames]
-                read = reader(palette) or (lambda image: image)
+                read = reader(palette) or (lambda image: image)  # grey, one channel: as_bgr makes it BGR
                 row["palettes"][k] = [round(tiles_ap(detector, recorded), 4),
-                                      round(tiles_ap(detector, [(read(i), t) for i, t in recorded]), 4)]
+                                      round(tiles_ap(detector, [(as_bgr(read(i)), t) for i, t in recorded]), 4)]
         whole = [detector([i])[0] for i, _ in frames]
         present = [c for c in CLASSES if any(str(x).lower() == c for t in truth for x in t.category)]
         row["sets"][set_name] = {

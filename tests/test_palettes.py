@@ -30,13 +30,12 @@ def rank_correlation(a: np.ndarray, b: np.ndarray) -> float:
 def test_a_palette_read_back_rises_with_heat_as_white_hot_does(palette):
     for colour_map in KINDS[palette]:
         grey = reader(palette)(cv2.applyColorMap(RAMP, colour_map))
-        assert grey.shape == (8, 256, 3) and grey.dtype == np.uint8
-        assert (grey[..., 0] == grey[..., 2]).all()  # grey, as the training frames are
-        heat = grey[0, :, 0].astype(float)
+        assert grey.shape == (8, 256) and grey.dtype == np.uint8  # grey, as the training frames are
+        heat = grey[0].astype(float)
         assert rank_correlation(heat, np.arange(256)) > 0.95, colour_map
         assert heat[-32:].mean() - heat[:32].mean() > 120, colour_map  # the hot end bright, with contrast
     black_hot = np.dstack([255 - RAMP] * 3)
-    np.testing.assert_array_equal(reader("black-hot")(black_hot)[..., 0], RAMP)
+    np.testing.assert_array_equal(reader("black-hot")(black_hot), RAMP)
 
 
 def test_a_rainbow_with_black_and_white_ends_keeps_them_cold_and_hot():
@@ -44,7 +43,7 @@ def test_a_rainbow_with_black_and_white_ends_keeps_them_cold_and_hot():
     hue as red, which would make the coldest pixels the hottest."""
     # black, dark blue, blue, red, dark red, white (BGR)
     ends = np.array([[[0, 0, 0], [128, 0, 0], [255, 0, 0], [0, 0, 255], [0, 0, 128], [255, 255, 255]]], np.uint8)
-    black, dark_blue, blue, red, dark_red, white = reader("rainbow")(ends)[0, :, 0].astype(int)
+    black, dark_blue, blue, red, dark_red, white = reader("rainbow")(ends)[0].astype(int)
     assert black < 30 and dark_blue < blue < 64 and 192 < red < dark_red and white > 225
 
 
@@ -85,7 +84,7 @@ def test_every_source_reads_its_frames_through_its_palette(tmp_path):
     frame = cv2.applyColorMap(np.tile(RAMP, (8, 1)), cv2.COLORMAP_INFERNO)
     cv2.imwrite(str(tmp_path / "still.png"), frame)
     still = open_source(tmp_path / "still.png", palette="ironbow")
-    np.testing.assert_array_equal(next(iter(still)), reader("ironbow")(frame))
+    np.testing.assert_array_equal(next(iter(still)), cv2.cvtColor(reader("ironbow")(frame), cv2.COLOR_GRAY2BGR))
     arrays = ArraySource([frame, frame])
     arrays.palette = "ironbow"
     assert all((f[..., 0] == f[..., 1]).all() for f in arrays)

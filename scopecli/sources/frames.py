@@ -154,7 +154,7 @@ class FrameSource:
                         else:
                             log.warning(f"{self.path}: its frames look like a thermal camera's {looks} palette; "
                                         f"--palette {looks} reads them as the white-hot grey the detector knows")
-                yield frame if read is None else read(frame)
+                yield frame if read is None else as_bgr(read(frame))
 
     def _frames(self) -> Iterator[np.ndarray]:
         raise NotImplementedError

@@ -62,23 +62,19 @@ def _luma(frame: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
 
 
-def _bgr(grey: np.ndarray) -> np.ndarray:
-    return cv2.cvtColor(grey, cv2.COLOR_GRAY2BGR)
-
-
 def black_hot(frame: np.ndarray) -> np.ndarray:
-    return _bgr(255 - _luma(frame))
+    return 255 - _luma(frame)
 
 
 def ironbow(frame: np.ndarray) -> np.ndarray:
-    return _bgr(_luma(frame))
+    return _luma(frame)
 
 
 def rainbow(frame: np.ndarray) -> np.ndarray:
     hue, saturation, value = cv2.split(cv2.cvtColor(frame, cv2.COLOR_BGR2HSV_FULL))
     # the table at each pixel's (value, hue): remap is a 2-D lookup, 4x faster than numpy's indexing
     heat = cv2.remap(RAINBOW_HEAT, value.astype(np.float32), hue.astype(np.float32), cv2.INTER_NEAREST)
-    return _bgr(np.where(saturation >= COLOURED, heat, _luma(frame)))
+    return np.where(saturation >= COLOURED, heat, _luma(frame))
 
 
 PALETTES: dict[str, Callable[[np.ndarray], np.ndarray] | None] = {
@@ -143,5 +139,6 @@ def check(palette: str) -> str:
 
 
 def reader(palette: str) -> Callable[[np.ndarray], np.ndarray] | None:
-    """The function that turns a frame recorded in `palette` into white-hot grey (None: none)."""
+    """The function that turns a BGR frame recorded in `palette` into white-hot grey, one
+    channel (None: none; `sources.frames.as_bgr` makes it BGR again)."""
     return PALETTES[check(palette)] if palette != AUTO else None
