@@ -23,6 +23,7 @@ local run's. Records stream out as tasks finish.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -42,6 +43,7 @@ from scopecli.core.errors import ScopeError
 from scopecli.core.files import temporary_name
 from scopecli.core.result import FrameResult
 from scopecli.sources.frames import VideoSource, frame_span, open_source
+from scopecli.sources.palettes import AUTO
 from scopecli.writers import WRITERS, BackgroundWriters, Clip
 from scopecli.writers.encoder import concat_mp4
 from scopecli.writers.video import VideoWriter
@@ -120,10 +122,11 @@ def _task(job: object, item: batch.Item, return_outputs: bool) -> tuple[dict, di
         shutil.rmtree(scratch, ignore_errors=True)
 
 
-def _track_part(job: object, path: str, first: int, stop: int) -> tuple[segments.Part, pipeline.RunStats]:
-    """One segment of a long video through the whole pipeline, from a fresh policy and tracker."""
+def _track_part(job: object, path: str, first: int, stop: int, palette: str) -> tuple[segments.Part, pipeline.RunStats]:
+    """One segment of a long video through the whole pipeline, from a fresh policy and tracker,
+    its frames read as recorded in `palette` (the split's, one for all its segments)."""
     stages = _runner(job).stages
-    source = open_source(path, stages.fps, stages.reconnect, stages.palette).part(first, stop)
+    source = open_source(path, stages.fps, stages.reconnect, palette).part(first, stop)
     part, stats = segments.Part(first, stop), pipeline.RunStats()
     for result in pipeline.results(source, source.name, stages.make_policy(), stages.detector, stages.make_tracker(),
                                    stages.grid, stages.obs_size, stats, first=first):
@@ -131,10 +134,10 @@ def _track_part(job: object, path: str, first: int, stop: int) -> tuple[segments
     return part, stats
 
 
-def _render_part(job: object, path: str, clip: Clip, frames: list) -> bytes:
+def _render_part(job: object, path: str, clip: Clip, frames: list, palette: str) -> bytes:
     """The annotated video of one segment's frames, with the stitched ids: an mp4's bytes."""
     stages = _runner(job).stages
-    source = open_source(path, stages.fps, stages.reconnect, stages.palette).part(frames[0][0], frames[-1][0] + 1)
+    source = open_source(path, stages.fps, stages.reconnect, palette).part(frames[0][0], frames[-1][0] + 1)
     scratch = Path(tempfile.mkdtemp(prefix="scope-part-"))
     try:
         writer = VideoWriter.open(scratch / "part.mp4", clip)
@@ -170,8 +173,8 @@ class _Split:
     """One long input through its two rounds of tasks: its segments tracked, then (with a
     video) their videos rendered with the stitched ids; then its files, written here."""
 
-    def __init__(self, item: batch.Item, spans: list[tuple[int, int]], clip: Clip) -> None:
-        self.item, self.spans, self.clip = item, spans, clip
+    def __init__(self, item: batch.Item, spans: list[tuple[int, int]], clip: Clip, palette: str) -> None:
+        self.item, self.spans, self.clip, self.palette = item, spans, clip, palette
         self.parts: list = [None] * len(spans)
         self.videos: list = [None] * len(spans)
         self.stitched: list = []
@@ -226,6 +229,8 @@ class _Split:
             record = {"input": self.item.path, "status": "ok",
                       **runner.done_record(targets, runner.fingerprint(Path(self.item.path)), self.stats),
                       "segments": len(self.spans)}
+            if runner.stages.palette == AUTO:
+                record["palette"] = self.palette  # what the first frame looked recorded in
             out.commit(batch.summary_file(targets, record))
         except BaseException:
             out.abort()
@@ -234,21 +239,29 @@ class _Split:
 
 
 def _split(runner: batch.Batch, item: batch.Item, seconds: float) -> _Split | None:
-    """The segments of a video longer than `seconds` (and its overlap), else None."""
+    """The segments of a video longer than `seconds` (and its overlap), else None. Its palette
+    is decided here, by its first frame, as an unsplit run decides it (`FrameSource._read`):
+    each segment guessing from its own first frame could read one video two ways."""
     if not item.targets or "frames" in item.targets:
         return None
     try:
-        source = open_source(item.path, runner.stages.fps)
+        source = open_source(item.path, runner.stages.fps, palette=runner.stages.palette)
         first, stop = frame_span(source.fps, *runner.stages.span)
     except ScopeError:
         return None  # the task fails it, as a local run would
-    source.close()  # the tasks read it; a batch of thousands must not hold a file each here
-    if not isinstance(source, VideoSource) or source.live or source.count is None:
-        return None
-    spans = segments.spans(first, min(stop or source.count, source.count), source.fps, seconds)
-    if len(spans) < 2:
-        return None
-    return _Split(item, spans, runner.stages.clip(source))
+    try:  # the tasks read it; a batch of thousands must not hold a file each here: closed at once
+        if not isinstance(source, VideoSource) or source.live or source.count is None:
+            return None
+        spans = segments.spans(first, min(stop or source.count, source.count), source.fps, seconds)
+        if len(spans) < 2:
+            return None
+        with contextlib.closing(iter(source.part(first, None))) as frames:
+            next(frames, None)  # sets read_as; without a palette, warns here, where it is seen
+    except ScopeError:
+        return None  # the task fails it, as a local run would
+    finally:
+        source.close()
+    return _Split(item, spans, runner.stages.clip(source), source.read_as)
 
 
 def _commit(runner: batch.Batch, item: batch.Item, record: dict, files: dict[str, bytes]) -> dict:
@@ -339,7 +352,7 @@ def run(job: object, runner: batch.Batch, items: list[batch.Item], cluster: Clus
                 yield skipped
             elif split is not None:
                 for k, (a, b) in enumerate(split.spans):
-                    pending[track.remote(shared_job, item.path, a, b)] = ("part", split, k)
+                    pending[track.remote(shared_job, item.path, a, b, split.palette)] = ("part", split, k)
             else:
                 pending[task.remote(shared_job, item, cluster.return_outputs)] = ("input", item, None)
         while pending:
@@ -354,7 +367,7 @@ def run(job: object, runner: batch.Batch, items: list[batch.Item], cluster: Clus
                     record = _finished(kind, what, k, ray.get(ref), runner, cluster.return_outputs)
                     if isinstance(record, list):  # a split's tracks are stitched: its video parts next
                         for j, piece in enumerate(record):
-                            pending[render.remote(shared_job, item.path, what.clip, piece)] = ("video", what, j)
+                            pending[render.remote(shared_job, item.path, what.clip, piece, what.palette)] = ("video", what, j)
                         record = None
                 except (ray.exceptions.RayError, ScopeError, OSError) as exc:
                     if kind != "input":

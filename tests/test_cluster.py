@@ -206,3 +206,34 @@ def test_a_long_video_whose_segment_fails_fails_alone_in_one_line(clips, detecto
     assert by_input["cut.mp4"]["status"] == "failed" and "cut.mp4: decoding stopped at frame" in by_input["cut.mp4"]["error"]
     assert "\n" not in by_input["cut.mp4"]["error"]
     assert not list((tmp_path / "out").glob("cut*")) and not list((tmp_path / "out").glob(".*"))
+
+
+def test_a_long_thermal_video_split_across_workers_is_read_in_one_palette(tmp_path):
+    """`--palette auto` decides a split video's palette once, by its first frame, as an unsplit
+    run does: every segment is read as ironbow, though the later ones start on frames of
+    another look, and the record says so."""
+    ramp = np.tile(np.arange(256, dtype=np.uint8), (192, 1))
+    frames = [cv2.applyColorMap(np.roll(ramp, 8 * i, axis=1), cv2.COLORMAP_INFERNO) for i in range(20)]
+    frames += [np.dstack([np.roll(ramp, 8 * i, axis=1), np.full_like(ramp, 90), 255 - np.roll(ramp, 8 * i, axis=1)])
+               for i in range(20)]  # vivid, but no palette's: as recorded, had a segment guessed on its own
+    video = tmp_path / "thermal.mp4"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"mp4v"), 10, (256, 192))
+    for f in frames:
+        writer.write(f)
+    writer.release()
+    result = CliRunner().invoke(main, ["detect", str(video), "-o", str(tmp_path / "out"), "--workers", "2",
+                                       "--segment-seconds", "1.5", "--palette", "auto", "--policy", "full-frame"])
+    assert result.exit_code == 0, result.output
+    (record,) = records(result)
+    assert record["segments"] >= 2 and record["palette"] == "ironbow" and record["frames"] == 40
+    capture = cv2.VideoCapture(str(tmp_path / "out" / "thermal.mp4"))
+    shown = []
+    while (ok := capture.read())[0]:
+        shown.append(ok[1].astype(int))
+    assert len(shown) == 40
+    assert all(np.median(np.abs(f[..., 0] - f[..., 2])) <= 2 for f in shown)  # every frame read back as grey
+    again = tmp_path / "again.mp4"  # a path not yet named: each input is told once a process
+    again.write_bytes(video.read_bytes())
+    unread = CliRunner().invoke(main, ["detect", str(again), "-o", str(tmp_path / "as-recorded"), "--workers", "2",
+                                       "--segment-seconds", "1.5", "--no-video"])
+    assert unread.exit_code == 0 and "look like a thermal camera's ironbow palette" in unread.stderr
