@@ -9,8 +9,9 @@ checkout of another version, e.g. `git worktree add /tmp/base v0.9`; repeat it f
 its `scope detect` runs beside, in the same run; with `--detector FILE`, the default with that
 detector (e.g. one `scope export-onnx --input-size` made) runs beside. Ceiling rows run the 1080p clip with no
 policy network (round-robin:4) and without the video, to show what the other stages allow.
-A GPU row runs when onnxruntime has the CUDA provider. In-process, the same clips with and
-without the work done ahead on the decode thread, and each stage alone (`--stages`): CPU ms per
+A GPU row runs when onnxruntime has the CUDA provider. In-process, the same clips with the
+decode and flow threads, the decode thread alone and everything on the main thread
+(interleaved; the same files), and each stage alone (`--stages`): CPU ms per
 frame of decoding, the grey image and policy view (or scout's grey cells), the tracker
 (carrying the true boxes of the first frame), the policy (scout also with OpenCV on one
 thread: its cost on one core), one detector call on a tile and the annotated video, one after
@@ -72,13 +73,14 @@ YOLOX = REPO.parent / "shared" / "models" / "yolox_nano" / "yolox_nano.onnx"
 
 
 def in_process(clip: Path, out: Path, name: str, policy, detector, tracker: Tracker, grid: pipeline.GridSpec,
-               names: list[str], ahead: int = 3, video_width: int | None = None) -> pipeline.RunStats:
+               names: list[str], ahead: int = 3, flow: bool | None = None,
+               video_width: int | None = None) -> pipeline.RunStats:
     """One clip through the pipeline in this process, the writers `scope detect` runs by default
     (into `out`): the box files and the video, not `--save-frames`."""
     source = VideoSource(clip)
     targets = {k: out / f"{name}{w.suffix}" for k, w in WRITERS.items() if w.default}
     writers = open_writers(targets, Clip(name, names, source.width, source.height, source.fps, video_width))
-    stats = pipeline.run(source, name, policy, detector, tracker, writers, grid, ahead=ahead)
+    stats = pipeline.run(source, name, policy, detector, tracker, writers, grid, ahead=ahead, flow=flow)
     writers.commit()
     return stats
 
@@ -245,19 +247,24 @@ def stages_alone(clip: Path, tmp: Path, frames: int = 30) -> dict[str, float | i
 
 
 def ahead(label: str, clip: Path, tmp: Path, repeats: int) -> None:
-    """The same pipeline in-process, with the frame-only work on the decode thread or not."""
+    """The same pipeline in-process, interleaved: the frame-only work on the decode thread and
+    the next frame's flow on the flow thread, the decode thread alone (the default on fewer
+    than `pipeline.FLOW_THREAD_CORES` cores), or everything on the main thread."""
     detector = OnnxDetector(shipped_model())
-    fps: dict[int, list[float]] = {3: [], 0: []}
+    ways = {"decode and flow threads": (3, True), "decode thread": (3, False), "main thread only": (0, False)}
+    fps: dict[str, list[float]] = {way: [] for way in ways}
     for r in range(repeats):
-        for depth in fps:
-            out = tmp / f"ahead-{label}-{depth}-{r}"
+        for way in (list(ways) if r % 2 == 0 else list(ways)[::-1]):
+            out = tmp / f"ahead-{label}-{ways[way][0]}-{ways[way][1]}-{r}"
             out.mkdir()
             stats = in_process(clip, out, "clip", make_policy(DEFAULT_POLICY, tile=detector.tile), detector,
                                Tracker(make_motion("flow")), pipeline.GridSpec(tile=detector.tile), detector.names,
-                               ahead=depth, video_width=1920)
-            fps[depth].append(stats.summary()["fps"])
-    print(f"In-process, {label}: frame-only work (grey image, policy view) on the decode thread {np.median(fps[3]):.1f} "
-          f"fps; all on the main thread {np.median(fps[0]):.1f} fps (ratio {np.median(fps[3]) / np.median(fps[0]):.2f})",
+                               *ways[way], video_width=1920)
+            fps[way].append(stats.summary()["fps"])
+    base = np.array(fps["decode and flow threads"])
+    print(f"In-process, {label}, {pipeline.cores()} cores (the default: "
+          f"{'decode and flow threads' if pipeline.cores() >= pipeline.FLOW_THREAD_CORES else 'decode thread'}): "
+          + "; ".join(f"{way} {np.median(v):.1f} fps ({np.median(np.array(v) / base):.2f}x)" for way, v in fps.items()),
           flush=True)
 
 

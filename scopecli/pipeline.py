@@ -7,6 +7,7 @@ returns what happened (frames, detector calls, time per stage).
 from __future__ import annotations
 
 import contextlib
+import os
 import queue
 import threading
 import time
@@ -29,6 +30,13 @@ from scopecli.tracking.tracker import Tracker
 from scopecli.writers.base import Writer
 
 STAGES = ("decode", "observe", "policy", "detect", "track", "write")
+# The flow thread takes the next frame's optical flow off the main thread, which pays where it
+# has a core of its own. On two cores the decode and writer threads already hold the second:
+# the flow thread then only takes turns with them, and the hand-offs cost. Measured there
+# (benchmarks/bench_detect.py; README, Speed), without it `scope detect` ran 1.03-1.10 times as
+# fast at 1080p with the video and 0.92-1.07 at 4K, three runs beside the version with it; the
+# pipeline in-process 1.10-1.18 and 1.01-1.08. Four threads: four cores.
+FLOW_THREAD_CORES = 4
 Detector = Callable[[list[np.ndarray]], list[Detections]]
 T = TypeVar("T")
 
@@ -196,6 +204,11 @@ def prefetch(frames: Iterable[np.ndarray], depth: int = 3,
         thread.join()
 
 
+def cores() -> int:
+    """The cores this process may run on (its CPU affinity, where the system has one)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
 def with_next(items: Iterable[T]) -> Iterator[tuple[T, T | None]]:
     """Each item with the one after it (None with the last), so that work on the next frame
     can start while this one is handled. An error from the source comes after the item before
@@ -229,6 +242,7 @@ def results(
     stats: RunStats | None = None,
     ahead: int = 3,
     first: int = 0,
+    flow: bool | None = None,
 ) -> Iterator[FrameResult]:
     """The frame loop: one `FrameResult` per frame, as the frames come. `stats` (pass your own
     to keep it when a decode error ends the run midway) counts what was done.
@@ -236,10 +250,11 @@ def results(
     Three threads' worth of work: the decode thread, `ahead` frames in front (0: none, all
     on this thread), also does what needs only the frame (the tracker's grey work image, the
     policy's downsampled view or grey cells); this thread does what depends on the last
-    frame's tracks (track, observe, plan, detect); and while it plans, detects and updates
-    frame t, a flow thread moves the tracks as they stand to frame t+1 (`Tracker.forecast`),
-    which on a frame without detections is all of t+1's flow. The results do not depend on
-    `ahead` (with 0, no flow thread either). Times per stage are this thread's, so "decode"
+    frame's tracks (track, observe, plan, detect); and with `flow` (default: where the
+    process has `FLOW_THREAD_CORES` cores), while it plans, detects and updates frame t, a
+    flow thread moves the tracks as they stand to frame t+1 (`Tracker.forecast`), which on a
+    frame without detections is all of t+1's flow. The results depend on neither `ahead` nor
+    `flow` (with `ahead` 0, no flow thread either). Times per stage are this thread's, so "decode"
     counts only the waits for the decode thread, and "write" the time the consumer held each
     result. `first` is the source index of the first frame (a part of a video): results
     carry source indices, the policy counts frames from the part's start."""
@@ -247,6 +262,7 @@ def results(
     start = time.perf_counter()
     grid: TileGrid | None = None
     clock = _Clock(stats)
+    flow = bool(ahead) and (cores() >= FLOW_THREAD_CORES if flow is None else flow)
 
     def prepare(frame: np.ndarray) -> tuple[np.ndarray, object, object]:
         # what the policy sees may still change at the first frame's reset (a fallback): a
@@ -259,7 +275,7 @@ def results(
     forecast = None
     with contextlib.closing(prefetch(frames, ahead, prepare)) as stream, \
             ThreadPoolExecutor(1, thread_name_prefix="scope-flow") as pool:
-        pairs = with_next(stream) if ahead else ((item, None) for item in stream)
+        pairs = with_next(stream) if flow else ((item, None) for item in stream)
         for index, ((frame, motion_input, view), following) in enumerate(pairs):
             clock.lap("decode")
             if grid is None:
@@ -314,11 +330,12 @@ def run(
     stats: RunStats | None = None,
     ahead: int = 3,
     first: int = 0,
+    flow: bool | None = None,
 ) -> RunStats:
     """Every frame's result to `writers` (the caller commits or aborts them), with `on_frame`
     called after each; writer threads annotate and encode beside the loop (`results`)."""
     stats = stats if stats is not None else RunStats()
-    loop = results(frames, name, policy, detector, tracker, grid_spec, obs_size, stats, ahead, first)
+    loop = results(frames, name, policy, detector, tracker, grid_spec, obs_size, stats, ahead, first, flow)
     with contextlib.closing(loop):  # an error here stops the decode thread too
         for result in loop:
             writers.write(result)

@@ -18,14 +18,14 @@ from scopecli.writers import WRITERS, Clip, open_writers
 from scopecli.writers.encoder import Mp4Encoder
 
 
-def _run(clip: Path, out: Path, ahead: int, policy: str) -> tuple[pipeline.RunStats, dict[str, Path]]:
+def _run(clip: Path, out: Path, ahead: int, policy: str, flow: bool | None = None) -> tuple[pipeline.RunStats, dict[str, Path]]:
     source = VideoSource(clip)
     out.mkdir()
     detector = OnnxDetector(shipped_model())
     targets = {k: out / f"clip{w.suffix}" for k, w in WRITERS.items()}
     writers = open_writers(targets, Clip("clip", detector.names, source.width, source.height, source.fps))
     stats = pipeline.run(source, "clip", make_policy(policy, tile=detector.tile), detector,
-                         Tracker(FlowMotion()), writers, pipeline.GridSpec(tile=detector.tile), ahead=ahead)
+                         Tracker(FlowMotion()), writers, pipeline.GridSpec(tile=detector.tile), ahead=ahead, flow=flow)
     writers.commit()
     return stats, targets
 
@@ -35,19 +35,21 @@ def _run(clip: Path, out: Path, ahead: int, policy: str) -> tuple[pipeline.RunSt
 def test_work_ahead_on_the_decode_and_flow_threads_gives_the_sequential_run_byte_for_byte(tmp_path, policy):
     # 1280x720 is wider than the flow's 960 px work image, so the grey image made ahead is a
     # resized one; the shipped policies and detector run on the auto 1x2 grid. With ahead=0 the
-    # flow thread does not run either: each frame's flow starts after the last one's update
+    # flow thread does not run either: each frame's flow starts after the last one's update.
+    # The flow thread runs by default only on 4 cores or more: here it is asked for, and left out
     clip = tmp_path / "clip.mp4"
     write_video(str(clip), ProceduralScene(1280, 720, n_objects=40, seed=3, size_range=(24, 40), roads=True,
                                            frames_hint=60), 60)
     sequential, files = _run(clip, tmp_path / "inline", ahead=0, policy=policy)
-    overlapped, ahead_files = _run(clip, tmp_path / "ahead", ahead=3, policy=policy)
-    assert sequential.keyframes > 5 and sequential.detector_calls == overlapped.detector_calls
     tracked = np.loadtxt(files["mot"], delimiter=",", ndmin=2)
-    assert len(np.unique(tracked[:, 1])) >= 10  # it tracks vehicles: the comparison is not of empty files
-    for kind in ("mot", "visdrone", "coco"):
-        assert files[kind].read_bytes() == ahead_files[kind].read_bytes(), kind
-    frames = [cv2.VideoCapture(str(p)).get(cv2.CAP_PROP_FRAME_COUNT) for p in (files["video"], ahead_files["video"])]
-    assert frames == [60, 60]
+    assert sequential.keyframes > 5 and len(np.unique(tracked[:, 1])) >= 10  # not a comparison of empty files
+    for flow in (True, False):
+        overlapped, ahead_files = _run(clip, tmp_path / f"ahead-{flow}", ahead=3, policy=policy, flow=flow)
+        assert sequential.detector_calls == overlapped.detector_calls
+        for kind in ("mot", "visdrone", "coco"):
+            assert files[kind].read_bytes() == ahead_files[kind].read_bytes(), (kind, flow)
+        frames = [cv2.VideoCapture(str(p)).get(cv2.CAP_PROP_FRAME_COUNT) for p in (files["video"], ahead_files["video"])]
+        assert frames == [60, 60]
 
 
 def test_each_frame_comes_with_the_next_and_a_source_error_after_the_frame_before_it():
