@@ -6,9 +6,9 @@ video and the frame source cost through each encoder and reader.
 Prints, per size and encoder, frames per second, file size (MB per minute at 30 fps) and
 quality (PSNR of the decoded frames against the rendered ones, dB), and the decode speed of
 OpenCV's reader and of scope's (`VideoSource`, PyAV) on that file (median of `--repeats`
-decodes, the two readers taking turns). The encoders: OpenCV's MPEG-4 part 2 at its default
-rate (what scope wrote before), `Mp4Encoder` with FFmpeg's own BGR-to-yuv420p conversion (before
-OpenCV's did it), then scope's own `Mp4Encoder` settings. Each runs alone, so these are upper
+decodes, the two readers taking turns). The encoders: OpenCV's own writer (MPEG-4 part 2 at
+its default rate), `Mp4Encoder` with FFmpeg's BGR-to-yuv420p conversion in place of OpenCV's,
+then scope's own `Mp4Encoder` settings. Each runs alone, so these are upper
 bounds for the writer thread and the decode thread.
 """
 
@@ -95,8 +95,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for w, h in ((1920, 1080), (3840, 2160)):
             frames = frames_of(w, h, args.frames)
-            runs = [("OpenCV mp4v (before)", lambda p, frames=frames: encode_opencv(p, frames, 30.0)),
-                    ("h264 ultrafast, FFmpeg's conversion (before)",
+            runs = [("OpenCV VideoWriter, mp4v", lambda p, frames=frames: encode_opencv(p, frames, 30.0)),
+                    ("h264 ultrafast, FFmpeg's conversion from BGR",
                      lambda p, frames=frames: encode_scope(p, frames, 30.0, Encoding(), SwscaleEncoder))]
             runs += [(name, lambda p, e=e, frames=frames: encode_scope(p, frames, 30.0, e)) for name, e in ENCODINGS.items()]
             for k, (name, encode) in enumerate(runs):
