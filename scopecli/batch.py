@@ -325,6 +325,8 @@ class Batch:
                 _hint_still(item.path, stats)
             if source.palette == AUTO:
                 record["palette"] = source.read_as  # what the first frame looked recorded in
+            if source.rotation:
+                record["rotation"] = source.rotation  # the outputs are turned as players show the video
             record.update(self.done_record(targets, fingerprint, stats))
             writers.commit(summary_file(targets, record))
         except BaseException as exc:

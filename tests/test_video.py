@@ -151,6 +151,52 @@ def test_the_source_decodes_what_opencv_decodes_pixel_for_pixel(tmp_path):
     assert len(part) == 3 and all(np.array_equal(a, b) for a, b in zip(part, ours[3:6]))
 
 
+def turned(path, images, degrees: int):
+    """An h264 mp4 of `images` whose display matrix tells players to turn it `degrees`
+    counter-clockwise, as a phone or gimbal camera held on its side records."""
+    with av.open(str(path), "w") as container:
+        stream = container.add_stream("libx264", rate=10, options={"crf": "10"})
+        stream.width, stream.height, stream.pix_fmt = images[0].shape[1], images[0].shape[0], "yuv420p"
+        stream.set_display_rotation(degrees)
+        for image in images:
+            container.mux(stream.encode(av.VideoFrame.from_ndarray(image, format="bgr24")))
+        container.mux(stream.encode())
+    return path
+
+
+@pytest.mark.parametrize("degrees, turn", [(90, cv2.ROTATE_90_COUNTERCLOCKWISE), (180, cv2.ROTATE_180),
+                                           (270, cv2.ROTATE_90_CLOCKWISE)])
+def test_a_video_with_a_display_rotation_is_read_turned_as_players_show_it(tmp_path, degrees, turn):
+    images = frames(8)
+    path = turned(tmp_path / "side.mp4", images, degrees)
+    source = VideoSource(path)
+    assert source.rotation == degrees
+    assert (source.width, source.height) == ((240, 320) if degrees != 180 else (320, 240))
+    ours = list(source)
+    cap = cv2.VideoCapture(str(path))  # OpenCV turns frames by the display matrix too (CAP_PROP_ORIENTATION_AUTO)
+    assert len(ours) == 8 and all(np.array_equal(a, cap.read()[1]) for a in ours)
+    assert all(a.shape == (source.height, source.width, 3) for a in ours)
+    assert min(psnr(a, cv2.rotate(b, turn)) for a, b in zip(ours, images)) > 35
+    part = list(VideoSource(path).part(2, 4))
+    assert all(np.array_equal(a, b) for a, b in zip(part, ours[2:4], strict=True))
+    assert VideoSource(encode(tmp_path / "upright.mp4", images)).rotation == 0
+
+
+def test_detect_writes_a_turned_video_upright_and_records_the_turn(tmp_path, detector):
+    path = turned(tmp_path / "side.mp4", frames(6), 90)
+    result = CliRunner().invoke(main, ["detect", str(path), "--detector", str(detector), "--policy", "full-frame",
+                                       "-o", str(tmp_path / "out"), "-q"])
+    assert result.exit_code == 0, result.output
+    record = json.loads(result.stdout.splitlines()[-1])
+    assert record["rotation"] == 90
+    with av.open(str(tmp_path / "out" / "side.mp4")) as container:
+        video = container.streams.video[0]
+        assert (video.codec_context.width, video.codec_context.height, video.frames) == (240, 320, 6)
+        assert next(container.decode(video)).rotation == 0  # written upright: no player turns it again
+    coco = json.loads((tmp_path / "out" / "side.coco.json").read_text())
+    assert coco["images"][0]["width"] == 240 and coco["images"][0]["height"] == 320
+
+
 def test_a_cut_mp4_keeps_its_frames_and_says_where_decoding_stopped(tmp_path):
     path = encode(tmp_path / "whole.mp4", frames(30), Encoding(crf=10))
     cut = tmp_path / "cut.mp4"

@@ -37,6 +37,8 @@ STRETCH, LEVELS = (1.0, 99.0), (43.0, 196.5)
 # what FFmpeg opens as a network input; "camera:N" is an OpenCV camera
 STREAM_SCHEMES = ("rtsp", "rtsps", "rtmp", "rtmps", "http", "https", "udp", "tcp", "srt", "rtp")
 STREAM_TIMEOUT = 10.0  # seconds to connect, and to wait for data, before a stream counts as lost
+# a display rotation, degrees counter-clockwise, as OpenCV turns a frame by it
+TURNS = {90: cv2.ROTATE_90_COUNTERCLOCKWISE, 180: cv2.ROTATE_180, 270: cv2.ROTATE_90_CLOCKWISE}
 RECONNECT_WAIT = 1.0  # seconds before the first reconnect; doubles with each try, up to 8 s
 
 log = logging.getLogger("scope")
@@ -106,6 +108,7 @@ class FrameSource:
     stop: int | None = None  # the index iteration stops before (None: the end)
     palette: str = NONE  # the thermal palette the frames were recorded in (`palettes.NAMES`), or auto
     read_as: str = NONE  # the palette they are read as: auto's guess once the first frame is read
+    rotation: int = 0  # degrees counter-clockwise the frames are turned by as read (a video's display matrix)
 
     def part(self, start: int, stop: int | None) -> FrameSource:
         """Iterate frames `start` to `stop` (exclusive, None: the end) only; frame indices stay
@@ -194,11 +197,26 @@ class VideoSource(FrameSource):
             raise ScopeError(f"{path}: not a readable video (no decodable video stream{served})")
         self.live = self.network and self.count is None
         self.opened: av.container.InputContainer | None = container  # the first pass reads it: one connection, not two
+        self.rotation = 0 if self.network else self._display_rotation()
+        if self.rotation in (90, 270):
+            self.width, self.height = self.height, self.width
 
     def close(self) -> None:
         if self.opened is not None:
             self.opened.close()
             self.opened = None
+
+    def _display_rotation(self) -> int:
+        """Degrees counter-clockwise that players turn the frames by (the container's display
+        matrix: a phone or a gimbal camera held on its side), 0, 90, 180 or 270. The frames are
+        read turned so, as players and FFmpeg show them, and so are the boxes written; mirrors
+        are not applied. Read off the first frame, the container opened again for the frames."""
+        try:
+            first = next(self.opened.decode(self.opened.streams.video[0]), None)
+        except av.error.FFmpegError:
+            first = None  # a first frame that fails to decode fails the first pass, with its own message
+        self.close()
+        return round((first.rotation if first is not None else 0) / 90) % 4 * 90
 
     def _open(self) -> av.container.InputContainer:
         if not self.network:
@@ -217,9 +235,11 @@ class VideoSource(FrameSource):
             # is one flat grey, so it is stretched as a deep image file is (`to_8bit`)
             pixels = stream.codec_context.pix_fmt or ""
             deep = pixels.startswith("gray") and pixels != "gray"
+            turn = TURNS.get(self.rotation)
             for i, frame in enumerate(container.decode(stream)):
                 if i >= skip:
-                    yield as_bgr(to_8bit(frame.to_ndarray(format="gray16le"))) if deep else frame.to_ndarray(format="bgr24")
+                    image = as_bgr(to_8bit(frame.to_ndarray(format="gray16le"))) if deep else frame.to_ndarray(format="bgr24")
+                    yield image if turn is None else cv2.rotate(image, turn)
 
     def _frames(self) -> Iterator[np.ndarray]:
         done, dropped, tries = 0, 0, 0  # frames given, frames a live part dropped, reconnects in a row
