@@ -54,6 +54,7 @@ from scopecli.writers import WRITERS, Clip, open_writers
 from scopecli.writers.encoder import Encoding
 
 log = logging.getLogger("scope")
+STILLS_SHARE = 0.5  # an input with this share of its frames cuts or more is stills, as a lone image is (`_hint_still`)
 
 # every output's file name: the input's name plus this
 OUTPUT_SUFFIXES = {**{k: w.suffix for k, w in WRITERS.items()}, SUMMARY: ".summary.json"}
@@ -84,11 +85,19 @@ class Stages:
 
 def _hint_still(path: str, stats: pipeline.RunStats) -> None:
     """A lone image sees what its one frame's budget pays for (one tile and the whole frame,
-    downsampled): there are no frames after it to spread looks over, so say how to see it all."""
+    downsampled): there are no frames after it to spread looks over, so say how to see it all.
+    So does a folder of stills, or of frames too far apart to track between, where most frames
+    are cuts, each seen so (DJI-00760's 11 frames: AP@0.5 0.811 by default, 0.919 with `tiles`)."""
     rows, cols = (int(n) for n in stats.grid.split("x")) if stats.grid else (1, 1)
-    if stats.frames == 1 and stats.detector_calls < rows * cols:
+    if stats.detector_calls >= rows * cols * stats.frames:
+        return
+    if stats.frames == 1:
         log.warning(f"{path}: one frame, looked at with {stats.detector_calls} of its {rows * cols} tiles' calls; "
                     "--policy tiles looks at every tile")
+    elif stats.cuts >= STILLS_SHARE * stats.frames:
+        log.warning(f"{path}: {stats.cuts} of its {stats.frames} frames are cuts (unrelated stills, or frames too far "
+                    f"apart to track between), each seen whole, downsampled: {stats.detector_calls} calls where "
+                    f"its {rows * cols} tiles a frame make {rows * cols * stats.frames}; --policy tiles looks at every tile")
 
 
 @dataclass

@@ -1,5 +1,6 @@
 """`scope detect` end to end on files the tests write: shell habits, exit codes, bad inputs."""
 
+import itertools
 import json
 import subprocess
 import sys
@@ -13,6 +14,7 @@ from conftest import constant_model, records, write_video
 
 from scopecli.cli import main
 from scopecli.core.shipped import shipped_model
+from scopecli.sources.frames import VideoSource
 
 
 def run(args, detector, input=None):
@@ -144,6 +146,32 @@ def test_a_lone_still_seen_through_fewer_calls_than_tiles_says_how_to_see_every_
     assert tiles.exit_code == 0 and "one frame" not in tiles.stderr and records(tiles)[0]["detector_calls"] == 6
     video = run([write_video(tmp_path / "a.mp4", frames=2), "-o", tmp_path / "video", "--no-video"], detector)
     assert "one frame" not in video.stderr
+
+
+EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "city-flyover.mp4"
+
+
+def test_frames_too_far_apart_to_track_between_say_how_to_see_every_tile_and_a_video_does_not(tmp_path, detector):
+    stills = tmp_path / "stills"
+    stills.mkdir()
+    # the example fly-over two seconds apart: the ground does not follow, each frame after the first is a cut
+    for i, frame in enumerate(itertools.islice(VideoSource(EXAMPLE), 0, 240, 60)):
+        cv2.imwrite(str(stills / f"{i + 1:07d}.jpg"), frame)
+    default = run([stills, "-o", tmp_path / "default", "--grid", "2x3", "--no-video"], detector)
+    record = records(default)[0]
+    assert default.exit_code == 0 and record["cuts"] == 3, default.stderr
+    hint = (f"{stills}: 3 of its 4 frames are cuts (unrelated stills, or frames too far apart to track between), "
+            f"each seen whole, downsampled: {record['detector_calls']} calls where its 6 tiles a frame make 24; "
+            "--policy tiles looks at every tile")
+    assert hint in default.stderr, default.stderr
+    tiles = run([stills, "-o", tmp_path / "tiles", "--policy", "tiles", "--grid", "2x3", "--no-video"], detector)
+    assert tiles.exit_code == 0 and "are cuts" not in tiles.stderr and records(tiles)[0]["detector_calls"] == 24
+    video = tmp_path / "video"
+    video.mkdir()
+    for i, frame in enumerate(itertools.islice(VideoSource(EXAMPLE), 8)):  # consecutive frames follow
+        cv2.imwrite(str(video / f"{i + 1:07d}.jpg"), frame)
+    followed = run([video, "-o", tmp_path / "followed", "--grid", "2x3", "--no-video"], detector)
+    assert records(followed)[0]["cuts"] == 0 and "are cuts" not in followed.stderr
 
 
 def test_image_folder_with_mixed_sizes_names_the_odd_file(tmp_path, detector):
