@@ -62,9 +62,10 @@ class GridSpec:
         grid = TileGrid(width, height, rows, cols, self.overlap)
         tw, th = grid.tile_size
         if check and min(tw, th) < self.min_tile:
+            coarser = "a coarser --grid or " if rows * cols > 1 else ""  # one tile is as coarse as a grid gets
             raise ScopeError(
                 f"{name}: frames of {width}x{height} give {tw}x{th} tiles on a {rows}x{cols} grid, "
-                f"smaller than {self.min_tile} px; use a coarser --grid or --policy full-frame"
+                f"smaller than {self.min_tile} px; use {coarser}--policy full-frame"
             )
         return grid
 

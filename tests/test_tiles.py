@@ -52,8 +52,10 @@ def test_full_frame_region_and_grid_parsing():
 
 
 def test_frames_smaller_than_a_tile_are_refused():
-    with pytest.raises(ScopeError, match="smaller than 32 px"):
+    with pytest.raises(ScopeError, match="smaller than 32 px; use a coarser --grid or --policy full-frame"):
         GridSpec(2, 3).build(60, 40, "tiny.mp4")
+    with pytest.raises(ScopeError, match=r"1x1 grid, smaller than 32 px; use --policy full-frame$"):
+        GridSpec(1, 1).build(16, 16, "small.mp4")  # no grid is coarser than one tile
 
 
 def test_detections_from_overlapping_tiles_are_merged_once_and_cut_objects_rejoined():
