@@ -77,6 +77,7 @@ class Stages:
     encoding: Encoding = Encoding()  # the annotated video's codec, quality and speed
     reconnect: int = 0  # times a stream that fails is opened again before it counts as lost
     palette: str = NONE  # the thermal palette of the inputs (`sources.palettes`)
+    flow: bool | None = None  # the flow thread (`pipeline.results`); None: where the process has the cores
 
     def clip(self, source: FrameSource) -> Clip:
         """What the writers of this source's outputs need to know of it."""
@@ -322,7 +323,7 @@ class Batch:
             try:
                 pipeline.run(source, source.name, policy, self.stages.detector,
                              self.stages.make_tracker(), writers, self.stages.grid, self.stages.obs_size, progress, stats,
-                             first=source.first)
+                             first=source.first, flow=self.stages.flow)
             except DecodeError as exc:
                 if stats.frames == 0:
                     raise

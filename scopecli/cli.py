@@ -377,6 +377,7 @@ class DetectJob:
     output: Path
     quiet: bool = False
     cwd: str | None = None  # where relative paths start; a Ray worker moves there
+    cpus: float | None = None  # a Ray task's CPUs, which it does not see as its own (None: the process's cores)
 
     def stages(self) -> tuple[batch.Stages, dict[str, object]]:
         """The stages every input runs through, and the settings its summary records; models
@@ -399,9 +400,10 @@ class DetectJob:
             return built.pop() if built else make_policy(v.policy, **policy_options)
 
         encoding = Encoding(out.codec, out.crf, out.preset)
+        flow = None if self.cpus is None else self.cpus >= pipeline.FLOW_THREAD_CORES
         return batch.Stages(detector, detector.names, fresh_policy, lambda: api.tracker_of(self.options.tracking), grid,
                             obs_size, src.fps, out.video_width, (src.start, src.end, src.max_frames), encoding,
-                            src.reconnect, src.palette), settings
+                            src.reconnect, src.palette, flow), settings
 
     def runner(self, stages: batch.Stages, settings: dict[str, object], interrupt: batch.Interrupt | None = None,
                sweep: bool = True) -> batch.Batch:

@@ -129,7 +129,7 @@ def _track_part(job: object, path: str, first: int, stop: int, palette: str) -> 
     source = open_source(path, stages.fps, stages.reconnect, palette).part(first, stop)
     part, stats = segments.Part(first, stop), pipeline.RunStats()
     for result in pipeline.results(source, source.name, stages.make_policy(), stages.detector, stages.make_tracker(),
-                                   stages.grid, stages.obs_size, stats, first=first):
+                                   stages.grid, stages.obs_size, stats, first=first, flow=stages.flow):
         part.frames.append((result.index, result.tracks, result.regions))
     return part, stats
 
@@ -334,7 +334,8 @@ def run(job: object, runner: batch.Batch, items: list[batch.Item], cluster: Clus
     detection = job.options.detection  # the detector's threads follow the task's CPUs
     threads = detection.threads or max(1, int(cluster.task_cpus))
     options = replace(job.options, detection=replace(detection, threads=threads))
-    worker_job = replace(job, options=options, quiet=True, cwd=os.getcwd())
+    # a task sees every core of its machine, but is given task_cpus: its threads follow those
+    worker_job = replace(job, options=options, quiet=True, cwd=os.getcwd(), cpus=cluster.task_cpus)
     task = ray.remote(_task).options(num_cpus=cluster.task_cpus, num_gpus=cluster.task_gpus, max_retries=RETRIES)
     bar = tqdm(total=len(items), desc="inputs", unit="input", file=sys.stderr, disable=runner.quiet)
     pending: dict = {}  # task -> what it is: ("input", item, None), ("part" or "video", split, k)

@@ -88,3 +88,28 @@ def test_at_a_cut_every_track_ends_and_the_policy_looks_at_every_tile_or_the_who
     before = {int(i) for r in out[:20] for i in r.tracks.tracker_id}
     after = {int(i) for r in out[20:] for i in r.tracks.tracker_id}
     assert len(before) >= 10 and len(after) >= 10 and not before & after
+
+
+@pytest.mark.parametrize("cpus, flow", [(1, False), (pipeline.FLOW_THREAD_CORES, True)])
+def test_a_cluster_task_runs_the_flow_thread_by_the_cpus_it_was_given_not_the_machines(tmp_path, detector, cpus,
+                                                                                    flow):
+    """A Ray task sees every core of its machine but is given `--task-cpus`: a task of one CPU
+    runs no flow thread beside its others, a task of enough runs one whatever this machine has."""
+    import dataclasses
+    import threading
+
+    from scopecli.cli import DetectJob
+    from scopecli.options import DetectOptions
+
+    clip = tmp_path / "a.mp4"
+    write_video(str(clip), ProceduralScene(320, 240, 6, seed=1, size_range=(20, 30)), 8, fps=10)
+    options = DetectOptions()
+    options = dataclasses.replace(options, detection=dataclasses.replace(options.detection, detector=str(detector)))
+    (tmp_path / "out").mkdir()
+    job = DetectJob(options, frozenset(), tmp_path / "out", quiet=True, cpus=cpus)
+    runner = job.runner(*job.stages())
+    seen: set[str] = set()
+    runner.on_frame = lambda frames: seen.update(t.name for t in threading.enumerate())
+    (item,) = runner.plan([str(clip)])
+    assert runner.process(item)["status"] == "ok"
+    assert any(name.startswith("scope-flow") for name in seen) is flow
