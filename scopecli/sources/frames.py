@@ -216,7 +216,7 @@ class VideoSource(FrameSource):
         except av.error.FFmpegError:
             first = None  # a first frame that fails to decode fails the first pass, with its own message
         self.close()
-        return round((first.rotation if first is not None else 0) / 90) % 4 * 90
+        return round(getattr(first, "rotation", 0) / 90) % 4 * 90  # no first frame, or a PyAV without it: 0
 
     def _open(self) -> av.container.InputContainer:
         if not self.network:
