@@ -612,16 +612,17 @@ def evaluate(ctx: click.Context, data: tuple[Path, ...], detector: str, policies
             report.save_budgets(output, table)
         return
     with exiting_with(EXIT_INPUT_FAILED):
-        rows = []
+        rows, runs = [], []
         for spec in specs:
-            run = ev.run_policy(seqs, spec, det, lambda: api.tracker_of(options.tracking), grid_of(spec), obs_size,
-                                policy_options=policy_options)
+            runs.append(run := ev.run_policy(seqs, spec, det, lambda: api.tracker_of(options.tracking), grid_of(spec),
+                                             obs_size, policy_options=policy_options))
             rows.append(ev.score(run, seqs, det.names if det is not None else None))
             log.info(f"{run.name}: AP@0.5 {rows[-1]['AP50']:.3f}, {run.stats.summary()['fps']} fps")
         recall = ev.recall_rows(seqs, specs, grid_of, obs_size, thresholds, policy_options) if ideal_recall else []
-    click.echo(report.text(rows, recall, thresholds, notes, setting))
+    sequences = ev.sequence_rows(runs, seqs) if len(seqs) > 1 else None
+    click.echo(report.text(rows, recall, thresholds, notes, setting, sequences=sequences))
     if output is not None:
-        report.save(output, rows, recall, thresholds, notes)
+        report.save(output, rows, recall, thresholds, notes, sequences)
 
 def _train_options(f: object) -> object:
     """One option per hyperparameter of either target. Options default to None so that each

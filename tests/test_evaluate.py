@@ -182,6 +182,37 @@ def test_scope_eval_end_to_end_with_the_ideal_detector(tiny, tmp_path):
         assert (out / name).stat().st_size > 0
 
 
+def test_several_sequences_are_scored_one_by_one_too_and_each_policys_weakest_named(tmp_path):
+    for name, seed, speed in (("calm", 1, 1), ("busy", 2, 8)):
+        scene = ProceduralScene(480, 270, n_objects=20, seed=seed, size_range=(16, 30), roads=True, frames_hint=24,
+                                speed=speed)
+        write_visdrone(tmp_path / name, name, scene, 24, video=False)
+    args = ["eval", "--detector", "ideal", "--policy", "round-robin:4", "--policy", "tiles", "--grid", "2x3",
+            "--no-ideal-recall", "-q"]
+
+    def evaluate(*names):
+        out = tmp_path / "-".join(names)
+        data = [a for n in names for a in ("--data", str(tmp_path / n))]
+        result = CliRunner().invoke(main, [*args, *data, "-o", str(out)])
+        assert result.exit_code == 0, result.output
+        return result, json.loads((out / "eval.json").read_text()), out
+
+    both, report, out = evaluate("calm", "busy")
+    per = {r["sequence"]: r for r in report["per_sequence"]}
+    assert list(per) == ["calm", "busy", "weakest"] and (out / "per_sequence.csv").stat().st_size > 0
+    assert "| weakest |" in both.stdout
+    for name in ("calm", "busy"):
+        alone, alone_report, _ = evaluate(name)  # the sequence's row is what it scores alone
+        assert "per_sequence" not in alone_report and "Per sequence" not in alone.stdout
+        for row in alone_report["pipeline"]:
+            assert per[name][row["policy"]]["AP50"] == pytest.approx(row["AP50"])
+            assert per[name][row["policy"]]["calls"] == pytest.approx(row["detector_calls_per_frame"], abs=0.005)
+    for policy in ("round-robin:4", "tiles"):
+        worst = min(("calm", "busy"), key=lambda n: per[n][policy]["AP50"])
+        assert per["weakest"][policy] == {**per[worst][policy], "of": worst}
+    assert per["calm"]["round-robin:4"]["AP50"] != per["busy"]["round-robin:4"]["AP50"]
+
+
 def test_scope_eval_with_an_onnx_detector_and_bad_inputs(tiny, tmp_path):
     from conftest import constant_model
 

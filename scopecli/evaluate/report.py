@@ -66,11 +66,29 @@ RESULT_COLUMNS = [c for c in PIPELINE_COLUMNS
                   if c[0] in ("policy", "AP50", "AP50_per_class", "AP", "MOTA", "IDF1", "HOTA", "DetA", "AssA")]
 
 
+def sequence_table(rows: list[dict]) -> str:
+    """Per sequence, each policy's AP@0.5 and detector calls a frame; last, each one's weakest."""
+    policies = [k for k in rows[0] if k not in ("sequence", "frames")]
+
+    def cell(value: dict) -> str:
+        return f"{value['AP50']:.3f} ({value['calls']:.2f})" + (f" {value['of']}" if "of" in value else "")
+
+    head = "| sequence | frames | " + " | ".join(policies) + " |"
+    rule = "|" + "---|" * (len(policies) + 2)
+    body = [f"| {r['sequence']} | {r['frames'] if r['frames'] is not None else ''} | "
+            + " | ".join(cell(r[p]) for p in policies) + " |" for r in rows]
+    return "\n".join([head, rule, *body])
+
+
 def text(rows: list[dict], recall: list[dict], thresholds: list[float], notes: list[str], setting: str,
-         title: str = "Pipeline", columns: list[tuple[str, str, str]] = PIPELINE_COLUMNS) -> str:
-    """The tables `scope eval` prints: the pipeline's (or the result files'), then the ideal
-    recall's, then notes."""
+         title: str = "Pipeline", columns: list[tuple[str, str, str]] = PIPELINE_COLUMNS,
+         sequences: list[dict] | None = None) -> str:
+    """The tables `scope eval` prints: the pipeline's (or the result files'), per sequence where
+    there are several, then the ideal recall's, then notes."""
     lines = [f"{title} ({setting}):", "", markdown(rows, columns)]
+    if sequences:
+        lines += ["", "Per sequence (AP@0.5, detector calls a frame in brackets; last, each policy's weakest "
+                      "sequence):", "", sequence_table(sequences)]
     if recall:
         lines += ["", "Policy alone, ideal detector and ideal tracker (recall of object-frames):", "",
                   markdown(recall, recall_columns(thresholds))]
@@ -100,16 +118,24 @@ def save_budgets(output: Path, rows: list[dict]) -> None:
     write_atomic(output / "eval.json", json.dumps(json_safe({"budgets": rows}), indent=2, allow_nan=False) + "\n")
 
 
-def save(output: Path, rows: list[dict], recall: list[dict], thresholds: list[float], notes: list[str]) -> None:
-    """pipeline.csv, ideal_recall.csv and its plot, eval.json, and a precision-recall plot per policy."""
+def save(output: Path, rows: list[dict], recall: list[dict], thresholds: list[float], notes: list[str],
+         sequences: list[dict] | None = None) -> None:
+    """pipeline.csv, per_sequence.csv (several sequences), ideal_recall.csv and its plot,
+    eval.json, and a precision-recall plot per policy."""
     plain = [{k: v for k, v in r.items() if k != "pr"} for r in rows]
     flat = [{**{k: v for k, v in r.items() if k != "AP50_per_class"},
              **{f"AP50_{c}": v for c, v in r.get("AP50_per_class", {}).items()}} for r in plain]
     write_atomic(output / "pipeline.csv", csv_text(flat))
+    if sequences:
+        write_atomic(output / "per_sequence.csv", csv_text(
+            [{"sequence": r["sequence"], "frames": r["frames"],
+              **{f"{p} {k}": v for p, cell in r.items() if isinstance(cell, dict) for k, v in cell.items()}}
+             for r in sequences]))
     if recall:
         write_atomic(output / "ideal_recall.csv", csv_text(recall))
         plot_recall(recall, thresholds, output / "ideal_recall.png")
-    report = json_safe({"pipeline": plain, "ideal_recall": recall, "notes": notes})
+    report = json_safe({"pipeline": plain, **({"per_sequence": sequences} if sequences else {}),
+                        "ideal_recall": recall, "notes": notes})
     write_atomic(output / "eval.json", json.dumps(report, indent=2, allow_nan=False) + "\n")
     for r in rows:
         plot_pr(r, output / f"pr_{r['policy'].replace(':', '_').replace('+', '_')}.png")

@@ -106,6 +106,7 @@ class PolicyRun:
     name: str
     tracks: list[list[Detections]]
     stats: object  # pipeline.RunStats, summed over sequences
+    calls: list[float]  # detector calls a frame, per sequence
 
 
 def run_policy(seqs: list[Sequence], spec: str, detector, make_tracker: Callable, grid_spec, obs_size,
@@ -117,7 +118,7 @@ def run_policy(seqs: list[Sequence], spec: str, detector, make_tracker: Callable
     from scopecli import pipeline
 
     total = pipeline.RunStats()
-    all_tracks, name = [], spec
+    all_tracks, calls, name = [], [], spec
     for seq in seqs:
         tracker = make_tracker()
         tracked = RealTracked(seq.truth, lambda tracker=tracker: tracker.tracks.xyxy)
@@ -128,8 +129,26 @@ def run_policy(seqs: list[Sequence], spec: str, detector, make_tracker: Callable
         collect = _Collect()
         stats = pipeline.run(seq.frames, seq.name, policy, det, tracker, collect, grid_spec, obs_size)
         all_tracks.append(collect.tracks)
+        calls.append(stats.detector_calls / max(stats.frames, 1))
         total.add(stats)
-    return PolicyRun(name, all_tracks, total)
+    return PolicyRun(name, all_tracks, total, calls)
+
+
+def sequence_rows(runs: list[PolicyRun], seqs: list[Sequence]) -> list[dict[str, object]]:
+    """AP@0.5 and detector calls a frame of every policy on each sequence alone, then each
+    policy's weakest sequence: pooled, the sequences with the most boxes outweigh the rest,
+    and a policy is only as good as it is where it does worst."""
+    rows: list[dict[str, object]] = []
+    for i, seq in enumerate(seqs):
+        row: dict[str, object] = {"sequence": seq.name, "frames": len(seq.truth)}
+        for run in runs:
+            row[run.name] = {"AP50": coco_ap(seq.truth, run.tracks[i])["AP50"], "calls": run.calls[i]}
+        rows.append(row)
+    weakest: dict[str, object] = {"sequence": "weakest", "frames": None}
+    for run in runs:
+        worst = min(rows, key=lambda r: np.nan_to_num(r[run.name]["AP50"], nan=np.inf))  # no boxes: no AP
+        weakest[run.name] = {**worst[run.name], "of": worst["sequence"]}
+    return rows + [weakest]
 
 
 def accuracy(name: str, tracks: list[list[Detections]], seqs: list[Sequence],
