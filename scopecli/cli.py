@@ -675,11 +675,12 @@ def _score_results(folder: Path, seqs: list, output: Path | None) -> None:
             kinds.add(tuple(names) if names else None)
         names = list(next(iter(kinds))) if len(kinds) == 1 and None not in kinds else None
         row = ev.accuracy(folder.name, tracks, seqs, names)
+    sequences = ev.sequence_rows([ev.PolicyRun(folder.name, tracks, None, None)], seqs) if len(seqs) > 1 else None
     frames = sum(len(s.truth) for s in seqs)
     click.echo(report.text([row], [], [], [], f"{folder}, {frames} frames in {len(seqs)} sequences",
-                           "Result files", report.RESULT_COLUMNS))
+                           "Result files", report.RESULT_COLUMNS, sequences))
     if output is not None:
-        report.save(output, [row], [], [], [])
+        report.save(output, [row], [], [], [], sequences)
 
 
 TRAIN_EXAMPLES = """

@@ -211,6 +211,18 @@ def test_several_sequences_are_scored_one_by_one_too_and_each_policys_weakest_na
         worst = min(("calm", "busy"), key=lambda n: per[n][policy]["AP50"])
         assert per["weakest"][policy] == {**per[worst][policy], "of": worst}
     assert per["calm"]["round-robin:4"]["AP50"] != per["busy"]["round-robin:4"]["AP50"]
+    # result files too: the labels themselves, half of busy's frames left out
+    files = tmp_path / "files"
+    files.mkdir()
+    for name in ("calm", "busy"):
+        rows = (tmp_path / name / "annotations" / f"{name}.txt").read_text().splitlines()
+        kept = [r for r in rows if name == "calm" or int(r.split(",")[0]) <= 12]
+        (files / f"{name}.txt").write_text("\n".join(kept) + "\n")
+    scored = CliRunner().invoke(main, ["eval", "--data", str(tmp_path / "calm"), "--data", str(tmp_path / "busy"),
+                                       "--results", str(files), "-q"])
+    assert scored.exit_code == 0, scored.output
+    assert "| calm | 24 | 1.000 |" in scored.stdout and "| weakest |  | 0." in scored.stdout
+    assert scored.stdout.rstrip().endswith(" busy |")
 
 
 def test_scope_eval_with_an_onnx_detector_and_bad_inputs(tiny, tmp_path):

@@ -71,7 +71,8 @@ def sequence_table(rows: list[dict]) -> str:
     policies = [k for k in rows[0] if k not in ("sequence", "frames")]
 
     def cell(value: dict) -> str:
-        return f"{value['AP50']:.3f} ({value['calls']:.2f})" + (f" {value['of']}" if "of" in value else "")
+        calls = f" ({value['calls']:.2f})" if value["calls"] is not None else ""
+        return f"{value['AP50']:.3f}{calls}" + (f" {value['of']}" if "of" in value else "")
 
     head = "| sequence | frames | " + " | ".join(policies) + " |"
     rule = "|" + "---|" * (len(policies) + 2)
@@ -87,8 +88,9 @@ def text(rows: list[dict], recall: list[dict], thresholds: list[float], notes: l
     there are several, then the ideal recall's, then notes."""
     lines = [f"{title} ({setting}):", "", markdown(rows, columns)]
     if sequences:
-        lines += ["", "Per sequence (AP@0.5, detector calls a frame in brackets; last, each policy's weakest "
-                      "sequence):", "", sequence_table(sequences)]
+        calls = ", detector calls a frame in brackets" if title == "Pipeline" else ""
+        lines += ["", f"Per sequence (AP@0.5{calls}; last, each policy's weakest sequence):", "",
+                  sequence_table(sequences)]
     if recall:
         lines += ["", "Policy alone, ideal detector and ideal tracker (recall of object-frames):", "",
                   markdown(recall, recall_columns(thresholds))]

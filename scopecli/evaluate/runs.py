@@ -105,8 +105,8 @@ def make_eval_policy(spec: str, view, reference_ratio: float, policy_options: di
 class PolicyRun:
     name: str
     tracks: list[list[Detections]]
-    stats: object  # pipeline.RunStats, summed over sequences
-    calls: list[float]  # detector calls a frame, per sequence
+    stats: object  # pipeline.RunStats, summed over sequences (None: tracks read from result files)
+    calls: list[float] | None  # detector calls a frame, per sequence (None: not known)
 
 
 def run_policy(seqs: list[Sequence], spec: str, detector, make_tracker: Callable, grid_spec, obs_size,
@@ -142,7 +142,8 @@ def sequence_rows(runs: list[PolicyRun], seqs: list[Sequence]) -> list[dict[str,
     for i, seq in enumerate(seqs):
         row: dict[str, object] = {"sequence": seq.name, "frames": len(seq.truth)}
         for run in runs:
-            row[run.name] = {"AP50": coco_ap(seq.truth, run.tracks[i])["AP50"], "calls": run.calls[i]}
+            row[run.name] = {"AP50": coco_ap(seq.truth, run.tracks[i])["AP50"],
+                             "calls": run.calls[i] if run.calls is not None else None}
         rows.append(row)
     weakest: dict[str, object] = {"sequence": "weakest", "frames": None}
     for run in runs:
