@@ -88,7 +88,8 @@ def text(rows: list[dict], recall: list[dict], thresholds: list[float], notes: l
     there are several, then the ideal recall's, then notes."""
     lines = [f"{title} ({setting}):", "", markdown(rows, columns)]
     if sequences:
-        calls = ", detector calls a frame in brackets" if title == "Pipeline" else ""
+        known = any(c["calls"] is not None for r in sequences for c in r.values() if isinstance(c, dict))
+        calls = ", detector calls a frame in brackets" if known else ""  # result files do not say
         lines += ["", f"Per sequence (AP@0.5{calls}; last, each policy's weakest sequence):", "",
                   sequence_table(sequences)]
     if recall:

@@ -196,8 +196,8 @@ class VideoSource(FrameSource):
             served = " (served over HTTP, an mp4 needs its index first, +faststart, or range requests)" if self.network else ""
             raise ScopeError(f"{path}: not a readable video (no decodable video stream{served})")
         self.live = self.network and self.count is None
-        self.opened: av.container.InputContainer | None = container  # the first pass reads it: one connection, not two
-        self.rotation = 0 if self.network else self._display_rotation()
+        self.opened: av.container.InputContainer | None = container  # a stream's first pass reads it: one connection
+        self.rotation = 0 if self.network else self._display_rotation()  # a file is opened again for its frames
         if self.rotation in (90, 270):
             self.width, self.height = self.height, self.width
 
