@@ -446,6 +446,31 @@ def test_scope_eval_budgets_compares_a_policy_with_round_robin_at_each_budget(cl
     assert "| procedural-3 | 0.1 | scout |" in result.output
 
 
+def test_scope_eval_budgets_gives_each_rows_lead_over_round_robin_and_the_policys_weakest_sequence(clip, tmp_path):
+    from click.testing import CliRunner
+
+    from scopecli.cli import main
+
+    other = tmp_path / "other"
+    made = CliRunner().invoke(main, ["synth", str(other), "--seed", "4", "--frames", "60", "--size", "1280x720",
+                                     "--objects", "30", "--no-video"])
+    assert made.exit_code == 0, made.output
+    out = tmp_path / "eval"
+    result = CliRunner().invoke(main, ["eval", "--data", str(clip), "--data", str(other), "--policy", "scout",
+                                       "--policy-model", str(_random_scout(tmp_path / "s.json")), "--budgets", "0.1",
+                                       "--max-look-gap", "20", "-q", "-o", str(out)])
+    assert result.exit_code == 0, result.output
+    rows = json.loads((out / "eval.json").read_text())["budgets"]
+    assert [(r["sequence"], r["policy"]) for r in rows] == [
+        ("procedural-3", "round-robin"), ("procedural-3", "scout"), ("procedural-4", "round-robin"),
+        ("procedural-4", "scout"), ("all", "round-robin"), ("all", "scout"), (rows[-1]["sequence"], "scout")]
+    for rr, policy in zip(rows[:-1:2], rows[1:-1:2]):
+        assert rr["AP50_lead"] == 0 and policy["AP50_lead"] == pytest.approx(policy["AP50"] - rr["AP50"])
+    worst = min(rows[1:4:2], key=lambda r: r["AP50_lead"])
+    assert rows[-1] == {**worst, "sequence": f"weakest ({worst['sequence']})"}
+    assert f"| weakest ({worst['sequence']}) | 0.1 | scout |" in result.output
+
+
 @pytest.mark.slow
 def test_scope_train_scout_runs_its_rounds_and_writes_a_model_scope_detect_runs(clip, tmp_path):
     pytest.importorskip("torch")

@@ -57,7 +57,8 @@ def recall_columns(thresholds=CONTAINMENT_THRESHOLDS) -> list[tuple[str, str, st
 
 
 BUDGET_COLUMNS = [("sequence", "sequence", ""), ("budget", "budget", "g"), ("policy", "policy", ""), FALLBACK,
-                  ("detector_calls_per_frame", "calls / frame", ".3f"), ("AP50", "AP@0.5", ".3f"), ("MOTA", "MOTA", ".3f"),
+                  ("detector_calls_per_frame", "calls / frame", ".3f"), ("AP50", "AP@0.5", ".3f"),
+                  ("AP50_lead", "AP@0.5 - round-robin's", "+.3f"), ("MOTA", "MOTA", ".3f"),
                   ("HOTA", "HOTA", ".3f"), ("latency_median", "discovery median", ".0f"),
                   ("latency_p90", "discovery p90", ".0f"), ("ideal_tracked", "ideal-detector recall", ".3f"),
                   ("oracle_tracked", "oracle's", ".3f"), ("gap_closed", "gap closed", ".2f")]

@@ -234,10 +234,12 @@ BUDGET_BASELINE = "round-robin"  # what `budget_rows` compares every policy with
 def budget_rows(seqs: list[Sequence], specs: list[str], budgets: list[float], detector, make_tracker: Callable,
                 grid_of: Callable, obs_size, policy_options: dict) -> list[dict[str, object]]:
     """For each budget, each policy of `specs` and round-robin under it, per sequence and
-    pooled (`all`): calls a frame, AP@0.5, MOTA, HOTA and discovery latency with `detector`;
-    the share of object-frames tracked with the ideal detector (`ideal_tracked`), and the
-    oracle's at the same budget; `gap_closed`, the share of round-robin's gap to the oracle
-    the policy closes there."""
+    pooled (`all`): calls a frame, AP@0.5, its lead over round-robin's there (`AP50_lead`),
+    MOTA, HOTA and discovery latency with `detector`; the share of object-frames tracked with
+    the ideal detector (`ideal_tracked`), and the oracle's at the same budget; `gap_closed`,
+    the share of round-robin's gap to the oracle the policy closes there. With several
+    sequences, last per budget each policy's row of the sequence it leads round-robin least on,
+    as `weakest (<sequence>)`: a pooled lead can hide a sequence where it falls behind."""
     from scopecli import pipeline
 
     rows: list[dict[str, object]] = []
@@ -255,7 +257,7 @@ def budget_rows(seqs: list[Sequence], specs: list[str], budgets: list[float], de
         for group, members in groups:
             truth = [seqs[k].truth for k in members]
             oracle = discovery(truth, [runs["oracle", k][1].tracks[0] for k in members])["tracked"]
-            baseline = None
+            baseline = baseline_ap = None
             for spec in [BUDGET_BASELINE, *specs]:
                 real = [runs[spec, k][0] for k in members]
                 tracks = [r.tracks[0] for r in real]
@@ -270,8 +272,15 @@ def budget_rows(seqs: list[Sequence], specs: list[str], budgets: list[float], de
                        **{k: v for k, v in discovery(truth, tracks).items() if k != "tracked"},
                        "ideal_tracked": ideal, "oracle_tracked": oracle}
                 if baseline is None:
-                    baseline = ideal
+                    baseline, baseline_ap = ideal, acc["AP50"]
                 gap = oracle - baseline
                 row["gap_closed"] = (ideal - baseline) / gap if gap > 1e-9 else float("nan")
+                row["AP50_lead"] = acc["AP50"] - baseline_ap
                 rows.append(row)
+        if len(seqs) > 1:
+            names = {s.name for s in seqs}
+            for name in dict.fromkeys(runs[spec, 0][0].name for spec in specs if spec != BUDGET_BASELINE):
+                mine = [r for r in rows if r["budget"] == budget and r["sequence"] in names and r["policy"] == name]
+                worst = min(mine, key=lambda r: np.nan_to_num(r["AP50_lead"], nan=np.inf))
+                rows.append({**worst, "sequence": f"weakest ({worst['sequence']})"})
     return rows
