@@ -79,6 +79,18 @@ def read_image(file: Path) -> np.ndarray:
     return as_bgr(image)
 
 
+def display_rotation(container: av.container.InputContainer) -> int:
+    """Degrees counter-clockwise that players turn a video's frames by (its display matrix: a
+    phone or a gimbal camera held on its side), 0, 90, 180 or 270, read off its first frame.
+    `VideoSource` reads the frames turned so, as players and FFmpeg show them, and so are the
+    boxes written; mirrors are not applied."""
+    try:
+        first = next(container.decode(container.streams.video[0]), None)
+    except av.error.FFmpegError:
+        first = None  # a first frame that fails to decode fails the first pass, with its own message
+    return round(getattr(first, "rotation", 0) / 90) % 4 * 90  # no first frame, or a PyAV without it: 0
+
+
 def is_stream(text: str) -> bool:
     """A network URL (`rtsp://...`) or a camera (`camera:0`), as opposed to a path."""
     scheme = re.match(r"^([a-z][a-z0-9+.-]*):", text.lower())
@@ -196,8 +208,12 @@ class VideoSource(FrameSource):
             served = " (served over HTTP, an mp4 needs its index first, +faststart, or range requests)" if self.network else ""
             raise ScopeError(f"{path}: not a readable video (no decodable video stream{served})")
         self.live = self.network and self.count is None
-        self.opened: av.container.InputContainer | None = container  # a stream's first pass reads it: one connection
-        self.rotation = 0 if self.network else self._display_rotation()  # a file is opened again for its frames
+        self.opened: av.container.InputContainer | None = None
+        if self.network:
+            self.opened = container  # the first pass reads it: one connection, not two
+        else:
+            self.rotation = display_rotation(container)
+            container.close()  # the first pass opens the file again, at its first frame
         if self.rotation in (90, 270):
             self.width, self.height = self.height, self.width
 
@@ -205,18 +221,6 @@ class VideoSource(FrameSource):
         if self.opened is not None:
             self.opened.close()
             self.opened = None
-
-    def _display_rotation(self) -> int:
-        """Degrees counter-clockwise that players turn the frames by (the container's display
-        matrix: a phone or a gimbal camera held on its side), 0, 90, 180 or 270. The frames are
-        read turned so, as players and FFmpeg show them, and so are the boxes written; mirrors
-        are not applied. Read off the first frame, the container opened again for the frames."""
-        try:
-            first = next(self.opened.decode(self.opened.streams.video[0]), None)
-        except av.error.FFmpegError:
-            first = None  # a first frame that fails to decode fails the first pass, with its own message
-        self.close()
-        return round(getattr(first, "rotation", 0) / 90) % 4 * 90  # no first frame, or a PyAV without it: 0
 
     def _open(self) -> av.container.InputContainer:
         if not self.network:
