@@ -6,7 +6,7 @@ Action k (1-based) zooms into tile k-1, tiles numbered row by row from the top l
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -76,6 +76,7 @@ class TileGrid:
     rows: int = GRID[0]
     cols: int = GRID[1]
     overlap: float = 0.0
+    auto: bool = False  # sized for the frame by `grid_for` (`--grid auto`), not fixed by the user
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.overlap < 1.0:
@@ -97,6 +98,11 @@ class TileGrid:
 
     def __len__(self) -> int:
         return self.rows * self.cols
+
+    def coarser(self) -> TileGrid:
+        """The grid one step coarser: half the rows and columns, rounded up, each tile about
+        four of these at half their scale in the detector."""
+        return replace(self, rows=-(-self.rows // 2), cols=-(-self.cols // 2))
 
     def crop(self, frame: np.ndarray, index: int) -> np.ndarray:
         x0, y0, x1, y1 = self.tiles[index]
