@@ -667,3 +667,19 @@ def test_scope_detect_zooms_out_under_a_low_budget_and_keeps_a_given_grid(tmp_pa
         assert summary["grid"] == expected
         assert summary["detector_calls"] <= 1 + 0.1 * 59
         assert ("zoomed out to 1x2" in result.output) == (grid == "auto")
+
+
+def test_scope_eval_under_a_budget_gives_the_ideal_recall_table_its_fixed_baselines(clip, tmp_path):
+    """The ideal-recall table adds round-robin:N and random at a key-frame ratio: fixed costs,
+    which the policies' `--budget` is not for (it refused them, and the whole eval)."""
+    from click.testing import CliRunner
+
+    from scopecli.cli import main
+
+    out = tmp_path / "eval"
+    result = CliRunner().invoke(main, ["eval", "--data", str(clip), "--policy", "round-robin", "--budget", "0.1", "-q",
+                                       "-o", str(out)])
+    assert result.exit_code == 0, result.output
+    recall = {r["policy"]: r for r in json.loads((out / "eval.json").read_text())["ideal_recall"]}
+    assert {"round-robin", "round-robin:4", "oracle"} <= set(recall) and any(p.startswith("random") for p in recall)
+    assert abs(recall["round-robin"]["keyframe_ratio"] - 0.1) < 0.03

@@ -192,15 +192,18 @@ def recall_rows(seqs: list[Sequence], specs: list[str], grid_of: Callable, obs_s
     schedules = [s for s in specs if Spec.parse(s).name in ("round-robin", "interval")]
     rows: list[dict[str, object]] = []
     added: dict[str, float] = {}  # spec -> its key-frame ratio: each policy is one row
+    # the baselines this table adds at a key-frame ratio (round-robin:N, random) have a fixed
+    # cost: a `--budget` given for the policies is not theirs
+    fixed = {k: v for k, v in (policy_options or {}).items() if k != "budget"}
 
-    def add(spec: str, ratio: float) -> float:
+    def add(spec: str, ratio: float, options: dict | None = policy_options) -> float:
         if spec in added:
             return added[spec]
         results = []
         for seq in seqs:
             grid = grid_of(spec).build(seq.frames.width, seq.frames.height, seq.name)
             results.append((len(seq.truth), ideal_recall(
-                seq, lambda world: make_eval_policy(spec, world, ratio, policy_options),
+                seq, lambda world: make_eval_policy(spec, world, ratio, options),
                 grid, obs_size, thresholds)))
         frames = sum(n for n, _ in results)
         row: dict[str, object] = {"policy": spec if not spec.startswith("random") else f"random:{ratio:.2f}",
@@ -218,12 +221,12 @@ def recall_rows(seqs: list[Sequence], specs: list[str], grid_of: Callable, obs_s
     for spec in learned:
         reference = max(add(spec, reference), 0.01)  # a policy that never zooms has no ratio to match
         if len(learned) > 1:  # a compute curve (scopenet:P): each point beside round-robin at its ratio
-            add(matched(reference), reference)
+            add(matched(reference), reference, fixed)
     for spec in schedules:
         if spec != matched(reference):
             add(spec, reference)
-    add(matched(reference), reference)
-    add("random", reference)
+    add(matched(reference), reference, fixed)
+    add("random", reference, fixed)
     add("oracle", reference)
     return rows
 
