@@ -632,16 +632,12 @@ def test_under_a_long_turn_a_budget_zooms_the_auto_grid_out_a_step(size, native,
     scout's place there, and spend their budget on it, every coarser tile in turn; a grid the
     user fixed, and a schedule without a budget, stay as they are."""
     auto = TileGrid(*size, *native, auto=True)
-    for policy in (make_policy("round-robin", budget=budget), make_policy("scout", budget=budget)):
-        grid = policy.fit(auto)
-        assert (grid.rows, grid.cols) == planned
-        assert all(t[2] - t[0] >= auto.tile_size[0] for t in grid.tiles)
-    scout = make_policy("scout", budget=budget)
-    scout.fit(auto)
+    rr, scout = make_policy("round-robin", budget=budget), make_policy("scout", budget=budget)
+    grid = rr.fit(auto)
+    assert (grid.rows, grid.cols) == planned and scout.fit(auto) == grid
+    assert all(t[2] - t[0] >= auto.tile_size[0] for t in grid.tiles)
     stands_in = planned != native or len(auto) / budget <= 30
     assert (scout.fallback is not None and scout.fallback.name == "round-robin") == stands_in
-    rr = make_policy("round-robin", budget=budget)
-    grid = rr.fit(auto)
     plans = _run(rr, grid, 1000)
     assert sum(map(len, plans)) == round(budget * 1000)
     assert sorted(set(k for p in plans for k in _tiles(p))) == list(range(len(grid)))
