@@ -208,8 +208,7 @@ VIEW_OPTIONS = [
                  help="Detector calls a frame, on average: scout, scopenet and round-robin (without :N) spend this "
                       "many, the policy choosing where and when, no tile waiting more than twice round-robin's "
                       "turn; where that turn is 30 frames or less (0.25 on 1080p's 2x3), round-robin runs in a "
-                      "learned policy's place; where it is longer, the auto grid zooms out a step (--grid) and "
-                      "round-robin runs there too [default: scout 0.25; scopenet and round-robin none]."),
+                      "learned policy's place [default: scout 0.25; scopenet and round-robin none]."),
     click.option("--max-look-gap", type=click.IntRange(0),
                  help="The learned policy's floor: look at any tile unvisited for this many frames, and use "
                       "round-robin:4 on frames the policy was not made for (0: no floor, the policy alone); given, "
@@ -217,9 +216,8 @@ VIEW_OPTIONS = [
                       "2 x tiles / B; without one 4 frames per tile, 24 on 2x3, so that a policy that stops zooming "
                       "becomes round-robin:4]."),
     click.option("--grid", type=GRID, default="auto", show_default=True,
-                 help="Zoom grid, ROWSxCOLS; auto: tiles of about the detector's input at full resolution (2x3 on 1080p), "
-                      "zoomed out a step under a budget whose round-robin turn is longer (1x2 on 1080p below 0.2, "
-                      "2x3 on 4K). scopenet uses the grid it was trained for."),
+                 help="Zoom grid, ROWSxCOLS; auto: tiles of about the detector's input at full resolution (2x3 on 1080p). "
+                      "scopenet uses the grid it was trained for."),
     click.option("--overlap", type=click.FloatRange(0, 0.9), default=0.0, show_default=True, help="Tile overlap fraction."),
     click.option("--obs-size", type=SIZE, default=OBS_SIZE_TEXT, show_default=True,
                  help="Policy observation size, WIDTHxHEIGHT."),

@@ -59,7 +59,7 @@ class GridSpec:
     def build(self, width: int, height: int, name: str, check: bool = True) -> TileGrid:
         """The grid for this frame size; with `check`, refuse tiles too small to zoom into."""
         rows, cols = (self.rows, self.cols) if self.rows else grid_for(width, height, self.tile)
-        grid = TileGrid(width, height, rows, cols, self.overlap, auto=not self.rows)
+        grid = TileGrid(width, height, rows, cols, self.overlap)
         tw, th = grid.tile_size
         if check and min(tw, th) < self.min_tile:
             coarser = "a coarser --grid or " if rows * cols > 1 else ""  # one tile is as coarse as a grid gets

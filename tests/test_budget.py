@@ -618,53 +618,6 @@ def test_scope_eval_names_round_robin_where_it_ran_in_scouts_place(clip, tmp_pat
     assert "| procedural-3 | 0.25 | scout | round-robin |" in result.output
 
 
-@pytest.mark.parametrize("size, native, budget, planned", [
-    ((1920, 1080), (2, 3), 0.25, (2, 3)),  # round-robin comes back to each tile every 24 frames
-    ((1920, 1080), (2, 3), 0.1, (1, 2)),  # 60 frames: 1080x1080 tiles at 0.59x
-    ((3840, 2160), (4, 6), 0.25, (2, 3)),  # 96 frames: 1280x1280 tiles at 0.5x
-    ((3840, 2160), (4, 6), 0.05, (2, 3)),  # 1x2 would shrink its tiles 3x
-    ((1280, 720), (1, 2), 0.05, (1, 2)),  # one tile: half the tiles, not a third
-    ((2560, 2560), (4, 4), 0.1, (2, 2)),  # 160 frames, then 40 on 2x2; one tile would be 0.25x
-])
-def test_under_a_long_turn_a_budget_zooms_the_auto_grid_out_a_step(size, native, budget, planned):
-    """Round-robin at the budget and scout alike plan on the coarser grid where round-robin
-    would take more than `SHORT_TURN` frames to come round (`ZOOM_OUT_SCALE`), round-robin in
-    scout's place there, and spend their budget on it, every coarser tile in turn; a grid the
-    user fixed, and a schedule without a budget, stay as they are."""
-    auto = TileGrid(*size, *native, auto=True)
-    rr, scout = make_policy("round-robin", budget=budget), make_policy("scout", budget=budget)
-    grid = rr.fit(auto)
-    assert (grid.rows, grid.cols) == planned and scout.fit(auto) == grid
-    assert all(t[2] - t[0] >= auto.tile_size[0] for t in grid.tiles)
-    stands_in = planned != native or len(auto) / budget <= 30
-    assert (scout.fallback is not None and scout.fallback.name == "round-robin") == stands_in
-    plans = _run(rr, grid, 1000)
-    assert sum(map(len, plans)) == round(budget * 1000)
-    assert sorted(set(k for p in plans for k in _tiles(p))) == list(range(len(grid)))
-    fixed = TileGrid(*size, *native)
-    assert make_policy("round-robin", budget=budget).fit(fixed) is fixed
-    assert make_policy("round-robin:4").fit(auto) is auto
-
-
-def test_scope_detect_zooms_out_under_a_low_budget_and_keeps_a_given_grid(tmp_path):
-    """The example fly-over (1080p) at 0.1 calls a frame: planned on 1x2, the summary says so,
-    and the calls stay the budget's; `--grid 2x3` keeps its six tiles."""
-    from click.testing import CliRunner
-
-    from scopecli.cli import main
-
-    example = Path(__file__).resolve().parents[1] / "examples" / "city-flyover.mp4"
-    for grid, expected in (("auto", "1x2"), ("2x3", "2x3")):
-        out = tmp_path / grid
-        result = CliRunner().invoke(main, ["detect", str(example), "-o", str(out), "--budget", "0.1", "--grid", grid,
-                                           "--max-frames", "60", "--no-video"])
-        assert result.exit_code == 0, result.output
-        summary = json.loads((out / "city-flyover.summary.json").read_text())
-        assert summary["grid"] == expected
-        assert summary["detector_calls"] <= 1 + 0.1 * 59
-        assert ("zoomed out to 1x2" in result.output) == (grid == "auto")
-
-
 def test_scope_eval_under_a_budget_gives_the_ideal_recall_table_its_fixed_baselines(clip, tmp_path):
     """The ideal-recall table adds round-robin:N and random at a key-frame ratio: fixed costs,
     which the policies' `--budget` is not for (it refused them, and the whole eval)."""
@@ -679,3 +632,22 @@ def test_scope_eval_under_a_budget_gives_the_ideal_recall_table_its_fixed_baseli
     recall = {r["policy"]: r for r in json.loads((out / "eval.json").read_text())["ideal_recall"]}
     assert {"round-robin", "round-robin:4", "oracle"} <= set(recall) and any(p.startswith("random") for p in recall)
     assert abs(recall["round-robin"]["keyframe_ratio"] - 0.1) < 0.03
+
+
+def test_under_a_low_budget_the_auto_grid_keeps_its_tiles_and_a_given_grid_zooms_out(tmp_path):
+    """The example fly-over (1080p) at 0.1 calls a frame plans on the auto grid's native 2x3
+    (coarser tiles lose on long clips of real ground: README, Budgets); `--grid 1x2` plans on
+    its two 1080x1080 tiles; either way the calls are the budget's."""
+    from click.testing import CliRunner
+
+    from scopecli.cli import main
+
+    example = Path(__file__).resolve().parents[1] / "examples" / "city-flyover.mp4"
+    for grid, expected in (("auto", "2x3"), ("1x2", "1x2")):
+        out = tmp_path / grid
+        result = CliRunner().invoke(main, ["detect", str(example), "-o", str(out), "--budget", "0.1", "--grid", grid,
+                                           "--max-frames", "60", "--no-video"])
+        assert result.exit_code == 0, result.output
+        summary = json.loads((out / "city-flyover.summary.json").read_text())
+        assert summary["grid"] == expected
+        assert summary["detector_calls"] <= 1 + 0.1 * 59

@@ -34,11 +34,9 @@ def test_the_shipped_scout_is_the_default_matches_its_manifest_and_holds_the_def
 @pytest.mark.slow
 def test_on_an_unseen_scene_it_tracks_more_than_round_robin_at_the_same_budget(unseen):
     """Ideal detector, real tracker: the share of true object-frames some track covers (as
-    `scope eval --budgets` measures it: the floor's whole look finds nothing), on the six
-    native tiles of 1080p, given (at 0.1 the auto grid zooms out to 1x2, where round-robin
-    runs in scout's place)."""
+    `scope eval --budgets` measures it: the floor's whole look finds nothing)."""
     def tracked(spec: str) -> tuple[float, float]:
-        run = ev.run_policy([unseen], spec, None, lambda: Tracker(FlowMotion()), GridSpec(2, 3), (640, 360),
+        run = ev.run_policy([unseen], spec, None, lambda: Tracker(FlowMotion()), GridSpec(), (640, 360),
                             policy_options={"budget": 0.1}, whole_frame=False)
         return discovery([unseen.truth], run.tracks)["tracked"], run.stats.summary()["detector_calls_per_frame"]
 

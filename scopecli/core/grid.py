@@ -6,7 +6,7 @@ Action k (1-based) zooms into tile k-1, tiles numbered row by row from the top l
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -23,7 +23,9 @@ def grid_for(width: int, height: int, tile: tuple[int, int]) -> tuple[int, int]:
     width x height): 2x3 on 1080p and 4x6 on 4K for a 640 input, 1x2 on 1024x540, the whole
     frame on 684x547. A frame up to 1.25 inputs across gets one tile there (shrunk to no less
     than 0.8x) rather than two that overlap by three quarters; smaller tiles would be upscaled
-    and their vehicles grow out of the sizes the detector learned."""
+    and their vehicles grow out of the sizes the detector learned. Larger ones, under a low
+    budget too, lose more vehicles than their faster turn finds on long clips of real ground
+    (README, Budgets)."""
     return (max(1, math.ceil(height / tile[1] - 0.25)), max(1, math.ceil(width / tile[0] - 0.25)))
 
 
@@ -76,7 +78,6 @@ class TileGrid:
     rows: int = GRID[0]
     cols: int = GRID[1]
     overlap: float = 0.0
-    auto: bool = False  # sized for the frame by `grid_for` (`--grid auto`), not fixed by the user
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.overlap < 1.0:
@@ -98,11 +99,6 @@ class TileGrid:
 
     def __len__(self) -> int:
         return self.rows * self.cols
-
-    def coarser(self) -> TileGrid:
-        """The grid one step coarser: half the rows and columns, rounded up, each tile about
-        four of these at half their scale in the detector."""
-        return replace(self, rows=-(-self.rows // 2), cols=-(-self.cols // 2))
 
     def crop(self, frame: np.ndarray, index: int) -> np.ndarray:
         x0, y0, x1, y1 = self.tiles[index]

@@ -9,7 +9,7 @@ import math
 import numpy as np
 
 from scopecli.core.defaults import DETECTOR_INPUT
-from scopecli.core.grid import FULL_FRAME, TileGrid, grid_for, input_scale
+from scopecli.core.grid import FULL_FRAME, TileGrid, grid_for
 from scopecli.policies.base import Plan, Policy
 from scopecli.policies.observation import Letterbox
 from scopecli.policies.schedules import LeastRecent, RoundRobin
@@ -50,33 +50,6 @@ BURST = 2.0
 # scene's 3x4 at 0.25, a turn of 48, scout leads (0.733 against 0.700). So the line lies
 # between 24 and 48 frames. An explicit look gap (`--max-look-gap`) runs the policy anyway.
 SHORT_TURN = 30
-# Under a budget whose round-robin would come back to each native tile of the auto grid only
-# after more than SHORT_TURN frames, the floor zooms out: the grid one step coarser, as long
-# as its tiles shrink into the detector by no more than this. A tile four times as large, seen
-# at half the scale, is seen four times as often, and at these budgets coverage counts more
-# than resolution. Measured on scout's validation sequences (AP@0.5, round-robin / scout at
-# the same calls a frame, `scope eval --grid`): at 0.1 on the 1080p scene 0.881 / 0.881 on
-# 1x2 against 0.833 / 0.837 on 2x3, on the fly-over 0.984 / 0.984 against 0.952 / 0.961, on
-# the 4K scene 0.641 / 0.620 on 2x3 against 0.319 / 0.389 on 4x6; at 0.05 0.836 / 0.857
-# against 0.709 / 0.749, 0.972 / 0.968 against 0.938 / 0.949 and 0.487 / 0.465 against
-# 0.199 / 0.252; at 0.25 on the 4K scene 0.784 on 2x3 against 0.546 / 0.561 on 4x6. Scout's
-# picks there lose to round-robin's turn on the 4K scene (and trained on these grids, its
-# runs zoomed out as here, its validation gain over round-robin is -0.029 to -0.034 in each
-# of three rounds, against +0.061 on the native grids), so round-robin plans in its place on
-# a zoomed-out grid (`Floor`, 6.). Half the scale is as far as it goes: the
-# shipped detector finds vehicles at half their size at 0.85 of its AP at full size on held-out
-# frames (README, "Detectors"); on the validation frames of DJI_0005 (`tiles`) it scores 0.991
-# on 2x3, 0.979 on 1x2 (0.59x) and 0.896 on the whole frame (0.33x).
-# Within the turn the native tiles stay, as at the 1080p default of 0.25: validation alone
-# would zoom out there too (0.905 against 0.892, 0.985 against 0.945), but with the previous
-# detector 1x2 lost on a real fly-over at 0.25 (0.898 against 0.963; README, "Policies").
-ZOOM_OUT_SCALE = 0.5
-# ... and as long as the coarser grid has at most a third as many tiles: each look must gain
-# ground enough to pay for the scale it loses. From 1x2 to one tile (720p: 720x720 tiles to the
-# 1280x720 frame at 0.5x, 1.8 times the ground a look) it does not: on three 720p validation
-# scenes at 0.05 (round-robin, AP@0.5) 0.904 against 0.885, 0.808 against 0.839, 0.653
-# against 0.767 (60 frames).
-ZOOM_OUT_TILES = 3
 
 
 def parse_budgets(text: str) -> list[float]:
@@ -159,20 +132,11 @@ class Floor(Policy):
        default at 0.25): on six 20-frame 720p validation scenes +0.017 on average (+0.045 to
        -0.011); on KIT MunichStreet02 (1284x377, 20 frames, held out) 0.771 against 0.654 with
        the whole look, round-robin:4 0.675.
-    5. **Zooming out.** Under a budget, on the auto grid, where round-robin at the budget would
-       come back to each tile only after more than `SHORT_TURN` frames, the floor plans on
-       the grid one step coarser (half the rows and columns: 1x2 on 1080p, 2x3 on 4K), as
-       long as its tiles go into the detector at `ZOOM_OUT_SCALE` or more and it has at most
-       1 / `ZOOM_OUT_TILES` of the tiles: on 4K a quarter of the tiles, each seen four times
-       as often at half the scale (measured: `ZOOM_OUT_SCALE`).
-       A grid the user fixed (`--grid`) stays.
-    6. **Short turns** (`short_turn`, frames). Where round-robin at the budget comes back to
+    5. **Short turns** (`short_turn`, frames). Where round-robin at the budget comes back to
        every tile within `short_turn` frames (`SHORT_TURN` by default: 0.25 on 1080p's 2x3 is
-       24), or the grid zoomed out (5.), the floor asks round-robin (`LeastRecent`) in the
-       learned policy's place, under the same budget, cuts and first look: there a tile is
-       seen so often that the policy's picks gain less than its waits lose (measured:
-       `SHORT_TURN`), and on the few large tiles of a zoomed-out grid scout's picks lost to
-       round-robin's turn (`ZOOM_OUT_SCALE`). The policy is not run at all.
+       24), the floor asks round-robin (`LeastRecent`) in the learned policy's place, under the
+       same budget, cuts and first look: there a tile is seen so often that the policy's picks
+       gain less than its waits lose (measured: `SHORT_TURN`). The policy is not run at all.
 
     The learned policy's own attributes (model path, grid, observation size) read through.
     """
@@ -181,7 +145,7 @@ class Floor(Policy):
                  budget: float | None = None, short_turn: float = 0) -> None:
         self.inner, self.gap, self.name, self.tile = inner, gap, inner.name, tile
         self.budget, self.short_turn = budget, short_turn
-        self.asked: Policy = inner  # the policy the floor asks each frame (6.)
+        self.asked: Policy = inner  # the policy the floor asks each frame (5.)
         self.schedule: Policy | None = None  # the fixed schedule in its place (1.)
         self.needs_observation, self.uses_tiles = inner.needs_observation, inner.uses_tiles
         self.reads_tracker = inner.reads_tracker
@@ -209,7 +173,7 @@ class Floor(Policy):
 
     @property
     def fallback(self) -> Policy | None:
-        """The fixed schedule running in the learned policy's place, if any (1. or 6.)."""
+        """The fixed schedule running in the learned policy's place, if any (1. or 5.)."""
         if self.schedule is not None:
             return self.schedule
         return None if self.asked is self.inner else self.asked
@@ -218,14 +182,12 @@ class Floor(Policy):
         reason = self.misfit(grid)
         self.asked, self.schedule = self.inner, None
         if reason is None:
-            native, grid = grid, self.zoomed_out(grid)
             turn = len(grid) / self.budget if self.budget is not None else math.inf
-            if self.short_turn and (turn <= self.short_turn or grid is not native):
+            if turn <= self.short_turn:
                 self.asked = LeastRecent()
-                where = (f"on the zoomed-out {grid.rows}x{grid.cols} grid" if grid is not native else
-                         f"sees each of the {grid.rows}x{grid.cols} tiles every {turn:.0f} frames")
-                log.info(f"round-robin at {self.budget:g} calls a frame {where}: round-robin in the {self.name} "
-                         "policy's place (--max-look-gap runs it anyway)")
+                log.info(f"round-robin at {self.budget:g} calls a frame sees each of the {grid.rows}x{grid.cols} tiles "
+                         f"every {turn:.0f} frames: round-robin in the {self.name} policy's place "
+                         "(--max-look-gap runs it anyway)")
             return grid
         rows, cols = grid_for(grid.width, grid.height, self.tile)
         auto = TileGrid(grid.width, grid.height, rows, cols)
@@ -233,23 +195,6 @@ class Floor(Policy):
         log.warning(f"the {self.name} policy does not suit these frames ({reason}): "
                     f"{self.schedule.name} on a {rows}x{cols} grid instead")
         return auto
-
-    def zoomed_out(self, grid: TileGrid) -> TileGrid:
-        """The auto grid coarsened while round-robin at the budget takes more than `SHORT_TURN`
-        frames to come round, the coarser tiles keep `ZOOM_OUT_SCALE` and are at most a
-        `ZOOM_OUT_TILES`-th as many (5. above)."""
-        native = grid
-        while grid.auto and self.budget is not None and len(grid) > 1 and len(grid) / self.budget > SHORT_TURN:
-            coarser = grid.coarser()
-            if input_scale(*coarser.tile_size, self.tile) < ZOOM_OUT_SCALE or ZOOM_OUT_TILES * len(coarser) > len(grid):
-                break
-            grid = coarser
-        if grid is not native:
-            tw, th = grid.tile_size
-            log.info(f"round-robin at {self.budget:g} calls a frame would see each of the {native.rows}x{native.cols} "
-                     f"tiles every {len(native) / self.budget:.0f} frames: zoomed out to {grid.rows}x{grid.cols} "
-                     f"({tw}x{th} tiles, {input_scale(tw, th, self.tile):.2f}x; --grid keeps a grid)")
-        return grid
 
     def reset(self, grid: TileGrid) -> None:
         super().reset(grid)

@@ -33,10 +33,9 @@ from tqdm import tqdm
 
 from scopecli import pipeline
 from scopecli.core import boxes
-from scopecli.core.defaults import DETECTOR_INPUT
 from scopecli.core.detections import Detections
 from scopecli.core.errors import ScopeError
-from scopecli.core.grid import FULL_FRAME, TileGrid, grid_for, region
+from scopecli.core.grid import FULL_FRAME, TileGrid, region
 from scopecli.core.shipped import shipped_model
 from scopecli.data.datasets import open_dataset
 from scopecli.data.ideal import tile_counts
@@ -146,14 +145,12 @@ class Recorder(ScoutPolicy):
 
 def run(seq, policy: Policy, recall, seed: int, zooms: RealZooms | None = None) -> list:
     """One sequence through the real pipeline and tracker, zooms answered by the truth (or by
-    `zooms`); the tracks of each frame. On the auto grid's native tiles, given: where a budget
-    would zoom the auto grid out, round-robin runs in scout's place (`floor.ZOOM_OUT_SCALE`)."""
+    `zooms`); the tracks of each frame."""
     recording = Recording(policy)
     detector = (zooms.answering(recording) if zooms is not None
                 else IdealDetector(seq.truth, recording, recall=recall, seed=seed, whole_frame=False))
-    native = pipeline.GridSpec(*grid_for(seq.frames.width, seq.frames.height, DETECTOR_INPUT))
     return [r.tracks for r in pipeline.results(seq.frames, seq.name, recording, detector, Tracker(FlowMotion()),
-                                               native)]
+                                               pipeline.GridSpec())]
 
 
 def fit(x: np.ndarray, y: np.ndarray, cfg: ScoutConfig, model_seed: int) -> ScoutModel:
