@@ -651,3 +651,27 @@ def test_under_a_low_budget_the_auto_grid_keeps_its_tiles_and_a_given_grid_zooms
         summary = json.loads((out / "city-flyover.summary.json").read_text())
         assert summary["grid"] == expected
         assert summary["detector_calls"] <= 1 + 0.1 * 59
+
+
+def test_where_every_lead_is_level_the_weakest_row_is_the_sequence_scored_least_on(tmp_path):
+    """Two 720p scenes at 0.25, where round-robin runs in scout's place: every lead is 0, so
+    the `weakest` row names the scene scout scores least on, not the first one."""
+    from click.testing import CliRunner
+
+    from scopecli.cli import main
+
+    data = tmp_path / "data"
+    for seed, objects in ((3, 10), (4, 60)):
+        result = CliRunner().invoke(main, ["synth", str(data), "--seed", str(seed), "--frames", "40", "--size", "1280x720",
+                                           "--objects", str(objects), "--no-video"])
+        assert result.exit_code == 0, result.output
+    out = tmp_path / "eval"
+    result = CliRunner().invoke(main, ["eval", "--data", str(data), "--policy", "scout", "--budgets", "0.25", "-q",
+                                       "--no-ideal-recall", "-o", str(out)])
+    assert result.exit_code == 0, result.output
+    rows = [r for r in json.loads((out / "eval.json").read_text())["budgets"] if r["policy"] == "scout"]
+    scenes = {r["sequence"]: r for r in rows if r["sequence"].startswith("procedural")}
+    assert len(scenes) == 2 and all(r["AP50_lead"] == 0 for r in scenes.values())
+    assert len({r["AP50"] for r in scenes.values()}) == 2
+    least = min(scenes, key=lambda name: scenes[name]["AP50"])
+    assert [r["sequence"] for r in rows if r["sequence"].startswith("weakest")] == [f"weakest ({least})"]

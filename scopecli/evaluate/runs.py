@@ -241,8 +241,9 @@ def budget_rows(seqs: list[Sequence], specs: list[str], budgets: list[float], de
     MOTA, HOTA and discovery latency with `detector`; the share of object-frames tracked with
     the ideal detector (`ideal_tracked`), and the oracle's at the same budget; `gap_closed`,
     the share of round-robin's gap to the oracle the policy closes there. With several
-    sequences, last per budget each policy's row of the sequence it leads round-robin least on,
-    as `weakest (<sequence>)`: a pooled lead can hide a sequence where it falls behind."""
+    sequences, last per budget each policy's row of the sequence it leads round-robin least on
+    (of equal leads, the one it scores least on: where round-robin ran in its place, every lead
+    is 0), as `weakest (<sequence>)`: a pooled lead can hide a sequence where it falls behind."""
     from scopecli import pipeline
 
     rows: list[dict[str, object]] = []
@@ -284,6 +285,7 @@ def budget_rows(seqs: list[Sequence], specs: list[str], budgets: list[float], de
             names = {s.name for s in seqs}
             for name in dict.fromkeys(runs[spec, 0][0].name for spec in specs if spec != BUDGET_BASELINE):
                 mine = [r for r in rows if r["budget"] == budget and r["sequence"] in names and r["policy"] == name]
-                worst = min(mine, key=lambda r: np.nan_to_num(r["AP50_lead"], nan=np.inf))
+                worst = min(mine, key=lambda r: (np.nan_to_num(r["AP50_lead"], nan=np.inf),
+                                                 np.nan_to_num(r["AP50"], nan=np.inf)))
                 rows.append({**worst, "sequence": f"weakest ({worst['sequence']})"})
     return rows
