@@ -361,18 +361,22 @@ def test_discovery_latency_counts_frames_from_first_label_to_first_tracked():
     assert never["tracked"] == 0 and never["latency_median"] == 10  # never found: its whole life, and one more
 
 
-@pytest.fixture(scope="module")
-def clip(tmp_path_factory):
-    """A labelled synthetic sequence, 60 frames of 1280x720 (a 1x2 auto grid)."""
+def _synth_720p(root, seed: int, frames: int, objects: int = 30, video: bool = False):
+    """A labelled synthetic 1280x720 scene (a 1x2 auto grid) written into `root`."""
     from click.testing import CliRunner
 
     from scopecli.cli import main
 
-    root = tmp_path_factory.mktemp("clip")
-    result = CliRunner().invoke(main, ["synth", str(root), "--seed", "3", "--frames", "60", "--size", "1280x720",
-                                       "--objects", "30"])
+    result = CliRunner().invoke(main, ["synth", str(root), "--seed", str(seed), "--frames", str(frames), "--size",
+                                       "1280x720", "--objects", str(objects), "--video" if video else "--no-video"])
     assert result.exit_code == 0, result.output
     return root
+
+
+@pytest.fixture(scope="module")
+def clip(tmp_path_factory):
+    """A labelled synthetic sequence, 60 frames of 1280x720 (a 1x2 auto grid)."""
+    return _synth_720p(tmp_path_factory.mktemp("clip"), 3, 60, video=True)
 
 
 def _random_scout(path):
@@ -452,10 +456,7 @@ def test_scope_eval_budgets_gives_each_rows_lead_over_round_robin_and_the_policy
 
     from scopecli.cli import main
 
-    other = tmp_path / "other"
-    made = CliRunner().invoke(main, ["synth", str(other), "--seed", "4", "--frames", "60", "--size", "1280x720",
-                                     "--objects", "30", "--no-video"])
-    assert made.exit_code == 0, made.output
+    other = _synth_720p(tmp_path / "other", 4, 60)
     out = tmp_path / "eval"
     result = CliRunner().invoke(main, ["eval", "--data", str(clip), "--data", str(other), "--policy", "scout",
                                        "--policy-model", str(_random_scout(tmp_path / "s.json")), "--budgets", "0.1",
@@ -480,9 +481,7 @@ def test_scope_train_scout_runs_its_rounds_and_writes_a_model_scope_detect_runs(
 
     from scopecli.cli import main
 
-    val = tmp_path / "val"
-    assert CliRunner().invoke(main, ["synth", str(val), "--seed", "4", "--frames", "40", "--size", "1280x720",
-                                     "--objects", "30", "--no-video"]).exit_code == 0
+    val = _synth_720p(tmp_path / "val", 4, 40)
     run = tmp_path / "run"
     result = CliRunner().invoke(main, ["train", "--target", "scout", "--data", str(clip), "--val", str(val),
                                        "--output", str(run), "--rounds", "2", "--budgets", "0.1,0.25", "--epochs", "2",
@@ -662,9 +661,7 @@ def test_where_every_lead_is_level_the_weakest_row_is_the_sequence_scored_least_
 
     data = tmp_path / "data"
     for seed, objects in ((3, 10), (4, 60)):
-        result = CliRunner().invoke(main, ["synth", str(data), "--seed", str(seed), "--frames", "40", "--size", "1280x720",
-                                           "--objects", str(objects), "--no-video"])
-        assert result.exit_code == 0, result.output
+        _synth_720p(data, seed, 40, objects)
     out = tmp_path / "eval"
     result = CliRunner().invoke(main, ["eval", "--data", str(data), "--policy", "scout", "--budgets", "0.25", "-q",
                                        "--no-ideal-recall", "-o", str(out)])
