@@ -84,6 +84,11 @@ class Stages:
         return Clip(source.name, self.names, source.width, source.height, source.fps, self.video_width, self.encoding)
 
 
+def counted(n: int, noun: str) -> str:
+    """'1 frame', '2 frames': the run log reads as English at any count."""
+    return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
+
+
 def _hint_still(path: str, stats: pipeline.RunStats) -> None:
     """A lone image sees what its one frame's budget pays for (one tile and the whole frame,
     downsampled): there are no frames after it to spread looks over, so say how to see it all.
@@ -328,7 +333,7 @@ class Batch:
                 if stats.frames == 0:
                     raise
                 record.update(status="partial", error=str(exc))  # decode broke midway: keep the frames done
-                log.error(f"{exc}; kept the {stats.frames} frames done")
+                log.error(f"{exc}; kept the {counted(stats.frames, 'frame')} done")
             if source.ended:
                 record["ended"] = "interrupted"  # by Ctrl-C or SIGTERM, as a live input ends
             if policy.uses_tiles:
@@ -350,9 +355,9 @@ class Batch:
         finally:
             bar.close()
         summary_line = stats.summary()
-        log.info(f"{item.path}: {stats.frames} frames, {summary_line['fps']} fps, "
+        log.info(f"{item.path}: {counted(stats.frames, 'frame')}, {summary_line['fps']} fps, "
                  f"key-frames {summary_line['keyframe_ratio']:.0%}"
-                 + (f", {stats.cuts} cuts (another scene, or frames too far apart for the tracks: "
+                 + (f", {counted(stats.cuts, 'cut')} (another scene, or frames too far apart for the tracks: "
                     "each seen whole, outside the budget)" if stats.cuts else ""))
         return record
 

@@ -148,6 +148,16 @@ def test_a_lone_still_seen_through_fewer_calls_than_tiles_says_how_to_see_every_
     assert "one frame" not in video.stderr
 
 
+def test_the_run_log_counts_one_frame_and_many_in_english(tmp_path, detector):
+    still = tmp_path / "still.jpg"
+    cv2.imwrite(str(still), np.full((240, 320, 3), 90, np.uint8))
+    video = write_video(tmp_path / "a.mp4", frames=3)
+    result = CliRunner().invoke(main, ["detect", str(still), str(video), "-o", str(tmp_path / "out"), "--no-video",
+                                       "--policy", "full-frame", "--detector", str(detector)])
+    assert result.exit_code == 0, result.stderr
+    assert f"{still}: 1 frame, " in result.stderr and f"{video}: 3 frames, " in result.stderr, result.stderr
+
+
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "city-flyover.mp4"
 
 
