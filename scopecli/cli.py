@@ -203,7 +203,8 @@ DETECTOR_OPTIONS = [
 ]
 VIEW_OPTIONS = [
     click.option("--policy-model", type=click.Path(exists=True, dir_okay=False, path_type=Path),
-                 help="ScopeNet ONNX model for --policy scopenet [default: the shipped one, if any]."),
+                 help="The learned policy's model: a ScopeNet ONNX file for --policy scopenet, a scout JSON file "
+                      "(scope train --target scout) for --policy scout [default: the shipped one, if any]."),
     click.option("--budget", type=click.FloatRange(0, 1, min_open=True),
                  help="Detector calls a frame, on average: scout, scopenet and round-robin (without :N) spend this "
                       "many, the policy choosing where and when, no tile waiting more than twice round-robin's "
