@@ -59,7 +59,7 @@ def main() -> None:
     parser.add_argument("--budgets", default="0.05,0.1,0.25")
     args = parser.parse_args()
     cfg = ScoutConfig(budgets=args.budgets)
-    detector = build_detector(conf=0.3)  # below the calibrated 0.45: the merge sees the fainter boxes too
+    detector = build_detector()
     recall = zoom_recall("shipped", [s for d in args.data for s in open_dataset(d)])
     with tempfile.TemporaryDirectory() as root:
         for photo in args.photos:
