@@ -12,6 +12,9 @@ finds counts for neither policy.
         --photos ../shared/data/drift-sites/Site{C,D,I}.jpg [--model old-scout.json] [--frames 20]
 
 `--data` is what the recall by size is measured on (the training sequences, as in training).
+`--output DIR` keeps the fly-overs and each photo's labels (`DIR/labels/<photo>.txt`, YOLO,
+class `car`), for `scope synth --background PHOTO --labels DIR/labels/<photo>.txt` and
+`scope eval --budgets` through the real detector.
 """
 
 from __future__ import annotations
@@ -57,20 +60,27 @@ def main() -> None:
     parser.add_argument("--model", action="append", default=[], help="a scout.json (repeatable; default: the shipped one)")
     parser.add_argument("--frames", type=int, help="frames of every fly-over (default: 200 at 4K, 300 at 1080p)")
     parser.add_argument("--budgets", default="0.05,0.1,0.25")
+    parser.add_argument("--output", type=Path, help="keep the fly-overs and labels here (default: a temporary folder)")
     args = parser.parse_args()
     cfg = ScoutConfig(budgets=args.budgets)
     detector = build_detector()
     recall = zoom_recall("shipped", [s for d in args.data for s in open_dataset(d)])
-    with tempfile.TemporaryDirectory() as root:
+    with tempfile.TemporaryDirectory() as temporary:
+        root = args.output or Path(temporary)
+        (root / "labels").mkdir(parents=True, exist_ok=True)
         for photo in args.photos:
             image = read_image(photo)
             xyxy = confident_boxes(image, detector)
             print(f"{photo.name}: {len(xyxy)} labels", flush=True)
+            h, w = image.shape[:2]
+            centre, size = (xyxy[:, :2] + xyxy[:, 2:]) / 2, xyxy[:, 2:] - xyxy[:, :2]
+            (root / "labels" / f"{photo.stem}.txt").write_text("".join(
+                f"0 {cx / w:.6f} {cy / h:.6f} {bw / w:.6f} {bh / h:.6f}\n" for (cx, cy), (bw, bh) in zip(centre, size)))
             for width, height, frames in SIZES:
                 frames = args.frames or frames
                 scene = synth.FlyOver(image, xyxy, ["car"] * len(xyxy), width, height, seed=1, frames_hint=frames)
-                synth.write_visdrone(Path(root), f"{photo.stem}-{height}p", scene, frames, video=False)
-        seqs = list(open_dataset(root))
+                synth.write_visdrone(root / "flyovers", f"{photo.stem}-{height}p", scene, frames, video=False)
+        seqs = list(open_dataset(root / "flyovers"))
         base = validate(seqs, None, cfg, recall)
         print("\n| scout | budget | scout | round-robin | scout - round-robin |\n|---|---|---|---|---|")
         for path in args.model or [str(shipped_scout())]:
