@@ -49,7 +49,7 @@ def confident_boxes(image: np.ndarray, detector: OnnxDetector) -> np.ndarray:
     native = GridSpec(tile=detector.tile).build(w, h, "photo", check=False)
     finer = TileGrid(w, h, round(native.rows * 1.5), round(native.cols * 1.5))
     found = boxes.nms(Detections.merge([detect_regions(image, g.tiles, detector) for g in (native, finer)]), 0.5)
-    side = np.sqrt(np.prod(found.xyxy[:, 2:] - found.xyxy[:, :2], 1))
+    side = np.sqrt(boxes.area(found.xyxy))
     return found.xyxy[(found.confidence >= SURE) & (side <= LONGEST)]
 
 
